@@ -1,0 +1,199 @@
+//! `ptpdata bench …`: benchmarks that print ptpdata next to a named reference, in one run.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use clap::Subcommand;
+use ptpdata_ingest::synth::{write_robomimic, SynthSpec};
+use serde::Serialize;
+
+use crate::util::{human_bytes, print_json};
+
+/// The Python reference, embedded so that the bench works from any directory.
+const INGEST_REFERENCE_PY: &str = include_str!("../../../bench/ingest_reference.py");
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Ingest of a ~1 GiB robomimic image file (two 84x84 cameras, gzip chunks): ptpdata (all
+    /// cores and one thread) vs h5py → pyarrow parquet zstd, frames/s, ratio and peak RSS.
+    Ingest(IngestBench),
+}
+
+impl BenchCommand {
+    pub fn run(self) -> anyhow::Result<i32> {
+        match self {
+            BenchCommand::Ingest(b) => b.run(),
+        }
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct IngestBench {
+    /// Raw image bytes to generate, in MiB.
+    #[arg(long, default_value_t = 1024)]
+    pub mib: usize,
+    /// Where the generated file and outputs go (the file is reused between runs).
+    #[arg(long, default_value = ".cache/bench")]
+    pub dir: PathBuf,
+    /// Python with h5py + pyarrow (default: .venv/bin/python, made by scripts/setup.sh).
+    #[arg(long, env = "PTPDATA_PYTHON", default_value = ".venv/bin/python")]
+    pub python: PathBuf,
+    /// Runs of each contender; medians are reported.
+    #[arg(long, default_value_t = 3)]
+    pub runs: usize,
+    /// Print the results as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One timed child process.
+#[derive(Clone, Copy, Serialize)]
+struct Run {
+    seconds: f64,
+    peak_rss_bytes: u64,
+}
+
+/// Runs `cmd` to completion and returns wall time and the child's peak RSS (from `wait4`).
+fn timed(cmd: &mut Command) -> anyhow::Result<(Run, String)> {
+    let t0 = Instant::now();
+    let child = cmd.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().with_context(|| format!("cannot start {cmd:?}"))?;
+    let pid = child.id() as libc::pid_t;
+    let mut status: libc::c_int = 0;
+    // SAFETY: rusage is plain old data; wait4 fills it for our own child.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    let stdout = child.stdout;
+    let stderr = child.stderr;
+    let out_reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        if let Some(mut o) = stdout {
+            use std::io::Read;
+            let _ = o.read_to_string(&mut s);
+        }
+        s
+    });
+    let err_reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        if let Some(mut o) = stderr {
+            use std::io::Read;
+            let _ = o.read_to_string(&mut s);
+        }
+        s
+    });
+    // SAFETY: pid is our child, not yet reaped.
+    let rc = unsafe { libc::wait4(pid, &mut status, 0, &mut usage) };
+    let seconds = t0.elapsed().as_secs_f64();
+    let out = out_reader.join().unwrap_or_default();
+    let err = err_reader.join().unwrap_or_default();
+    if rc < 0 || !libc::WIFEXITED(status) || libc::WEXITSTATUS(status) != 0 {
+        bail!("{cmd:?} failed: {err}");
+    }
+    Ok((Run { seconds, peak_rss_bytes: usage.ru_maxrss as u64 * 1024 }, out))
+}
+
+fn median(mut v: Vec<Run>) -> Run {
+    v.sort_by(|a, b| a.seconds.total_cmp(&b.seconds));
+    let mut m = v[v.len() / 2];
+    m.peak_rss_bytes = v.iter().map(|r| r.peak_rss_bytes).max().unwrap_or(0);
+    m
+}
+
+#[derive(Serialize)]
+struct IngestResult {
+    file: String,
+    file_bytes: u64,
+    frames: u64,
+    episodes: usize,
+    runs: usize,
+    cores: usize,
+    ptpdata_all_cores: Run,
+    ptpdata_one_thread: Run,
+    python_reference: Run,
+    ptpdata_frames_per_second: f64,
+    ptpdata_one_thread_frames_per_second: f64,
+    python_frames_per_second: f64,
+    ratio_all_cores: f64,
+    ratio_one_thread: f64,
+}
+
+impl IngestBench {
+    pub fn run(&self) -> anyhow::Result<i32> {
+        if !self.python.exists() {
+            bail!("{} not found: run scripts/setup.sh (it makes the project venv with h5py and pyarrow) or pass --python", self.python.display());
+        }
+        std::fs::create_dir_all(&self.dir).with_context(|| format!("cannot create {}", self.dir.display()))?;
+        let frame_bytes = 2 * 84 * 84 * 3;
+        let frames_wanted = (self.mib << 20) / frame_bytes;
+        let episodes = (frames_wanted / 150).max(1);
+        let spec = SynthSpec { episodes, min_len: 120, max_len: 180, chunk_frames: 16, gzip: Some(4), seed: 7, ..SynthSpec::default() };
+        let src = self.dir.join(format!("robomimic-{}mib-gzip4.hdf5", self.mib));
+        let marker = src.with_extension("done");
+        if !marker.exists() {
+            eprintln!("generating {} ({episodes} demos, two 84x84 cameras, gzip 4 chunks of 16 frames) …", src.display());
+            let _ = std::fs::remove_file(&src);
+            write_robomimic(&src, &spec).with_context(|| format!("cannot write {}", src.display()))?;
+            std::fs::write(&marker, b"ok")?;
+        }
+        let file_bytes = std::fs::metadata(&src)?.len();
+        let frames: u64 = (0..episodes).map(|i| ptpdata_ingest::synth::demo_len(&spec, i) as u64).sum();
+        let exe = std::env::current_exe()?;
+        let store = self.dir.join("store");
+        let ref_out = self.dir.join("reference.parquet");
+        let script = self.dir.join("ingest_reference.py");
+        std::fs::write(&script, INGEST_REFERENCE_PY)?;
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let ours = |threads: usize| -> anyhow::Result<Run> {
+            let mut cmd = Command::new(&exe);
+            cmd.args(["ingest", "--overwrite", "--quiet", "--threads", &threads.to_string(), "--out"]).arg(&store).arg(&src);
+            Ok(timed(&mut cmd)?.0)
+        };
+        let python = || -> anyhow::Result<Run> {
+            let mut cmd = Command::new(&self.python);
+            cmd.arg(&script).arg(&src).arg(&ref_out);
+            let (run, out) = timed(&mut cmd)?;
+            let v: serde_json::Value = serde_json::from_str(out.trim()).with_context(|| format!("reference printed {out:?}"))?;
+            anyhow::ensure!(v["frames"].as_u64() == Some(frames), "reference converted {} frames, expected {frames}", v["frames"]);
+            Ok(run)
+        };
+        let (mut all, mut one, mut py) = (Vec::new(), Vec::new(), Vec::new());
+        for r in 0..self.runs.max(1) {
+            eprintln!("run {}/{} …", r + 1, self.runs.max(1));
+            all.push(ours(cores)?);
+            one.push(ours(1)?);
+            py.push(python()?);
+        }
+        let check = ptpdata_schemas::Store::open(&store)?;
+        anyhow::ensure!(check.manifest().num_frames == frames, "store has {} frames, expected {frames}", check.manifest().num_frames);
+        let (all, one, py) = (median(all), median(one), median(py));
+        let fps = |r: &Run| frames as f64 / r.seconds;
+        let res = IngestResult {
+            file: src.display().to_string(),
+            file_bytes,
+            frames,
+            episodes,
+            runs: self.runs.max(1),
+            cores,
+            ptpdata_all_cores: all,
+            ptpdata_one_thread: one,
+            python_reference: py,
+            ptpdata_frames_per_second: fps(&all),
+            ptpdata_one_thread_frames_per_second: fps(&one),
+            python_frames_per_second: fps(&py),
+            ratio_all_cores: fps(&all) / fps(&py),
+            ratio_one_thread: fps(&one) / fps(&py),
+        };
+        if self.json {
+            print_json(&res)?;
+        } else {
+            println!("bench ingest: {} ({}, {frames} frames, {episodes} demos), median of {} runs, {cores} cores, warm page cache", res.file, human_bytes(file_bytes), res.runs);
+            println!("  {:34} {:>10} {:>12} {:>12}", "", "seconds", "frames/s", "peak RSS");
+            for (name, r) in [(format!("ptpdata ({cores} threads)"), &all), ("ptpdata (1 thread)".to_string(), &one), ("python h5py -> pyarrow zstd".to_string(), &py)] {
+                println!("  {name:34} {:>10.2} {:>12.0} {:>12}", r.seconds, fps(r), human_bytes(r.peak_rss_bytes));
+            }
+            println!("  ratio ptpdata/python: {:.2}x all cores, {:.2}x one thread (target >= 3x; peak RSS target < 1 GiB)", res.ratio_all_cores, res.ratio_one_thread);
+        }
+        let _ = Path::new(&ref_out);
+        Ok(0)
+    }
+}

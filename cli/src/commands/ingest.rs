@@ -1,0 +1,153 @@
+//! `ptpdata ingest SRC --out STORE`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::ValueEnum;
+use ptpdata_ingest::{IngestOptions, SourceSettings};
+use ptpdata_schemas::{WriteMode, WriterOptions};
+use serde::Serialize;
+
+use crate::util::{human_bytes, print_json, EpisodeBar};
+
+/// Input formats (`auto` detects from the file's contents).
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Format {
+    /// Detect from the file's contents.
+    Auto,
+    /// robomimic HDF5, or robosuite's raw demo.hdf5.
+    Robomimic,
+}
+
+/// Arguments of `ptpdata ingest`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The input file.
+    pub src: PathBuf,
+    /// The store directory to create.
+    #[arg(long, short)]
+    pub out: PathBuf,
+    /// Input format.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub format: Format,
+    /// Only these observation keys (names under obs/), comma-separated or repeated.
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
+    pub obs_keys: Option<Vec<String>>,
+    /// Only the demos listed in mask/<KEY> (e.g. train, valid).
+    #[arg(long)]
+    pub filter_key: Option<String>,
+    /// Also ingest next_obs/* as next_obs.<key> features.
+    #[arg(long)]
+    pub next_obs: bool,
+    /// Ingest NaN/Inf values instead of refusing the file.
+    #[arg(long)]
+    pub allow_nonfinite: bool,
+    /// Replace an existing store (atomically).
+    #[arg(long, conflicts_with = "append")]
+    pub overwrite: bool,
+    /// Add the episodes to an existing store with the same features (new store version).
+    #[arg(long)]
+    pub append: bool,
+    /// Dataset name recorded in the manifest (default: the input file's stem).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Raw bytes per frame part, in MiB.
+    #[arg(long, default_value_t = 256)]
+    pub part_mib: usize,
+    /// zstd level of the Parquet files.
+    #[arg(long, default_value_t = ptpdata_schemas::writer::DEFAULT_ZSTD_LEVEL)]
+    pub zstd_level: i32,
+    /// No progress bar.
+    #[arg(long, short)]
+    pub quiet: bool,
+    /// Print a JSON summary on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+struct Summary<'a> {
+    store: String,
+    source_format: &'a str,
+    version: u64,
+    episodes_added: u64,
+    frames_added: u64,
+    episodes: u64,
+    frames: u64,
+    seconds: f64,
+    frames_per_second: f64,
+    content_hash: &'a str,
+    warnings: &'a [String],
+}
+
+impl Args {
+    pub fn run(&self) -> anyhow::Result<i32> {
+        let mode = if self.overwrite {
+            WriteMode::Overwrite
+        } else if self.append {
+            WriteMode::Append
+        } else {
+            WriteMode::CreateNew
+        };
+        let opts = IngestOptions {
+            format: match self.format {
+                Format::Auto => None,
+                Format::Robomimic => Some("robomimic".into()),
+            },
+            settings: SourceSettings {
+                obs_keys: self.obs_keys.clone(),
+                filter_key: self.filter_key.clone(),
+                next_obs: self.next_obs,
+                allow_nonfinite: self.allow_nonfinite,
+            },
+            mode,
+            writer: WriterOptions { part_bytes: self.part_mib.max(1) << 20, zstd_level: self.zstd_level, ..WriterOptions::default() },
+            threads: self.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            dataset_name: self.name.clone(),
+        };
+        let bar = EpisodeBar::new(self.quiet || self.json, "ingest");
+        let t0 = std::time::Instant::now();
+        let res = ptpdata_ingest::ingest(&self.src, &self.out, &opts, &bar);
+        bar.finish();
+        let report = res.with_context(|| format!("ingest of {} failed; nothing was written to {}", self.src.display(), self.out.display()))?;
+        let secs = t0.elapsed().as_secs_f64();
+        let m = &report.manifest;
+        if self.json {
+            print_json(&Summary {
+                store: self.out.display().to_string(),
+                source_format: report.source,
+                version: m.version,
+                episodes_added: report.episodes_added,
+                frames_added: report.frames_added,
+                episodes: m.num_episodes,
+                frames: m.num_frames,
+                seconds: secs,
+                frames_per_second: report.frames_added as f64 / secs.max(1e-9),
+                content_hash: &m.content_hash,
+                warnings: &report.warnings,
+            })?;
+        } else {
+            for w in &report.warnings {
+                eprintln!("warning: {w}");
+            }
+            let size: u64 = m.files.iter().map(|f| f.bytes).sum();
+            eprintln!(
+                "ingested {} episodes / {} frames from {} ({}) into {} in {secs:.2} s ({:.0} frames/s); store v{} has {} episodes, {} frames, {}",
+                report.episodes_added,
+                report.frames_added,
+                self.src.display(),
+                report.source,
+                self.out.display(),
+                report.frames_added as f64 / secs.max(1e-9),
+                m.version,
+                m.num_episodes,
+                m.num_frames,
+                human_bytes(size)
+            );
+        }
+        Ok(0)
+    }
+}

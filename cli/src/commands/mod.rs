@@ -1,0 +1,70 @@
+//! One module per subcommand; each has an `Args` struct with `run(&self) -> anyhow::Result<i32>`.
+
+mod bench;
+mod demo;
+mod info;
+mod ingest;
+mod stats;
+mod validate;
+
+use clap::{Parser, Subcommand};
+
+/// ptpdata: robot demonstrations in, a columnar episode store out — ready for long-context
+/// policy training.
+#[derive(Parser, Debug)]
+#[command(name = "ptpdata", version, about, long_about = None, after_help = "\
+Exit codes: 0 success; 1 a check ran and found problems (validate); 2 an error (bad input, I/O).
+
+Examples:
+  ptpdata demo
+  ptpdata ingest lift_image.hdf5 --out stores/lift
+  ptpdata info stores/lift --json
+  ptpdata validate stores/lift
+  ptpdata bench ingest")]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Convert a dataset (robomimic / robosuite HDF5) into an episode store.
+    ///
+    /// Example: ptpdata ingest image.hdf5 --out stores/square --filter-key train
+    Ingest(ingest::Args),
+    /// Describe a store: features, episodes, frames, size, sources, splits.
+    ///
+    /// Example: ptpdata info stores/square --json
+    Info(info::Args),
+    /// Re-read every file of a store and check hashes, lengths, frame order and NaN/Inf.
+    ///
+    /// Example: ptpdata validate stores/square
+    Validate(validate::Args),
+    /// Print the per-feature statistics (min, max, mean, std, quantiles) of a store.
+    ///
+    /// Example: ptpdata stats stores/square --json
+    Stats(stats::Args),
+    /// Generate a small robomimic-format dataset (two 84x84 cameras + low-dim), ingest it, show it.
+    ///
+    /// Example: ptpdata demo --out ptpdata-demo
+    Demo(demo::Args),
+    /// Benchmarks that print ptpdata's numbers next to a reference, with the ratio.
+    ///
+    /// Example: ptpdata bench ingest
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+impl Cli {
+    /// Runs the chosen subcommand and returns the exit code.
+    pub fn run(self) -> anyhow::Result<i32> {
+        match self.command {
+            Command::Ingest(a) => a.run(),
+            Command::Info(a) => a.run(),
+            Command::Validate(a) => a.run(),
+            Command::Stats(a) => a.run(),
+            Command::Demo(a) => a.run(),
+            Command::Bench(b) => b.run(),
+        }
+    }
+}

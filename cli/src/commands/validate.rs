@@ -1,0 +1,47 @@
+//! `ptpdata validate STORE`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use ptpdata_schemas::Store;
+
+use crate::util::print_json;
+
+/// Arguments of `ptpdata validate`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The store directory.
+    pub store: PathBuf,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl Args {
+    pub fn run(&self) -> anyhow::Result<i32> {
+        let store = Store::open(&self.store).with_context(|| format!("cannot open store {}", self.store.display()))?;
+        let t0 = std::time::Instant::now();
+        let report = ptpdata_schemas::validate(&store);
+        if self.json {
+            print_json(&report)?;
+        } else {
+            for w in &report.warnings {
+                eprintln!("warning: {}: {}{}", w.file, w.location.as_deref().map(|l| format!("{l}: ")).unwrap_or_default(), w.message);
+            }
+            for p in &report.problems {
+                eprintln!("FAIL {}: {}{}", p.file, p.location.as_deref().map(|l| format!("{l}: ")).unwrap_or_default(), p.message);
+            }
+            eprintln!(
+                "{}: {} files, {} episodes, {} frames checked in {:.2} s; {} problem(s), {} warning(s)",
+                if report.ok() { "OK" } else { "INVALID" },
+                report.files_checked,
+                report.episodes,
+                report.frames,
+                t0.elapsed().as_secs_f64(),
+                report.problems.len(),
+                report.warnings.len()
+            );
+        }
+        Ok(if report.ok() { 0 } else { 1 })
+    }
+}

@@ -1,0 +1,282 @@
+//! HDF5 helpers: typed reads into [`Values`], strings of any HDF5 flavour, and the fast path for
+//! gzip-chunked byte datasets.
+//!
+//! Why the fast path: libhdf5 serialises every call behind one global lock and inflates chunks
+//! with zlib on the calling thread, so reading gzip-compressed images through `H5Dread` uses one
+//! core at zlib speed no matter how many threads ask. For `uint8`/`int8` datasets whose filter
+//! pipeline is only deflate (optionally with shuffle, a no-op on 1-byte elements) we instead take
+//! each chunk's compressed bytes with `H5Dread_chunk` (a short, locked copy) and inflate the chunks
+//! in parallel with libdeflate, which is 2-3× faster than zlib per core. Other datasets (low-dim,
+//! any other filter, big-endian files) go through `H5Dread` and libhdf5's type conversion.
+
+use hdf5::types::{FloatSize, IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode};
+use hdf5::{Attribute, Dataset, Location};
+use hdf5_sys::h5d::H5Dread_chunk;
+use hdf5_sys::h5p::H5P_DEFAULT;
+use ptpdata_schemas::{DType, Values};
+use rayon::prelude::*;
+
+/// The store dtype of an HDF5 type, if it has one.
+pub fn dtype_of(td: &TypeDescriptor) -> Option<DType> {
+    Some(match td {
+        TypeDescriptor::Boolean => DType::Bool,
+        TypeDescriptor::Integer(IntSize::U1) => DType::Int8,
+        TypeDescriptor::Integer(IntSize::U2) => DType::Int16,
+        TypeDescriptor::Integer(IntSize::U4) => DType::Int32,
+        TypeDescriptor::Integer(IntSize::U8) => DType::Int64,
+        TypeDescriptor::Unsigned(IntSize::U1) => DType::Uint8,
+        TypeDescriptor::Unsigned(IntSize::U2) => DType::Uint16,
+        TypeDescriptor::Unsigned(IntSize::U4) => DType::Uint32,
+        TypeDescriptor::Unsigned(IntSize::U8) => DType::Uint64,
+        TypeDescriptor::Float(FloatSize::U4) => DType::Float32,
+        TypeDescriptor::Float(FloatSize::U8) => DType::Float64,
+        // h5py writes numpy bools as an enum {FALSE, TRUE} over int8.
+        TypeDescriptor::Enum(e) if e.members.len() == 2 && e.size == IntSize::U1 => DType::Bool,
+        _ => return None,
+    })
+}
+
+/// Reads a whole dataset as `dtype`, using the parallel chunk path where it applies.
+pub fn read_values(ds: &Dataset, dtype: DType) -> hdf5::Result<Values> {
+    if matches!(dtype, DType::Uint8 | DType::Int8) {
+        if let Some(bytes) = read_deflate_chunks(ds)? {
+            return Ok(match dtype {
+                DType::Uint8 => Values::Uint8(bytes),
+                _ => Values::Int8(bytes.into_iter().map(|b| b as i8).collect()),
+            });
+        }
+    }
+    Ok(match dtype {
+        DType::Bool => Values::Bool(ds.read_raw::<bool>().or_else(|_| ds.read_raw::<u8>().map(|v| v.into_iter().map(|b| b != 0).collect()))?),
+        DType::Uint8 => Values::Uint8(ds.read_raw()?),
+        DType::Int8 => Values::Int8(ds.read_raw()?),
+        DType::Uint16 => Values::Uint16(ds.read_raw()?),
+        DType::Int16 => Values::Int16(ds.read_raw()?),
+        DType::Uint32 => Values::Uint32(ds.read_raw()?),
+        DType::Int32 => Values::Int32(ds.read_raw()?),
+        DType::Uint64 => Values::Uint64(ds.read_raw()?),
+        DType::Int64 => Values::Int64(ds.read_raw()?),
+        DType::Float32 => Values::Float32(ds.read_raw()?),
+        DType::Float64 => Values::Float64(ds.read_raw()?),
+    })
+}
+
+/// The parallel path for 1-byte, deflate-only chunked datasets; `None` when it does not apply.
+fn read_deflate_chunks(ds: &Dataset) -> hdf5::Result<Option<Vec<u8>>> {
+    use hdf5::filters::Filter;
+    let Some(chunk) = ds.chunk() else { return Ok(None) };
+    let filters = ds.filters();
+    let deflate_pos = match filters.as_slice() {
+        [Filter::Deflate(_)] => 0,
+        [Filter::Shuffle, Filter::Deflate(_)] => 1,
+        _ => return Ok(None),
+    };
+    let shape = ds.shape();
+    let total: usize = shape.iter().product();
+    let nchunks = ds.num_chunks().unwrap_or(0);
+    let chunk_elems: usize = chunk.iter().product();
+    // Take the compressed chunks (locked, but only a copy from the file).
+    let mut raw = Vec::with_capacity(nchunks);
+    for i in 0..nchunks {
+        let Some(info) = ds.chunk_info(i) else { return Ok(None) };
+        let mut buf = vec![0u8; info.size as usize];
+        let mut mask: u32 = 0;
+        let rc = hdf5::sync::sync(|| unsafe {
+            // SAFETY: buf holds the chunk's stored size, as reported by H5Dget_chunk_info.
+            H5Dread_chunk(ds.id(), H5P_DEFAULT, info.offset.as_ptr(), &mut mask, buf.as_mut_ptr().cast())
+        });
+        if rc < 0 {
+            return Err(hdf5::Error::from(format!("H5Dread_chunk failed for chunk {i} of {}", ds.name())));
+        }
+        raw.push((info.offset, mask, buf));
+    }
+    let inflated: Vec<Vec<u8>> = raw
+        .par_iter()
+        .map(|(_, mask, buf)| {
+            if mask & (1 << deflate_pos) != 0 {
+                // Deflate was skipped for this chunk: stored as is.
+                return Ok(buf.clone());
+            }
+            let mut out = vec![0u8; chunk_elems];
+            let mut d = libdeflater::Decompressor::new();
+            let n = d
+                .zlib_decompress(buf, &mut out)
+                .map_err(|e| hdf5::Error::from(format!("corrupt gzip chunk in {}: {e}", ds.name())))?;
+            if n != chunk_elems {
+                return Err(hdf5::Error::from(format!("gzip chunk in {} inflated to {n} bytes, expected {chunk_elems}", ds.name())));
+            }
+            Ok(out)
+        })
+        .collect::<hdf5::Result<_>>()?;
+    let mut out = vec![0u8; total];
+    if nchunks == 0 {
+        return Ok(Some(out)); // never written: the fill value, zero
+    }
+    for ((offset, _, _), data) in raw.iter().zip(&inflated) {
+        scatter_chunk(&mut out, &shape, &chunk, offset, data);
+    }
+    Ok(Some(out))
+}
+
+/// Copies one decoded chunk (full chunk shape, edge chunks padded) into a row-major array.
+fn scatter_chunk(out: &mut [u8], shape: &[usize], chunk: &[usize], offset: &[u64], data: &[u8]) {
+    let r = shape.len();
+    if r == 0 {
+        out.copy_from_slice(&data[..out.len()]);
+        return;
+    }
+    let valid: Vec<usize> = (0..r).map(|k| chunk[k].min(shape[k].saturating_sub(offset[k] as usize))).collect();
+    if valid.contains(&0) {
+        return;
+    }
+    // Strides of the output and of the chunk.
+    let mut os = vec![1usize; r];
+    let mut cs = vec![1usize; r];
+    for k in (0..r - 1).rev() {
+        os[k] = os[k + 1] * shape[k + 1];
+        cs[k] = cs[k + 1] * chunk[k + 1];
+    }
+    let run = valid[r - 1];
+    let mut idx = vec![0usize; r - 1];
+    loop {
+        let mut o = offset[r - 1] as usize;
+        let mut c = 0;
+        for k in 0..r - 1 {
+            o += (offset[k] as usize + idx[k]) * os[k];
+            c += idx[k] * cs[k];
+        }
+        out[o..o + run].copy_from_slice(&data[c..c + run]);
+        // advance the multi-index over dims 0..r-1 (last of them fastest)
+        let mut k = r - 1;
+        loop {
+            if k == 0 {
+                return;
+            }
+            k -= 1;
+            idx[k] += 1;
+            if idx[k] < valid[k] {
+                break;
+            }
+            idx[k] = 0;
+        }
+    }
+}
+
+/// Reads a string or numeric attribute as JSON (strings that hold JSON are parsed).
+pub fn attr_json(attr: &Attribute) -> hdf5::Result<serde_json::Value> {
+    let td = attr.dtype()?.to_descriptor()?;
+    let scalar = attr.is_scalar();
+    let s = match &td {
+        TypeDescriptor::VarLenUnicode => Some(if scalar { attr.read_scalar::<VarLenUnicode>()?.to_string() } else { join(attr.read_raw::<VarLenUnicode>()?) }),
+        TypeDescriptor::VarLenAscii => Some(if scalar { attr.read_scalar::<VarLenAscii>()?.to_string() } else { join(attr.read_raw::<VarLenAscii>()?) }),
+        TypeDescriptor::FixedAscii(n) | TypeDescriptor::FixedUnicode(n) => Some(read_fixed_strings(attr.id(), *n, attr.size(), true)?.join("\n")),
+        _ => None,
+    };
+    if let Some(s) = s {
+        let t = s.trim_start();
+        if t.starts_with('{') || t.starts_with('[') {
+            if let Ok(v) = serde_json::from_str(&s) {
+                return Ok(v);
+            }
+        }
+        return Ok(serde_json::Value::String(s));
+    }
+    let num = |v: Vec<f64>| -> serde_json::Value {
+        let j: Vec<serde_json::Value> = v.into_iter().map(json_num).collect();
+        if scalar || j.len() == 1 { j.into_iter().next().unwrap_or(serde_json::Value::Null) } else { serde_json::Value::Array(j) }
+    };
+    Ok(match dtype_of(&td) {
+        Some(DType::Float32 | DType::Float64) => num(attr.read_raw::<f64>()?),
+        Some(DType::Bool) => serde_json::Value::Bool(attr.read_raw::<u8>()?.first().is_some_and(|&b| b != 0)),
+        Some(DType::Uint64) => {
+            let v = attr.read_raw::<u64>()?;
+            if scalar || v.len() == 1 { v[0].into() } else { v.into() }
+        }
+        Some(_) => {
+            let v = attr.read_raw::<i64>()?;
+            if scalar || v.len() == 1 { v[0].into() } else { v.into() }
+        }
+        None => serde_json::Value::String(format!("<unsupported attribute type {td}>")),
+    })
+}
+
+fn json_num(x: f64) -> serde_json::Value {
+    serde_json::Number::from_f64(x).map_or(serde_json::Value::Null, serde_json::Value::Number)
+}
+
+fn join<T: std::fmt::Display>(v: Vec<T>) -> String {
+    v.iter().map(|s| s.to_string()).collect::<Vec<_>>().join("\n")
+}
+
+/// All attributes of an object as a JSON object.
+pub fn attrs_json(loc: &Location) -> hdf5::Result<serde_json::Map<String, serde_json::Value>> {
+    let mut m = serde_json::Map::new();
+    for name in loc.attr_names()? {
+        m.insert(name.clone(), attr_json(&loc.attr(&name)?)?);
+    }
+    Ok(m)
+}
+
+/// Reads a 1-d dataset of strings (fixed or variable length, ASCII or UTF-8).
+pub fn read_strings(ds: &Dataset) -> hdf5::Result<Vec<String>> {
+    let td = ds.dtype()?.to_descriptor()?;
+    match td {
+        TypeDescriptor::VarLenUnicode => Ok(ds.read_raw::<VarLenUnicode>()?.iter().map(|s| s.to_string()).collect()),
+        TypeDescriptor::VarLenAscii => Ok(ds.read_raw::<VarLenAscii>()?.iter().map(|s| s.to_string()).collect()),
+        TypeDescriptor::FixedAscii(n) | TypeDescriptor::FixedUnicode(n) => read_fixed_strings(ds.id(), n, ds.size(), false),
+        other => Err(hdf5::Error::from(format!("expected strings, found {other}"))),
+    }
+}
+
+/// Reads fixed-length strings of `n` bytes each from a dataset or attribute, in the file's own
+/// string type (no conversion), trimming NUL and space padding.
+fn read_fixed_strings(id: hdf5_sys::h5i::hid_t, n: usize, count: usize, is_attr: bool) -> hdf5::Result<Vec<String>> {
+    use hdf5_sys::h5a::{H5Aget_type, H5Aread};
+    use hdf5_sys::h5d::{H5Dget_type, H5Dread};
+    use hdf5_sys::h5s::H5S_ALL;
+    use hdf5_sys::h5t::H5Tclose;
+    let mut buf = vec![0u8; n * count.max(1)];
+    let rc = hdf5::sync::sync(|| unsafe {
+        // SAFETY: buf holds count elements of the n-byte file type being read.
+        let t = if is_attr { H5Aget_type(id) } else { H5Dget_type(id) };
+        if t < 0 {
+            return -1;
+        }
+        let rc = if is_attr { H5Aread(id, t, buf.as_mut_ptr().cast()) } else { H5Dread(id, t, H5S_ALL, H5S_ALL, H5P_DEFAULT, buf.as_mut_ptr().cast()) };
+        H5Tclose(t);
+        rc
+    });
+    if rc < 0 {
+        return Err(hdf5::Error::from("could not read fixed-length strings".to_string()));
+    }
+    Ok(buf
+        .chunks(n.max(1))
+        .map(|c| String::from_utf8_lossy(c).trim_end_matches(['\0', ' ']).to_string())
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::scatter_chunk;
+
+    #[test]
+    fn scatter_handles_edge_chunks() {
+        // 3x5 array, chunks 2x2: chunk (2,4) covers only element (2,4).
+        let shape = [3usize, 5];
+        let chunk = [2usize, 2];
+        let mut out = vec![0u8; 15];
+        for oi in (0..3).step_by(2) {
+            for oj in (0..5).step_by(2) {
+                let mut data = vec![0u8; 4];
+                for a in 0..2 {
+                    for b in 0..2 {
+                        let (i, j) = (oi + a, oj + b);
+                        data[a * 2 + b] = if i < 3 && j < 5 { (i * 5 + j) as u8 } else { 99 };
+                    }
+                }
+                scatter_chunk(&mut out, &shape, &chunk, &[oi as u64, oj as u64], &data);
+            }
+        }
+        assert_eq!(out, (0..15).collect::<Vec<u8>>());
+    }
+}

@@ -1,0 +1,282 @@
+//! Input formats → the ptpdata episode store.
+//!
+//! Each format is a [`Source`] (`source_<format>.rs`), registered in [`source::iter_sources`] and
+//! auto-detected by its own [`Source::can_read`]; the CLI never matches file extensions.
+//! [`ingest()`] runs any source through the store writer:
+//!
+//! 1. open the source — metadata only, the whole layout validated before anything is written;
+//! 2. plan frame parts of bounded raw size from the episode lengths;
+//! 3. `threads` workers each fill whole parts, reading episodes one at a time (so memory is
+//!    bounded by a few episodes plus one row group per worker, never by the file), while the
+//!    source may parallelise inside an episode (robomimic inflates gzip chunks on rayon);
+//! 4. commit atomically (temporary directory, fsync, manifest last, rename).
+//!
+//! Any error drops the writer, which removes the temporary directory: a failed ingest leaves
+//! nothing on disk.
+#![warn(missing_docs)]
+
+#[cfg(feature = "robomimic")]
+mod h5util;
+pub mod source;
+#[cfg(feature = "robomimic")]
+pub mod source_robomimic;
+#[cfg(feature = "robomimic")]
+pub mod synth;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use ptpdata_schemas::{DatasetMeta, EpisodeInfo, Manifest, PartOutput, StoreWriter, WriteMode, WriterOptions};
+
+pub use source::{find_source, iter_sources, DatasetPlan, EpisodePlan, OpenedSource, Source, SourceSettings};
+
+/// Errors of ingest. Messages name the file, the object inside it and what was expected.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// I/O on a path.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// `--format` names no source.
+    #[error("unknown format {name:?}; known formats: {known}")]
+    UnknownFormat {
+        /// The name given.
+        name: String,
+        /// The known names.
+        known: String,
+    },
+    /// No source recognises the input.
+    #[error("{}: no source can read this input (tried: {tried})", path.display())]
+    NoSource {
+        /// The input.
+        path: PathBuf,
+        /// The sources tried.
+        tried: String,
+    },
+    /// The file has no HDF5 signature.
+    #[error("{}: not an HDF5 file (no HDF5 signature at offset 0, 512, 1024, …)", path.display())]
+    NotHdf5 {
+        /// The file.
+        path: PathBuf,
+    },
+    /// libhdf5 failed on an object (often a truncated or damaged file).
+    #[error("{}: {object}: HDF5 error: {message} (is the file truncated or damaged?)", file.display())]
+    Hdf5 {
+        /// The file.
+        file: PathBuf,
+        /// The HDF5 object path.
+        object: String,
+        /// libhdf5's message.
+        message: String,
+    },
+    /// The layout differs from what the format requires.
+    #[error("{}: {object}: expected {expected}", file.display())]
+    Layout {
+        /// The file.
+        file: PathBuf,
+        /// The HDF5 object path (or other location).
+        object: String,
+        /// What was expected, and what was found.
+        expected: String,
+    },
+    /// A demo without frames.
+    #[error("{}: {demo}: empty demo (0 frames); remove it or ingest with a --filter-key that excludes it", file.display())]
+    EmptyDemo {
+        /// The file.
+        file: PathBuf,
+        /// The demo group.
+        demo: String,
+    },
+    /// `--filter-key` is not in the file.
+    #[error("{}: no filter key {key:?} under /mask; the file has {}", file.display(), if available.is_empty() { "no filter keys".to_string() } else { format!("{available:?}") })]
+    UnknownFilterKey {
+        /// The file.
+        file: PathBuf,
+        /// The key asked for.
+        key: String,
+        /// The keys present.
+        available: Vec<String>,
+    },
+    /// `--obs-keys` names a key that is not there.
+    #[error("{}: {group}: no observation key {key:?}; available: {available:?}", file.display())]
+    UnknownObsKey {
+        /// The file.
+        file: PathBuf,
+        /// The key asked for.
+        key: String,
+        /// The group searched.
+        group: String,
+        /// The keys present.
+        available: Vec<String>,
+    },
+    /// NaN or Inf where finite values are required.
+    #[error("{}: {object}: NaN or Inf at frame {frame}, element {element}; pass --allow-nonfinite to ingest it anyway", file.display())]
+    NonFinite {
+        /// The file.
+        file: PathBuf,
+        /// The dataset.
+        object: String,
+        /// Frame within the episode.
+        frame: usize,
+        /// Element within the frame.
+        element: usize,
+    },
+    /// The store rejected the data.
+    #[error(transparent)]
+    Store(#[from] ptpdata_schemas::Error),
+}
+
+/// Result with this crate's [`Error`].
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Options of [`ingest()`].
+#[derive(Clone, Debug)]
+pub struct IngestOptions {
+    /// Source name, or `None`/`"auto"` to detect.
+    pub format: Option<String>,
+    /// Settings handed to the source.
+    pub settings: SourceSettings,
+    /// What to do if the output exists.
+    pub mode: WriteMode,
+    /// Store writer knobs.
+    pub writer: WriterOptions,
+    /// Worker threads (parts written at once, and the pool for in-episode parallelism).
+    pub threads: usize,
+    /// Dataset name override.
+    pub dataset_name: Option<String>,
+}
+
+impl Default for IngestOptions {
+    fn default() -> Self {
+        IngestOptions {
+            format: None,
+            settings: SourceSettings::default(),
+            mode: WriteMode::CreateNew,
+            writer: WriterOptions::default(),
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            dataset_name: None,
+        }
+    }
+}
+
+/// Receives progress from [`ingest()`]; called from worker threads.
+pub trait Progress: Sync {
+    /// The plan is known.
+    fn start(&self, _episodes: u64, _frames: u64) {}
+    /// One episode was written.
+    fn episode_done(&self, _frames: u64) {}
+}
+
+/// No progress reporting.
+pub struct NoProgress;
+impl Progress for NoProgress {}
+
+/// What [`ingest()`] did.
+#[derive(Debug)]
+pub struct IngestReport {
+    /// The committed manifest.
+    pub manifest: Manifest,
+    /// The source used.
+    pub source: &'static str,
+    /// Episodes added by this run.
+    pub episodes_added: u64,
+    /// Frames added by this run.
+    pub frames_added: u64,
+    /// Source warnings.
+    pub warnings: Vec<String>,
+}
+
+/// Converts `src` into the store `out`.
+pub fn ingest(src: &Path, out: &Path, opts: &IngestOptions, progress: &dyn Progress) -> Result<IngestReport> {
+    let source = find_source(opts.format.as_deref(), src)?;
+    let opened = source.open(src, &opts.settings)?;
+    let plan = opened.plan().clone();
+    let writer = StoreWriter::create(out, plan.features.clone(), opts.mode, opts.writer.clone())?;
+    let frames: u64 = plan.episodes.iter().map(|e| e.len as u64).sum();
+    progress.start(plan.episodes.len() as u64, frames);
+
+    // Parts of bounded raw size, whole episodes each.
+    let frame_bytes: usize = plan.features.iter().map(|f| f.frame_bytes()).sum::<usize>().max(1);
+    let mut parts: Vec<Vec<usize>> = Vec::new();
+    let mut acc = usize::MAX;
+    for (i, e) in plan.episodes.iter().enumerate() {
+        let b = e.len * frame_bytes;
+        if acc != usize::MAX && acc + b <= opts.writer.part_bytes {
+            acc += b;
+            parts.last_mut().expect("a part exists").push(i);
+        } else {
+            parts.push(vec![i]);
+            acc = b;
+        }
+    }
+
+    let threads = opts.threads.max(1);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| Error::Io { path: src.to_path_buf(), source: std::io::Error::other(e.to_string()) })?;
+    let first_episode = writer.first_episode_index();
+    let first_part = writer.first_part_index();
+    let next = AtomicUsize::new(0);
+    let abort = AtomicBool::new(false);
+    let outputs: Mutex<Vec<PartOutput>> = Mutex::new(Vec::new());
+    let errors: Mutex<Vec<(usize, Error)>> = Mutex::new(Vec::new());
+    std::thread::scope(|s| {
+        for _ in 0..threads.min(parts.len()) {
+            s.spawn(|| loop {
+                let k = next.fetch_add(1, Ordering::SeqCst);
+                if k >= parts.len() || abort.load(Ordering::SeqCst) {
+                    return;
+                }
+                let res = (|| -> Result<PartOutput> {
+                    let mut pw = writer.part_writer(first_part + k)?;
+                    for &i in &parts[k] {
+                        if abort.load(Ordering::SeqCst) {
+                            break;
+                        }
+                        let data = pool.install(|| opened.read_episode(i))?;
+                        let ep = &plan.episodes[i];
+                        let info = EpisodeInfo {
+                            episode_index: first_episode + i as u64,
+                            source_name: ep.source_name.clone(),
+                            splits: ep.splits.clone(),
+                            metadata: ep.metadata.to_string(),
+                        };
+                        pw.write_episode(info, data)?;
+                        progress.episode_done(ep.len as u64);
+                    }
+                    Ok(pw.finish()?)
+                })();
+                match res {
+                    Ok(o) => outputs.lock().expect("not poisoned").push(o),
+                    Err(e) => {
+                        abort.store(true, Ordering::SeqCst);
+                        errors.lock().expect("not poisoned").push((k, e));
+                        return;
+                    }
+                }
+            });
+        }
+    });
+    let mut errors = errors.into_inner().expect("not poisoned");
+    if !errors.is_empty() {
+        errors.sort_by_key(|(k, _)| *k);
+        return Err(errors.remove(0).1);
+    }
+    let meta = DatasetMeta {
+        dataset_name: opts.dataset_name.clone().unwrap_or(plan.dataset_name.clone()),
+        fps: plan.fps,
+        env: plan.env.clone(),
+        sources: plan.sources.clone(),
+        allow_nonfinite: opts.settings.allow_nonfinite,
+    };
+    let manifest = writer.commit(outputs.into_inner().expect("not poisoned"), meta)?;
+    Ok(IngestReport { manifest, source: source.name(), episodes_added: plan.episodes.len() as u64, frames_added: frames, warnings: plan.warnings })
+}

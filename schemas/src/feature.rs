@@ -1,0 +1,187 @@
+//! Features: the typed columns of a store, and how each maps onto Arrow.
+//!
+//! A feature keeps the dtype it had in the source (a robomimic `float64` action stays `float64`),
+//! because silently narrowing to `f32` would make round trips lossy. The mapping onto Arrow is
+//! fixed and documented in `docs/store-format.md`:
+//!
+//! | shape        | kind    | Arrow type                                   |
+//! |--------------|---------|----------------------------------------------|
+//! | `[]`         | any     | the primitive (`Boolean` for `bool`)         |
+//! | `[H, W, C]`  | `image` | `FixedSizeBinary(H*W*C)`: raw uint8 HWC      |
+//! | anything else| any     | `FixedSizeList<primitive, prod(shape)>`      |
+//!
+//! Images are `FixedSizeBinary` rather than a list of `uint8` because Parquet stores a list value
+//! by value with repetition levels (tens of thousands per frame), whereas a fixed-size binary is one
+//! contiguous byte run per frame: it writes and reads at memcpy speed and any Arrow reader can view
+//! it as `uint8[H, W, C]` without copying.
+
+use std::collections::HashMap;
+use std::fmt;
+use std::sync::Arc;
+
+use arrow_schema::{DataType, Field};
+use serde::{Deserialize, Serialize};
+
+/// Field-metadata key holding a feature's shape as JSON, e.g. `[84,84,3]`.
+pub const FIELD_META_SHAPE: &str = "ptpdata.shape";
+/// Field-metadata key holding a feature's kind.
+pub const FIELD_META_KIND: &str = "ptpdata.kind";
+/// Field-metadata key holding a feature's element dtype.
+pub const FIELD_META_DTYPE: &str = "ptpdata.dtype";
+
+/// Element type of a feature, named as numpy names it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+#[allow(missing_docs)]
+pub enum DType {
+    Bool,
+    Uint8,
+    Int8,
+    Uint16,
+    Int16,
+    Uint32,
+    Int32,
+    Uint64,
+    Int64,
+    Float32,
+    Float64,
+}
+
+impl DType {
+    /// Bytes per element.
+    pub fn size(self) -> usize {
+        match self {
+            DType::Bool | DType::Uint8 | DType::Int8 => 1,
+            DType::Uint16 | DType::Int16 => 2,
+            DType::Uint32 | DType::Int32 | DType::Float32 => 4,
+            DType::Uint64 | DType::Int64 | DType::Float64 => 8,
+        }
+    }
+
+    /// True for `float32` and `float64`.
+    pub fn is_float(self) -> bool {
+        matches!(self, DType::Float32 | DType::Float64)
+    }
+
+    /// The numpy-style name (`"float32"`).
+    pub fn name(self) -> &'static str {
+        match self {
+            DType::Bool => "bool",
+            DType::Uint8 => "uint8",
+            DType::Int8 => "int8",
+            DType::Uint16 => "uint16",
+            DType::Int16 => "int16",
+            DType::Uint32 => "uint32",
+            DType::Int32 => "int32",
+            DType::Uint64 => "uint64",
+            DType::Int64 => "int64",
+            DType::Float32 => "float32",
+            DType::Float64 => "float64",
+        }
+    }
+
+    /// The Arrow primitive type of one element.
+    pub fn arrow(self) -> DataType {
+        match self {
+            DType::Bool => DataType::Boolean,
+            DType::Uint8 => DataType::UInt8,
+            DType::Int8 => DataType::Int8,
+            DType::Uint16 => DataType::UInt16,
+            DType::Int16 => DataType::Int16,
+            DType::Uint32 => DataType::UInt32,
+            DType::Int32 => DataType::Int32,
+            DType::Uint64 => DataType::UInt64,
+            DType::Int64 => DataType::Int64,
+            DType::Float32 => DataType::Float32,
+            DType::Float64 => DataType::Float64,
+        }
+    }
+}
+
+impl fmt::Display for DType {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// What a feature means to a policy; decides defaults downstream (the sampler's action key, the
+/// encoder's image keys) and how statistics are computed (images per channel in `[0, 1]`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+#[allow(missing_docs)]
+pub enum FeatureKind {
+    Action,
+    State,
+    Image,
+    Reward,
+    Other,
+}
+
+impl fmt::Display for FeatureKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            FeatureKind::Action => "action",
+            FeatureKind::State => "state",
+            FeatureKind::Image => "image",
+            FeatureKind::Reward => "reward",
+            FeatureKind::Other => "other",
+        })
+    }
+}
+
+/// One per-frame column of the store.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Feature {
+    /// Column name, e.g. `obs.agentview_image` or `actions`.
+    pub name: String,
+    /// Element dtype, as in the source.
+    pub dtype: DType,
+    /// Per-frame shape (`[]` for a scalar, `[7]` for a vector, `[H, W, C]` for an image).
+    pub shape: Vec<usize>,
+    /// Meaning.
+    pub kind: FeatureKind,
+}
+
+impl Feature {
+    /// Elements per frame.
+    pub fn elements(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    /// Bytes per frame.
+    pub fn frame_bytes(&self) -> usize {
+        self.elements() * self.dtype.size()
+    }
+
+    /// True when the feature is stored as a raw HWC image (`FixedSizeBinary`).
+    pub fn is_image(&self) -> bool {
+        self.kind == FeatureKind::Image && self.dtype == DType::Uint8 && self.shape.len() == 3
+    }
+
+    /// The Arrow type of this feature's column (see the module docs).
+    pub fn arrow_type(&self) -> DataType {
+        if self.is_image() {
+            DataType::FixedSizeBinary(self.elements() as i32)
+        } else if self.shape.is_empty() {
+            self.dtype.arrow()
+        } else {
+            DataType::FixedSizeList(
+                Arc::new(Field::new("item", self.dtype.arrow(), false)),
+                self.elements() as i32,
+            )
+        }
+    }
+
+    /// The Arrow field, carrying shape, kind and dtype in its metadata.
+    pub fn arrow_field(&self) -> Field {
+        let meta = HashMap::from([
+            (
+                FIELD_META_SHAPE.to_string(),
+                serde_json::to_string(&self.shape).expect("shape serializes"),
+            ),
+            (FIELD_META_KIND.to_string(), self.kind.to_string()),
+            (FIELD_META_DTYPE.to_string(), self.dtype.name().to_string()),
+        ]);
+        Field::new(&self.name, self.arrow_type(), false).with_metadata(meta)
+    }
+}

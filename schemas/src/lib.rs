@@ -1,0 +1,108 @@
+//! The ptpdata episode store: the on-disk contract every other crate reads and writes.
+//!
+//! A store is a directory (see `docs/store-format.md` for the byte-level contract):
+//!
+//! ```text
+//! STORE/
+//!   manifest.json            commit record, written last: features, provenance, file hashes
+//!   episodes.parquet         one row per episode: name, length, row range, part, row group, splits
+//!   frames/part-00000.parquet  episode_index, frame_index, timestamp, one column per feature
+//!   stats.json               per-feature statistics, global and per episode
+//! ```
+//!
+//! This crate owns that layout and nothing else: it knows no input format (those live in
+//! `ptpdata-ingest`) and no training concern. Its key types are [`Feature`] (a typed column),
+//! [`StoreWriter`]/[`PartWriter`] (atomic, parallel-friendly writing), [`Store`] (reading by
+//! episode or by column), [`StatsBuilder`] and [`validate()`].
+//!
+//! Why Parquet: any Arrow reader (pyarrow, polars, duckdb) opens the store unchanged, row groups
+//! give random access to whole episodes, and zstd keeps images small without a custom codec.
+#![warn(missing_docs)]
+
+pub mod episodes;
+pub mod feature;
+pub mod fsutil;
+pub mod manifest;
+pub mod reader;
+pub mod stats;
+pub mod validate;
+pub mod values;
+pub mod writer;
+
+use std::path::{Path, PathBuf};
+
+pub use episodes::EpisodeRecord;
+pub use feature::{DType, Feature, FeatureKind};
+pub use manifest::{FileEntry, Manifest, SourceInfo};
+pub use reader::Store;
+pub use stats::{FeatureStats, StatsBuilder, StoreStats};
+pub use validate::{validate, Problem, ValidationReport};
+pub use values::{EpisodeData, Values};
+pub use writer::{DatasetMeta, EpisodeInfo, PartOutput, PartWriter, StoreWriter, WriteMode, WriterOptions};
+
+/// Errors of the store.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// An I/O error on a named path.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The directory is not a (committed) store.
+    #[error("{} is not a ptpdata store: {why}", path.display())]
+    NotAStore {
+        /// The directory.
+        path: PathBuf,
+        /// Why not.
+        why: String,
+    },
+    /// The target exists and the write mode does not allow touching it.
+    #[error("{} already exists; pass --overwrite to replace it or --append to add episodes", .0.display())]
+    Exists(PathBuf),
+    /// Appending data whose features differ from the store's.
+    #[error("cannot append: the store has features [{store}] but the new data has [{new}]")]
+    FeatureMismatch {
+        /// The store's features.
+        store: String,
+        /// The new data's features.
+        new: String,
+    },
+    /// A store file does not hold what the format says.
+    #[error("{file}: {what}")]
+    Corrupt {
+        /// File relative to the store root.
+        file: String,
+        /// What is wrong.
+        what: String,
+    },
+    /// Data that does not fit the declared features.
+    #[error("{0}")]
+    Schema(String),
+    /// An episode index past the end.
+    #[error("no episode {0} in the store")]
+    NoSuchEpisode(u64),
+    /// Arrow error.
+    #[error(transparent)]
+    Arrow(#[from] arrow_schema::ArrowError),
+    /// Parquet error.
+    #[error(transparent)]
+    Parquet(#[from] parquet::errors::ParquetError),
+    /// JSON error.
+    #[error(transparent)]
+    Json(#[from] serde_json::Error),
+}
+
+impl Error {
+    /// An I/O error on `path`.
+    pub fn io(path: &Path, source: std::io::Error) -> Self {
+        Error::Io { path: path.to_path_buf(), source }
+    }
+}
+
+/// Result with this crate's [`Error`].
+pub type Result<T, E = Error> = std::result::Result<T, E>;

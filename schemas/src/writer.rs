@@ -1,0 +1,428 @@
+//! Writing a store: [`StoreWriter`] owns the temporary directory and the commit; [`PartWriter`]
+//! writes one `frames/part-NNNNN.parquet`.
+//!
+//! Parts are independent files, so several threads can each fill their own part at full speed
+//! (Parquet encoding and zstd are single-threaded per file); the commit then stitches the episode
+//! records into global row ranges, merges statistics in episode order, hashes, and writes the
+//! manifest last.
+//!
+//! Lifecycle:
+//! 1. [`StoreWriter::create`] checks the target against the [`WriteMode`] and prepares the
+//!    temporary directory (for `Append`, hard-links the existing parts into it);
+//! 2. [`StoreWriter::part_writer`] → [`PartWriter::write_episode`]… → [`PartWriter::finish`];
+//! 3. [`StoreWriter::commit`] with every [`PartOutput`] → the [`Manifest`] of the new version.
+//!
+//! Dropping the writer before `commit` removes the temporary directory.
+
+use std::collections::BTreeMap;
+use std::fs::{self, File};
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch};
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::schema::types::ColumnPath;
+
+use crate::episodes::{write_episodes, EpisodeRecord};
+use crate::feature::Feature;
+use crate::fsutil::{fsync_dir, swap_into_place, write_synced, HashingWriter, TempDir};
+use crate::manifest::*;
+use crate::reader::Store;
+use crate::stats::StatsBuilder;
+use crate::values::EpisodeData;
+use crate::{Error, Result};
+
+/// Default bound on the raw (uncompressed) bytes of one row group. Row groups hold whole
+/// episodes; one episode larger than this gets a row group of its own.
+pub const DEFAULT_ROW_GROUP_BYTES: usize = 64 << 20;
+/// Default bound on the raw bytes of one frame part.
+pub const DEFAULT_PART_BYTES: usize = 256 << 20;
+/// Default zstd level (pyarrow's default for zstd is 1 as well).
+pub const DEFAULT_ZSTD_LEVEL: i32 = 1;
+/// Schema-metadata key of the frame parts holding the store format version.
+pub const META_FORMAT_VERSION: &str = "ptpdata.format_version";
+/// Schema-metadata key of the frame parts holding the feature list as JSON.
+pub const META_FEATURES: &str = "ptpdata.features";
+
+/// What to do when the target already exists.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WriteMode {
+    /// Refuse if the target exists.
+    CreateNew,
+    /// Replace the target atomically.
+    Overwrite,
+    /// Add episodes to the existing store (new version, same features required).
+    Append,
+}
+
+/// Knobs of the writer.
+#[derive(Clone, Debug)]
+pub struct WriterOptions {
+    /// See [`DEFAULT_ROW_GROUP_BYTES`].
+    pub row_group_bytes: usize,
+    /// See [`DEFAULT_PART_BYTES`]; used by callers that plan parts.
+    pub part_bytes: usize,
+    /// zstd level of all Parquet files.
+    pub zstd_level: i32,
+}
+
+impl Default for WriterOptions {
+    fn default() -> Self {
+        WriterOptions {
+            row_group_bytes: DEFAULT_ROW_GROUP_BYTES,
+            part_bytes: DEFAULT_PART_BYTES,
+            zstd_level: DEFAULT_ZSTD_LEVEL,
+        }
+    }
+}
+
+/// Dataset-level facts the source supplies at commit.
+#[derive(Clone, Debug, Default)]
+pub struct DatasetMeta {
+    /// Dataset name.
+    pub dataset_name: String,
+    /// Frames per second, if known.
+    pub fps: Option<f64>,
+    /// Environment metadata.
+    pub env: serde_json::Value,
+    /// The source files of this write (appended to the existing provenance on `Append`).
+    pub sources: Vec<SourceInfo>,
+    /// Whether non-finite floats were let through.
+    pub allow_nonfinite: bool,
+}
+
+/// Writer properties shared by all store files: zstd, page-level statistics and page index,
+/// dictionary encoding only where it pays (the index columns).
+pub(crate) fn writer_properties(features: &[Feature], zstd_level: i32) -> WriterProperties {
+    let mut b = WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(zstd_level).unwrap_or_default()))
+        .set_statistics_enabled(EnabledStatistics::Page)
+        .set_max_row_group_row_count(None)
+        .set_max_row_group_bytes(None)
+        // Images are ~20-40 KB a value: check the page size often so pages stay near 1 MiB.
+        .set_write_batch_size(64)
+        .set_dictionary_enabled(false)
+        .set_column_dictionary_enabled(ColumnPath::from("episode_index"), true);
+    for f in features {
+        if f.is_image() {
+            // Min/max of whole images are meaningless; keep the page index (offsets) only.
+            b = b.set_column_statistics_enabled(ColumnPath::from(f.name.as_str()), EnabledStatistics::None);
+        }
+    }
+    b.build()
+}
+
+/// Arrow schema of a frame part for these features.
+pub fn frames_schema(features: &[Feature]) -> SchemaRef {
+    let mut fields = vec![
+        Field::new("episode_index", DataType::Int64, false),
+        Field::new("frame_index", DataType::Int64, false),
+        Field::new("timestamp", DataType::Float64, true),
+    ];
+    fields.extend(features.iter().map(Feature::arrow_field));
+    let meta = std::collections::HashMap::from([
+        (META_FORMAT_VERSION.to_string(), STORE_FORMAT_VERSION.to_string()),
+        (META_FEATURES.to_string(), serde_json::to_string(features).expect("features serialize")),
+    ]);
+    Arc::new(Schema::new(fields).with_metadata(meta))
+}
+
+/// An existing store being appended to.
+struct Base {
+    manifest: Manifest,
+    episodes: Vec<EpisodeRecord>,
+    stats: StatsBuilder,
+}
+
+/// Builds a new store version in a temporary directory and commits it atomically.
+pub struct StoreWriter {
+    target: PathBuf,
+    tmp: TempDir,
+    mode: WriteMode,
+    features: Vec<Feature>,
+    options: WriterOptions,
+    base: Option<Base>,
+}
+
+impl StoreWriter {
+    /// Prepares a write of `features` to `target`.
+    pub fn create(target: &Path, features: Vec<Feature>, mode: WriteMode, options: WriterOptions) -> Result<Self> {
+        let exists = target.exists();
+        if exists && mode == WriteMode::CreateNew {
+            return Err(Error::Exists(target.to_path_buf()));
+        }
+        if exists && !target.join(MANIFEST_FILE).exists() && fs::read_dir(target).map(|mut d| d.next().is_some()).unwrap_or(true) {
+            return Err(Error::NotAStore { path: target.to_path_buf(), why: "it exists, is not empty, and has no manifest.json; refusing to replace it".into() });
+        }
+        let tmp = TempDir::beside(target).map_err(|e| Error::io(target, e))?;
+        fs::create_dir(tmp.path().join(FRAMES_DIR)).map_err(|e| Error::io(tmp.path(), e))?;
+        let mut base = None;
+        if mode == WriteMode::Append && exists {
+            let old = Store::open(target)?;
+            if old.manifest().features != features {
+                return Err(Error::FeatureMismatch {
+                    store: describe(&old.manifest().features),
+                    new: describe(&features),
+                });
+            }
+            for f in &old.manifest().files {
+                if f.path.starts_with(FRAMES_DIR) {
+                    let (src, dst) = (target.join(&f.path), tmp.path().join(&f.path));
+                    if fs::hard_link(&src, &dst).is_err() {
+                        fs::copy(&src, &dst).map_err(|e| Error::io(&src, e))?;
+                    }
+                }
+            }
+            let mut stats = StatsBuilder::new(&features);
+            stats.seed_from(&old.stats()?);
+            let lowdim: Vec<usize> = (0..features.len()).filter(|&i| !features[i].is_image()).collect();
+            old.for_each_column_values(&lowdim, |i, v| stats.feed_values(i, v))?;
+            base = Some(Base { manifest: old.manifest().clone(), episodes: old.episodes().to_vec(), stats });
+        }
+        Ok(StoreWriter { target: target.to_path_buf(), tmp, mode, features, options, base })
+    }
+
+    /// The features being written.
+    pub fn features(&self) -> &[Feature] {
+        &self.features
+    }
+
+    /// Options in force.
+    pub fn options(&self) -> &WriterOptions {
+        &self.options
+    }
+
+    /// Index of the first new episode (non-zero when appending).
+    pub fn first_episode_index(&self) -> u64 {
+        self.base.as_ref().map_or(0, |b| b.manifest.num_episodes)
+    }
+
+    /// Index of the first new frame part (after the existing ones when appending).
+    pub fn first_part_index(&self) -> usize {
+        self.base.as_ref().map_or(0, |b| b.episodes.iter().map(|e| e.part as usize + 1).max().unwrap_or(0))
+    }
+
+    /// A writer for frame part `index` (see [`StoreWriter::first_part_index`]).
+    pub fn part_writer(&self, index: usize) -> Result<PartWriter> {
+        PartWriter::create(self.tmp.path(), index, &self.features, &self.options)
+    }
+
+    /// Stitches the parts into a store version, writes the episode table, statistics and the
+    /// manifest (last), fsyncs, and moves it into place.
+    pub fn commit(self, mut parts: Vec<PartOutput>, meta: DatasetMeta) -> Result<Manifest> {
+        parts.sort_by_key(|p| p.index);
+        let root = self.tmp.path().to_path_buf();
+        let (mut episodes, mut stats, mut files, mut sources, version) = match self.base {
+            Some(b) => {
+                let files: Vec<FileEntry> = b.manifest.files.iter().filter(|f| f.path.starts_with(FRAMES_DIR)).cloned().collect();
+                (b.episodes, b.stats, files, b.manifest.sources, b.manifest.version + 1)
+            }
+            None => (Vec::new(), StatsBuilder::new(&self.features), Vec::new(), Vec::new(), 1),
+        };
+        for p in parts {
+            episodes.extend(p.episodes);
+            stats.merge(p.stats);
+            files.push(p.file);
+        }
+        episodes.sort_by_key(|e| e.episode_index);
+        let mut row = 0u64;
+        for (i, e) in episodes.iter_mut().enumerate() {
+            if e.episode_index != i as u64 {
+                return Err(Error::Schema(format!("episode indices are not contiguous: expected {i}, got {}", e.episode_index)));
+            }
+            e.from_row = row;
+            row += e.length;
+            e.to_row = row;
+        }
+        files.push(write_episodes(&root, &episodes)?);
+        let stats = stats.finish();
+        let stats_bytes = serde_json::to_vec_pretty(&stats)?;
+        let stats_path = root.join(STATS_FILE);
+        write_synced(&stats_path, &stats_bytes).map_err(|e| Error::io(&stats_path, e))?;
+        files.push(FileEntry {
+            path: STATS_FILE.into(),
+            bytes: stats_bytes.len() as u64,
+            blake3: blake3::hash(&stats_bytes).to_hex().to_string(),
+        });
+        files.sort_by(|a, b| a.path.cmp(&b.path));
+        sources.extend(meta.sources);
+        let mut splits = BTreeMap::new();
+        for e in &episodes {
+            for s in &e.splits {
+                *splits.entry(s.clone()).or_insert(0u64) += 1;
+            }
+        }
+        let manifest = Manifest {
+            format: STORE_FORMAT.into(),
+            format_version: STORE_FORMAT_VERSION,
+            version,
+            dataset_name: meta.dataset_name,
+            fps: meta.fps,
+            env: meta.env,
+            features: self.features.clone(),
+            splits,
+            sources,
+            num_episodes: episodes.len() as u64,
+            num_frames: row,
+            allow_nonfinite: meta.allow_nonfinite,
+            content_hash: content_hash(&files),
+            files,
+            created_at: now_rfc3339(),
+            ptpdata_version: env!("CARGO_PKG_VERSION").into(),
+        };
+        fsync_dir(&root.join(FRAMES_DIR)).map_err(|e| Error::io(&root, e))?;
+        let mpath = root.join(MANIFEST_FILE);
+        write_synced(&mpath, &serde_json::to_vec_pretty(&manifest)?).map_err(|e| Error::io(&mpath, e))?;
+        fsync_dir(&root).map_err(|e| Error::io(&root, e))?;
+        let _ = self.mode;
+        let tmp = self.tmp.keep();
+        if let Err(e) = swap_into_place(&tmp, &self.target) {
+            let _ = fs::remove_dir_all(&tmp);
+            return Err(Error::io(&self.target, e));
+        }
+        Ok(manifest)
+    }
+}
+
+fn describe(f: &[Feature]) -> String {
+    f.iter().map(|f| format!("{} {}{:?}", f.name, f.dtype, f.shape)).collect::<Vec<_>>().join(", ")
+}
+
+/// What a finished part contributes to the commit.
+pub struct PartOutput {
+    /// Part number.
+    pub index: usize,
+    /// Its file entry (size, hash).
+    pub file: FileEntry,
+    /// Its episodes (global row ranges filled in at commit).
+    pub episodes: Vec<EpisodeRecord>,
+    /// Statistics of its episodes.
+    pub stats: StatsBuilder,
+}
+
+/// Per-episode facts that go into `episodes.parquet`.
+#[derive(Clone, Debug, Default)]
+pub struct EpisodeInfo {
+    /// Global episode index.
+    pub episode_index: u64,
+    /// Name in the source.
+    pub source_name: String,
+    /// Split membership.
+    pub splits: Vec<String>,
+    /// JSON object of source metadata.
+    pub metadata: String,
+}
+
+/// Writes whole episodes into one frame part, starting a new row group once the current one
+/// holds at least `row_group_bytes` of raw data.
+pub struct PartWriter {
+    index: usize,
+    path: PathBuf,
+    rel: String,
+    schema: SchemaRef,
+    features: Vec<Feature>,
+    writer: ArrowWriter<HashingWriter<BufWriter<File>>>,
+    row_group_bytes: usize,
+    buffered: usize,
+    row_group: u32,
+    episodes: Vec<EpisodeRecord>,
+    stats: StatsBuilder,
+}
+
+impl PartWriter {
+    fn create(root: &Path, index: usize, features: &[Feature], opts: &WriterOptions) -> Result<Self> {
+        let rel = part_path(index);
+        let path = root.join(&rel);
+        let file = File::create(&path).map_err(|e| Error::io(&path, e))?;
+        let schema = frames_schema(features);
+        let mut props = writer_properties(features, opts.zstd_level);
+        props = WriterProperties::into_builder(props)
+            .set_key_value_metadata(Some(vec![KeyValue::new(META_FORMAT_VERSION.into(), STORE_FORMAT_VERSION.to_string())]))
+            .build();
+        let writer = ArrowWriter::try_new(HashingWriter::new(BufWriter::with_capacity(1 << 20, file)), schema.clone(), Some(props))?;
+        Ok(PartWriter {
+            index,
+            path,
+            rel,
+            schema,
+            features: features.to_vec(),
+            writer,
+            row_group_bytes: opts.row_group_bytes,
+            buffered: 0,
+            row_group: 0,
+            episodes: Vec::new(),
+            stats: StatsBuilder::new(features),
+        })
+    }
+
+    /// Appends one episode: computes its statistics, writes its frames.
+    pub fn write_episode(&mut self, info: EpisodeInfo, data: EpisodeData) -> Result<()> {
+        if data.columns.len() != self.features.len() {
+            return Err(Error::Schema(format!("{} columns for {} features", data.columns.len(), self.features.len())));
+        }
+        for (f, c) in self.features.iter().zip(&data.columns) {
+            if c.len() != data.len * f.elements() {
+                return Err(Error::Schema(format!(
+                    "episode {}: feature {:?} has {} values, expected {} frames x {}",
+                    info.source_name,
+                    f.name,
+                    c.len(),
+                    data.len,
+                    f.elements()
+                )));
+            }
+        }
+        self.stats.add_episode(info.episode_index, &data);
+        let n = data.len;
+        let raw: usize = self.features.iter().map(|f| f.frame_bytes()).sum::<usize>() * n;
+        let mut cols: Vec<ArrayRef> = vec![
+            Arc::new(Int64Array::from(vec![info.episode_index as i64; n])),
+            Arc::new(Int64Array::from_iter_values(0..n as i64)),
+            Arc::new(match &data.timestamps {
+                Some(t) => Float64Array::from(t.clone()),
+                None => Float64Array::new_null(n),
+            }),
+        ];
+        for (f, v) in self.features.iter().zip(data.columns) {
+            cols.push(v.into_arrow(f)?);
+        }
+        let batch = RecordBatch::try_new(self.schema.clone(), cols)?;
+        if self.buffered > 0 && self.buffered + raw > self.row_group_bytes {
+            self.writer.flush()?;
+            self.row_group += 1;
+            self.buffered = 0;
+        }
+        self.writer.write(&batch)?;
+        self.buffered += raw;
+        self.episodes.push(EpisodeRecord {
+            episode_index: info.episode_index,
+            source_name: info.source_name,
+            length: n as u64,
+            from_row: 0,
+            to_row: 0,
+            part: self.index as u32,
+            row_group: self.row_group,
+            splits: info.splits,
+            metadata: info.metadata,
+        });
+        Ok(())
+    }
+
+    /// Closes the file (footer, fsync) and hands over what the commit needs.
+    pub fn finish(self) -> Result<PartOutput> {
+        let (buf, blake3, bytes) = self.writer.into_inner()?.finish();
+        let file = buf.into_inner().map_err(|e| Error::io(&self.path, e.into_error()))?;
+        file.sync_all().map_err(|e| Error::io(&self.path, e))?;
+        Ok(PartOutput {
+            index: self.index,
+            file: FileEntry { path: self.rel, bytes, blake3 },
+            episodes: self.episodes,
+            stats: self.stats,
+        })
+    }
+}
