@@ -7,7 +7,10 @@ use serde::Serialize;
 
 /// True when the error chain ends in a broken pipe (`ptpdata info | head`), which is not a failure.
 pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
-    e.chain().any(|c| c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe))
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
 }
 
 /// Bytes as `12.3 MiB`.
@@ -19,7 +22,11 @@ pub fn human_bytes(n: u64) -> String {
         v /= 1024.0;
         u += 1;
     }
-    if u == 0 { format!("{n} B") } else { format!("{v:.1} {}", UNITS[u]) }
+    if u == 0 {
+        format!("{n} B")
+    } else {
+        format!("{v:.1} {}", UNITS[u])
+    }
 }
 
 /// Writes `v` as pretty JSON to stdout.
@@ -41,15 +48,25 @@ pub struct EpisodeBar {
 impl EpisodeBar {
     /// A bar (hidden when `quiet` or stderr is not a terminal).
     pub fn new(quiet: bool, what: &str) -> Self {
-        let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(0) };
+        let bar = if quiet {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(0)
+        };
         bar.set_style(
-            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {wide_msg} {elapsed_precise} ETA {eta}")
-                .expect("valid template")
-                .progress_chars("=> "),
+            ProgressStyle::with_template(
+                "{prefix} [{bar:30}] {pos}/{len} {wide_msg} {elapsed_precise} ETA {eta}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
         );
         bar.set_prefix(what.to_string());
         bar.enable_steady_tick(Duration::from_millis(200));
-        EpisodeBar { bar, frames: 0.into(), start: std::time::Instant::now() }
+        EpisodeBar {
+            bar,
+            frames: 0.into(),
+            start: std::time::Instant::now(),
+        }
     }
 
     /// Clears the bar.
@@ -63,9 +80,15 @@ impl ptpdata_ingest::Progress for EpisodeBar {
         self.bar.set_length(episodes);
     }
     fn episode_done(&self, frames: u64) {
-        let f = self.frames.fetch_add(frames, std::sync::atomic::Ordering::Relaxed) + frames;
+        let f = self
+            .frames
+            .fetch_add(frames, std::sync::atomic::Ordering::Relaxed)
+            + frames;
         let secs = self.start.elapsed().as_secs_f64().max(1e-9);
         self.bar.inc(1);
-        self.bar.set_message(format!("demos  {f} frames  {:.0} frames/s", f as f64 / secs));
+        self.bar.set_message(format!(
+            "demos  {f} frames  {:.0} frames/s",
+            f as f64 / secs
+        ));
     }
 }

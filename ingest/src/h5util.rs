@@ -47,7 +47,10 @@ pub fn read_values(ds: &Dataset, dtype: DType) -> hdf5::Result<Values> {
         }
     }
     Ok(match dtype {
-        DType::Bool => Values::Bool(ds.read_raw::<bool>().or_else(|_| ds.read_raw::<u8>().map(|v| v.into_iter().map(|b| b != 0).collect()))?),
+        DType::Bool => Values::Bool(ds.read_raw::<bool>().or_else(|_| {
+            ds.read_raw::<u8>()
+                .map(|v| v.into_iter().map(|b| b != 0).collect())
+        })?),
         DType::Uint8 => Values::Uint8(ds.read_raw()?),
         DType::Int8 => Values::Int8(ds.read_raw()?),
         DType::Uint16 => Values::Uint16(ds.read_raw()?),
@@ -64,7 +67,9 @@ pub fn read_values(ds: &Dataset, dtype: DType) -> hdf5::Result<Values> {
 /// The parallel path for 1-byte, deflate-only chunked datasets; `None` when it does not apply.
 fn read_deflate_chunks(ds: &Dataset) -> hdf5::Result<Option<Vec<u8>>> {
     use hdf5::filters::Filter;
-    let Some(chunk) = ds.chunk() else { return Ok(None) };
+    let Some(chunk) = ds.chunk() else {
+        return Ok(None);
+    };
     let filters = ds.filters();
     let deflate_pos = match filters.as_slice() {
         [Filter::Deflate(_)] => 0,
@@ -78,15 +83,26 @@ fn read_deflate_chunks(ds: &Dataset) -> hdf5::Result<Option<Vec<u8>>> {
     // Take the compressed chunks (locked, but only a copy from the file).
     let mut raw = Vec::with_capacity(nchunks);
     for i in 0..nchunks {
-        let Some(info) = ds.chunk_info(i) else { return Ok(None) };
+        let Some(info) = ds.chunk_info(i) else {
+            return Ok(None);
+        };
         let mut buf = vec![0u8; info.size as usize];
         let mut mask: u32 = 0;
         let rc = hdf5::sync::sync(|| unsafe {
             // SAFETY: buf holds the chunk's stored size, as reported by H5Dget_chunk_info.
-            H5Dread_chunk(ds.id(), H5P_DEFAULT, info.offset.as_ptr(), &mut mask, buf.as_mut_ptr().cast())
+            H5Dread_chunk(
+                ds.id(),
+                H5P_DEFAULT,
+                info.offset.as_ptr(),
+                &mut mask,
+                buf.as_mut_ptr().cast(),
+            )
         });
         if rc < 0 {
-            return Err(hdf5::Error::from(format!("H5Dread_chunk failed for chunk {i} of {}", ds.name())));
+            return Err(hdf5::Error::from(format!(
+                "H5Dread_chunk failed for chunk {i} of {}",
+                ds.name()
+            )));
         }
         raw.push((info.offset, mask, buf));
     }
@@ -99,11 +115,14 @@ fn read_deflate_chunks(ds: &Dataset) -> hdf5::Result<Option<Vec<u8>>> {
             }
             let mut out = vec![0u8; chunk_elems];
             let mut d = libdeflater::Decompressor::new();
-            let n = d
-                .zlib_decompress(buf, &mut out)
-                .map_err(|e| hdf5::Error::from(format!("corrupt gzip chunk in {}: {e}", ds.name())))?;
+            let n = d.zlib_decompress(buf, &mut out).map_err(|e| {
+                hdf5::Error::from(format!("corrupt gzip chunk in {}: {e}", ds.name()))
+            })?;
             if n != chunk_elems {
-                return Err(hdf5::Error::from(format!("gzip chunk in {} inflated to {n} bytes, expected {chunk_elems}", ds.name())));
+                return Err(hdf5::Error::from(format!(
+                    "gzip chunk in {} inflated to {n} bytes, expected {chunk_elems}",
+                    ds.name()
+                )));
             }
             Ok(out)
         })
@@ -125,7 +144,9 @@ fn scatter_chunk(out: &mut [u8], shape: &[usize], chunk: &[usize], offset: &[u64
         out.copy_from_slice(&data[..out.len()]);
         return;
     }
-    let valid: Vec<usize> = (0..r).map(|k| chunk[k].min(shape[k].saturating_sub(offset[k] as usize))).collect();
+    let valid: Vec<usize> = (0..r)
+        .map(|k| chunk[k].min(shape[k].saturating_sub(offset[k] as usize)))
+        .collect();
     if valid.contains(&0) {
         return;
     }
@@ -167,9 +188,19 @@ pub fn attr_json(attr: &Attribute) -> hdf5::Result<serde_json::Value> {
     let td = attr.dtype()?.to_descriptor()?;
     let scalar = attr.is_scalar();
     let s = match &td {
-        TypeDescriptor::VarLenUnicode => Some(if scalar { attr.read_scalar::<VarLenUnicode>()?.to_string() } else { join(attr.read_raw::<VarLenUnicode>()?) }),
-        TypeDescriptor::VarLenAscii => Some(if scalar { attr.read_scalar::<VarLenAscii>()?.to_string() } else { join(attr.read_raw::<VarLenAscii>()?) }),
-        TypeDescriptor::FixedAscii(n) | TypeDescriptor::FixedUnicode(n) => Some(read_fixed_strings(attr.id(), *n, attr.size(), true)?.join("\n")),
+        TypeDescriptor::VarLenUnicode => Some(if scalar {
+            attr.read_scalar::<VarLenUnicode>()?.to_string()
+        } else {
+            join(attr.read_raw::<VarLenUnicode>()?)
+        }),
+        TypeDescriptor::VarLenAscii => Some(if scalar {
+            attr.read_scalar::<VarLenAscii>()?.to_string()
+        } else {
+            join(attr.read_raw::<VarLenAscii>()?)
+        }),
+        TypeDescriptor::FixedAscii(n) | TypeDescriptor::FixedUnicode(n) => {
+            Some(read_fixed_strings(attr.id(), *n, attr.size(), true)?.join("\n"))
+        }
         _ => None,
     };
     if let Some(s) = s {
@@ -183,18 +214,32 @@ pub fn attr_json(attr: &Attribute) -> hdf5::Result<serde_json::Value> {
     }
     let num = |v: Vec<f64>| -> serde_json::Value {
         let j: Vec<serde_json::Value> = v.into_iter().map(json_num).collect();
-        if scalar || j.len() == 1 { j.into_iter().next().unwrap_or(serde_json::Value::Null) } else { serde_json::Value::Array(j) }
+        if scalar || j.len() == 1 {
+            j.into_iter().next().unwrap_or(serde_json::Value::Null)
+        } else {
+            serde_json::Value::Array(j)
+        }
     };
     Ok(match dtype_of(&td) {
         Some(DType::Float32 | DType::Float64) => num(attr.read_raw::<f64>()?),
-        Some(DType::Bool) => serde_json::Value::Bool(attr.read_raw::<u8>()?.first().is_some_and(|&b| b != 0)),
+        Some(DType::Bool) => {
+            serde_json::Value::Bool(attr.read_raw::<u8>()?.first().is_some_and(|&b| b != 0))
+        }
         Some(DType::Uint64) => {
             let v = attr.read_raw::<u64>()?;
-            if scalar || v.len() == 1 { v[0].into() } else { v.into() }
+            if scalar || v.len() == 1 {
+                v[0].into()
+            } else {
+                v.into()
+            }
         }
         Some(_) => {
             let v = attr.read_raw::<i64>()?;
-            if scalar || v.len() == 1 { v[0].into() } else { v.into() }
+            if scalar || v.len() == 1 {
+                v[0].into()
+            } else {
+                v.into()
+            }
         }
         None => serde_json::Value::String(format!("<unsupported attribute type {td}>")),
     })
@@ -205,7 +250,10 @@ fn json_num(x: f64) -> serde_json::Value {
 }
 
 fn join<T: std::fmt::Display>(v: Vec<T>) -> String {
-    v.iter().map(|s| s.to_string()).collect::<Vec<_>>().join("\n")
+    v.iter()
+        .map(|s| s.to_string())
+        .collect::<Vec<_>>()
+        .join("\n")
 }
 
 /// All attributes of an object as a JSON object.
@@ -221,16 +269,33 @@ pub fn attrs_json(loc: &Location) -> hdf5::Result<serde_json::Map<String, serde_
 pub fn read_strings(ds: &Dataset) -> hdf5::Result<Vec<String>> {
     let td = ds.dtype()?.to_descriptor()?;
     match td {
-        TypeDescriptor::VarLenUnicode => Ok(ds.read_raw::<VarLenUnicode>()?.iter().map(|s| s.to_string()).collect()),
-        TypeDescriptor::VarLenAscii => Ok(ds.read_raw::<VarLenAscii>()?.iter().map(|s| s.to_string()).collect()),
-        TypeDescriptor::FixedAscii(n) | TypeDescriptor::FixedUnicode(n) => read_fixed_strings(ds.id(), n, ds.size(), false),
-        other => Err(hdf5::Error::from(format!("expected strings, found {other}"))),
+        TypeDescriptor::VarLenUnicode => Ok(ds
+            .read_raw::<VarLenUnicode>()?
+            .iter()
+            .map(|s| s.to_string())
+            .collect()),
+        TypeDescriptor::VarLenAscii => Ok(ds
+            .read_raw::<VarLenAscii>()?
+            .iter()
+            .map(|s| s.to_string())
+            .collect()),
+        TypeDescriptor::FixedAscii(n) | TypeDescriptor::FixedUnicode(n) => {
+            read_fixed_strings(ds.id(), n, ds.size(), false)
+        }
+        other => Err(hdf5::Error::from(format!(
+            "expected strings, found {other}"
+        ))),
     }
 }
 
 /// Reads fixed-length strings of `n` bytes each from a dataset or attribute, in the file's own
 /// string type (no conversion), trimming NUL and space padding.
-fn read_fixed_strings(id: hdf5_sys::h5i::hid_t, n: usize, count: usize, is_attr: bool) -> hdf5::Result<Vec<String>> {
+fn read_fixed_strings(
+    id: hdf5_sys::h5i::hid_t,
+    n: usize,
+    count: usize,
+    is_attr: bool,
+) -> hdf5::Result<Vec<String>> {
     use hdf5_sys::h5a::{H5Aget_type, H5Aread};
     use hdf5_sys::h5d::{H5Dget_type, H5Dread};
     use hdf5_sys::h5s::H5S_ALL;
@@ -238,20 +303,41 @@ fn read_fixed_strings(id: hdf5_sys::h5i::hid_t, n: usize, count: usize, is_attr:
     let mut buf = vec![0u8; n * count.max(1)];
     let rc = hdf5::sync::sync(|| unsafe {
         // SAFETY: buf holds count elements of the n-byte file type being read.
-        let t = if is_attr { H5Aget_type(id) } else { H5Dget_type(id) };
+        let t = if is_attr {
+            H5Aget_type(id)
+        } else {
+            H5Dget_type(id)
+        };
         if t < 0 {
             return -1;
         }
-        let rc = if is_attr { H5Aread(id, t, buf.as_mut_ptr().cast()) } else { H5Dread(id, t, H5S_ALL, H5S_ALL, H5P_DEFAULT, buf.as_mut_ptr().cast()) };
+        let rc = if is_attr {
+            H5Aread(id, t, buf.as_mut_ptr().cast())
+        } else {
+            H5Dread(
+                id,
+                t,
+                H5S_ALL,
+                H5S_ALL,
+                H5P_DEFAULT,
+                buf.as_mut_ptr().cast(),
+            )
+        };
         H5Tclose(t);
         rc
     });
     if rc < 0 {
-        return Err(hdf5::Error::from("could not read fixed-length strings".to_string()));
+        return Err(hdf5::Error::from(
+            "could not read fixed-length strings".to_string(),
+        ));
     }
     Ok(buf
         .chunks(n.max(1))
-        .map(|c| String::from_utf8_lossy(c).trim_end_matches(['\0', ' ']).to_string())
+        .map(|c| {
+            String::from_utf8_lossy(c)
+                .trim_end_matches(['\0', ' '])
+                .to_string()
+        })
         .collect())
 }
 
@@ -271,7 +357,11 @@ mod tests {
                 for a in 0..2 {
                     for b in 0..2 {
                         let (i, j) = (oi + a, oj + b);
-                        data[a * 2 + b] = if i < 3 && j < 5 { (i * 5 + j) as u8 } else { 99 };
+                        data[a * 2 + b] = if i < 3 && j < 5 {
+                            (i * 5 + j) as u8
+                        } else {
+                            99
+                        };
                     }
                 }
                 scatter_chunk(&mut out, &shape, &chunk, &[oi as u64, oj as u64], &data);

@@ -27,9 +27,13 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use ptpdata_schemas::{DatasetMeta, EpisodeInfo, Manifest, PartOutput, StoreWriter, WriteMode, WriterOptions};
+use ptpdata_schemas::{
+    DatasetMeta, EpisodeInfo, Manifest, PartOutput, StoreWriter, WriteMode, WriterOptions,
+};
 
-pub use source::{find_source, iter_sources, DatasetPlan, EpisodePlan, OpenedSource, Source, SourceSettings};
+pub use source::{
+    find_source, iter_sources, DatasetPlan, EpisodePlan, OpenedSource, Source, SourceSettings,
+};
 
 /// Errors of ingest. Messages name the file, the object inside it and what was expected.
 #[derive(Debug, thiserror::Error)]
@@ -194,7 +198,12 @@ pub struct IngestReport {
 }
 
 /// Converts `src` into the store `out`.
-pub fn ingest(src: &Path, out: &Path, opts: &IngestOptions, progress: &dyn Progress) -> Result<IngestReport> {
+pub fn ingest(
+    src: &Path,
+    out: &Path,
+    opts: &IngestOptions,
+    progress: &dyn Progress,
+) -> Result<IngestReport> {
     let source = find_source(opts.format.as_deref(), src)?;
     let opened = source.open(src, &opts.settings)?;
     let plan = opened.plan().clone();
@@ -203,7 +212,12 @@ pub fn ingest(src: &Path, out: &Path, opts: &IngestOptions, progress: &dyn Progr
     progress.start(plan.episodes.len() as u64, frames);
 
     // Parts of bounded raw size, whole episodes each.
-    let frame_bytes: usize = plan.features.iter().map(|f| f.frame_bytes()).sum::<usize>().max(1);
+    let frame_bytes: usize = plan
+        .features
+        .iter()
+        .map(|f| f.frame_bytes())
+        .sum::<usize>()
+        .max(1);
     let mut parts: Vec<Vec<usize>> = Vec::new();
     let mut acc = usize::MAX;
     for (i, e) in plan.episodes.iter().enumerate() {
@@ -221,7 +235,10 @@ pub fn ingest(src: &Path, out: &Path, opts: &IngestOptions, progress: &dyn Progr
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
-        .map_err(|e| Error::Io { path: src.to_path_buf(), source: std::io::Error::other(e.to_string()) })?;
+        .map_err(|e| Error::Io {
+            path: src.to_path_buf(),
+            source: std::io::Error::other(e.to_string()),
+        })?;
     let first_episode = writer.first_episode_index();
     let first_part = writer.first_part_index();
     let next = AtomicUsize::new(0);
@@ -271,12 +288,21 @@ pub fn ingest(src: &Path, out: &Path, opts: &IngestOptions, progress: &dyn Progr
         return Err(errors.remove(0).1);
     }
     let meta = DatasetMeta {
-        dataset_name: opts.dataset_name.clone().unwrap_or(plan.dataset_name.clone()),
+        dataset_name: opts
+            .dataset_name
+            .clone()
+            .unwrap_or(plan.dataset_name.clone()),
         fps: plan.fps,
         env: plan.env.clone(),
         sources: plan.sources.clone(),
         allow_nonfinite: opts.settings.allow_nonfinite,
     };
     let manifest = writer.commit(outputs.into_inner().expect("not poisoned"), meta)?;
-    Ok(IngestReport { manifest, source: source.name(), episodes_added: plan.episodes.len() as u64, frames_added: frames, warnings: plan.warnings })
+    Ok(IngestReport {
+        manifest,
+        source: source.name(),
+        episodes_added: plan.episodes.len() as u64,
+        frames_added: frames,
+        warnings: plan.warnings,
+    })
 }

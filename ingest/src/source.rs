@@ -91,13 +91,25 @@ static BUILTIN_SOURCES: &[&dyn Source] = &[
 /// The source named `name`, or the first that can read `path` when `name` is `None`/`"auto"`.
 pub fn find_source(name: Option<&str>, path: &Path) -> Result<&'static dyn Source> {
     match name {
-        Some(n) if n != "auto" => iter_sources().find(|s| s.name() == n).ok_or_else(|| crate::Error::UnknownFormat {
-            name: n.to_string(),
-            known: iter_sources().map(|s| s.name()).collect::<Vec<_>>().join(", "),
-        }),
-        _ => iter_sources().find(|s| s.can_read(path)).ok_or_else(|| crate::Error::NoSource {
-            path: path.to_path_buf(),
-            tried: iter_sources().map(|s| s.name()).collect::<Vec<_>>().join(", "),
-        }),
+        Some(n) if n != "auto" => {
+            iter_sources()
+                .find(|s| s.name() == n)
+                .ok_or_else(|| crate::Error::UnknownFormat {
+                    name: n.to_string(),
+                    known: iter_sources()
+                        .map(|s| s.name())
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                })
+        }
+        _ => iter_sources()
+            .find(|s| s.can_read(path))
+            .ok_or_else(|| crate::Error::NoSource {
+                path: path.to_path_buf(),
+                tried: iter_sources()
+                    .map(|s| s.name())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            }),
     }
 }

@@ -35,7 +35,9 @@ const HDF5_MAGIC: &[u8; 8] = b"\x89HDF\r\n\x1a\n";
 
 /// True when `path` starts (or has a user block followed by) the HDF5 signature.
 pub fn is_hdf5(path: &Path) -> bool {
-    let Ok(mut f) = std::fs::File::open(path) else { return false };
+    let Ok(mut f) = std::fs::File::open(path) else {
+        return false;
+    };
     let mut head = vec![0u8; 8192];
     let n = f.read(&mut head).unwrap_or(0);
     let mut off = 0usize;
@@ -89,13 +91,26 @@ fn looks_like_image(key: &str) -> bool {
 
 impl Robomimic {
     fn open(path: &Path, settings: &SourceSettings) -> Result<Self> {
-        let file_err = |object: &str, e: hdf5::Error| Error::Hdf5 { file: path.to_path_buf(), object: object.to_string(), message: e.to_string() };
-        let layout = |object: &str, expected: String| Error::Layout { file: path.to_path_buf(), object: object.to_string(), expected };
+        let file_err = |object: &str, e: hdf5::Error| Error::Hdf5 {
+            file: path.to_path_buf(),
+            object: object.to_string(),
+            message: e.to_string(),
+        };
+        let layout = |object: &str, expected: String| Error::Layout {
+            file: path.to_path_buf(),
+            object: object.to_string(),
+            expected,
+        };
         if !path.exists() {
-            return Err(Error::Io { path: path.to_path_buf(), source: std::io::Error::from(std::io::ErrorKind::NotFound) });
+            return Err(Error::Io {
+                path: path.to_path_buf(),
+                source: std::io::Error::from(std::io::ErrorKind::NotFound),
+            });
         }
         if !is_hdf5(path) {
-            return Err(Error::NotHdf5 { path: path.to_path_buf() });
+            return Err(Error::NotHdf5 {
+                path: path.to_path_buf(),
+            });
         }
         hdf5::silence_errors(true);
         let file = File::open(path).map_err(|e| file_err("/", e))?;
@@ -109,7 +124,9 @@ impl Robomimic {
         let mut warnings = Vec::new();
         for name in data.member_names().map_err(|e| file_err("/data", e))? {
             match demo_number(&name) {
-                Some(n) if data.loc_type_by_name(&name).ok() == Some(LocationType::Group) => demos.push((n, name)),
+                Some(n) if data.loc_type_by_name(&name).ok() == Some(LocationType::Group) => {
+                    demos.push((n, name))
+                }
                 _ => warnings.push(format!("/data/{name}: not a demo_N group, skipped")),
             }
         }
@@ -124,17 +141,25 @@ impl Robomimic {
             for key in mask.member_names().map_err(|e| file_err("/mask", e))? {
                 let obj = format!("/mask/{key}");
                 let ds = mask.dataset(&key).map_err(|e| file_err(&obj, e))?;
-                let names = read_strings(&ds).map_err(|e| layout(&obj, format!("a list of demo names ({e})")))?;
+                let names = read_strings(&ds)
+                    .map_err(|e| layout(&obj, format!("a list of demo names ({e})")))?;
                 masks.insert(key, names);
             }
         }
         if let Some(fk) = &settings.filter_key {
             let Some(members) = masks.get(fk) else {
-                return Err(Error::UnknownFilterKey { file: path.to_path_buf(), key: fk.clone(), available: masks.keys().cloned().collect() });
+                return Err(Error::UnknownFilterKey {
+                    file: path.to_path_buf(),
+                    key: fk.clone(),
+                    available: masks.keys().cloned().collect(),
+                });
             };
             for m in members {
                 if !demos.iter().any(|(_, d)| d == m) {
-                    return Err(layout(&format!("/mask/{fk}"), format!("names of demos under /data, but {m:?} is not one")));
+                    return Err(layout(
+                        &format!("/mask/{fk}"),
+                        format!("names of demos under /data, but {m:?} is not one"),
+                    ));
                 }
             }
             demos.retain(|(_, d)| members.contains(d));
@@ -145,88 +170,175 @@ impl Robomimic {
 
         // Features from the first demo, checked against all.
         let first = &demos[0].1;
-        let g0 = data.group(first).map_err(|e| file_err(&format!("/data/{first}"), e))?;
+        let g0 = data
+            .group(first)
+            .map_err(|e| file_err(&format!("/data/{first}"), e))?;
         let columns = discover_columns(path, &g0, &format!("/data/{first}"), settings)?;
 
         let mut episodes = Vec::with_capacity(demos.len());
         for (_, name) in &demos {
             let gp = format!("/data/{name}");
             let g = data.group(name).map_err(|e| file_err(&gp, e))?;
-            let actions = g.dataset("actions").map_err(|_| layout(&gp, "an `actions` dataset".into()))?;
+            let actions = g
+                .dataset("actions")
+                .map_err(|_| layout(&gp, "an `actions` dataset".into()))?;
             let len = actions.shape().first().copied().unwrap_or(0);
             if len == 0 {
-                return Err(Error::EmptyDemo { file: path.to_path_buf(), demo: gp });
+                return Err(Error::EmptyDemo {
+                    file: path.to_path_buf(),
+                    demo: gp,
+                });
             }
             for c in &columns {
                 let obj = format!("{gp}/{}", c.rel);
-                let ds = g.dataset(&c.rel).map_err(|_| layout(&obj, format!("a dataset (the first demo, {first}, has {})", c.rel)))?;
+                let ds = g.dataset(&c.rel).map_err(|_| {
+                    layout(
+                        &obj,
+                        format!("a dataset (the first demo, {first}, has {})", c.rel),
+                    )
+                })?;
                 let shape = ds.shape();
-                let td = ds.dtype().and_then(|t| t.to_descriptor()).map_err(|e| file_err(&obj, e))?;
+                let td = ds
+                    .dtype()
+                    .and_then(|t| t.to_descriptor())
+                    .map_err(|e| file_err(&obj, e))?;
                 let dt = dtype_of(&td);
                 if shape.first().copied() != Some(len) {
-                    return Err(layout(&obj, format!("{len} rows like {gp}/actions, found shape {shape:?}")));
+                    return Err(layout(
+                        &obj,
+                        format!("{len} rows like {gp}/actions, found shape {shape:?}"),
+                    ));
                 }
                 if dt != Some(c.feature.dtype) || shape[1..] != c.feature.shape[..] {
                     return Err(layout(&obj, format!("{} with per-frame shape {:?} as in {first}, found {td} with shape {shape:?}", c.feature.dtype, c.feature.shape)));
                 }
             }
-            let splits = masks.iter().filter(|(_, m)| m.contains(name)).map(|(k, _)| k.clone()).collect();
+            let splits = masks
+                .iter()
+                .filter(|(_, m)| m.contains(name))
+                .map(|(k, _)| k.clone())
+                .collect();
             let metadata = attrs_json(&g).map_err(|e| file_err(&gp, e))?;
-            episodes.push(EpisodePlan { source_name: name.clone(), len, splits, metadata: serde_json::Value::Object(metadata) });
+            episodes.push(EpisodePlan {
+                source_name: name.clone(),
+                len,
+                splits,
+                metadata: serde_json::Value::Object(metadata),
+            });
         }
 
         let env_attrs = attrs_json(&data).map_err(|e| file_err("/data", e))?;
         let fps = ["env_args", "env_info"].iter().find_map(|k| {
             let v = env_attrs.get(*k)?;
-            v.pointer("/env_kwargs/control_freq").or_else(|| v.get("control_freq")).and_then(|x| x.as_f64())
+            v.pointer("/env_kwargs/control_freq")
+                .or_else(|| v.get("control_freq"))
+                .and_then(|x| x.as_f64())
         });
-        let (hash, bytes) = ptpdata_schemas::fsutil::hash_file(path).map_err(|e| Error::Io { path: path.to_path_buf(), source: e })?;
+        let (hash, bytes) = ptpdata_schemas::fsutil::hash_file(path).map_err(|e| Error::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
         let abs = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
         let plan = DatasetPlan {
-            dataset_name: path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "dataset".into()),
+            dataset_name: path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "dataset".into()),
             fps,
             env: serde_json::Value::Object(env_attrs),
             features: columns.iter().map(|c| c.feature.clone()).collect(),
-            sources: vec![SourceInfo { path: abs.display().to_string(), format: "robomimic".into(), blake3: hash, bytes, episodes: episodes.len() as u64 }],
+            sources: vec![SourceInfo {
+                path: abs.display().to_string(),
+                format: "robomimic".into(),
+                blake3: hash,
+                bytes,
+                episodes: episodes.len() as u64,
+            }],
             episodes,
             warnings,
         };
-        Ok(Robomimic { path: path.to_path_buf(), file, plan, columns, allow_nonfinite: settings.allow_nonfinite })
+        Ok(Robomimic {
+            path: path.to_path_buf(),
+            file,
+            plan,
+            columns,
+            allow_nonfinite: settings.allow_nonfinite,
+        })
     }
 }
 
 /// Decides the features from one demo group.
-fn discover_columns(path: &Path, g: &Group, gp: &str, settings: &SourceSettings) -> Result<Vec<Column>> {
-    let file_err = |object: &str, e: hdf5::Error| Error::Hdf5 { file: path.to_path_buf(), object: object.to_string(), message: e.to_string() };
-    let layout = |object: &str, expected: String| Error::Layout { file: path.to_path_buf(), object: object.to_string(), expected };
+fn discover_columns(
+    path: &Path,
+    g: &Group,
+    gp: &str,
+    settings: &SourceSettings,
+) -> Result<Vec<Column>> {
+    let file_err = |object: &str, e: hdf5::Error| Error::Hdf5 {
+        file: path.to_path_buf(),
+        object: object.to_string(),
+        message: e.to_string(),
+    };
+    let layout = |object: &str, expected: String| Error::Layout {
+        file: path.to_path_buf(),
+        object: object.to_string(),
+        expected,
+    };
     let mut cols = Vec::new();
     let mut add = |rel: String, ds: &Dataset, kind_hint: Option<FeatureKind>| -> Result<()> {
         let obj = format!("{gp}/{rel}");
-        let td = ds.dtype().and_then(|t| t.to_descriptor()).map_err(|e| file_err(&obj, e))?;
+        let td = ds
+            .dtype()
+            .and_then(|t| t.to_descriptor())
+            .map_err(|e| file_err(&obj, e))?;
         let shape = ds.shape();
         let key = rel.rsplit('/').next().unwrap_or(&rel);
         let is_obs = rel.starts_with("obs/") || rel.starts_with("next_obs/");
         let dtype = dtype_of(&td);
         let image = dtype == Some(DType::Uint8) && shape.len() == 4;
         if is_obs && looks_like_image(key) && !image {
-            return Err(layout(&obj, format!("an image: uint8 of shape (N, H, W, C), found {td} with shape {shape:?}")));
+            return Err(layout(
+                &obj,
+                format!("an image: uint8 of shape (N, H, W, C), found {td} with shape {shape:?}"),
+            ));
         }
         if image && is_obs && !matches!(shape[3], 1 | 3 | 4) {
             return Err(layout(&obj, format!("an HWC image with 1, 3 or 4 channels last, found shape {shape:?} (channels-first images are not supported)")));
         }
         let Some(dtype) = dtype else {
-            return Err(layout(&obj, format!("a numeric or boolean dataset, found {td}")));
+            return Err(layout(
+                &obj,
+                format!("a numeric or boolean dataset, found {td}"),
+            ));
         };
         if shape.is_empty() {
-            return Err(layout(&obj, "a per-step dataset with a leading time axis, found a scalar".into()));
+            return Err(layout(
+                &obj,
+                "a per-step dataset with a leading time axis, found a scalar".into(),
+            ));
         }
-        let kind = if image && is_obs { FeatureKind::Image } else { kind_hint.unwrap_or(FeatureKind::State) };
-        cols.push(Column { feature: Feature { name: rel.replace('/', "."), dtype, shape: shape[1..].to_vec(), kind }, rel });
+        let kind = if image && is_obs {
+            FeatureKind::Image
+        } else {
+            kind_hint.unwrap_or(FeatureKind::State)
+        };
+        cols.push(Column {
+            feature: Feature {
+                name: rel.replace('/', "."),
+                dtype,
+                shape: shape[1..].to_vec(),
+                kind,
+            },
+            rel,
+        });
         Ok(())
     };
     let members = g.member_names().map_err(|e| file_err(gp, e))?;
     if !members.iter().any(|m| m == "actions") {
-        return Err(layout(gp, format!("an `actions` dataset; the demo has {members:?}")));
+        return Err(layout(
+            gp,
+            format!("an `actions` dataset; the demo has {members:?}"),
+        ));
     }
     // Fixed order first, then anything else per-step at the top level, then obs groups.
     let fixed = [
@@ -245,32 +357,53 @@ fn discover_columns(path: &Path, g: &Group, gp: &str, settings: &SourceSettings)
             continue;
         }
         if g.loc_type_by_name(m).ok() == Some(LocationType::Dataset) {
-            let ds = g.dataset(m).map_err(|e| file_err(&format!("{gp}/{m}"), e))?;
+            let ds = g
+                .dataset(m)
+                .map_err(|e| file_err(&format!("{gp}/{m}"), e))?;
             add(m.clone(), &ds, Some(FeatureKind::Other))?;
         }
     }
-    let groups: &[&str] = if settings.next_obs { &["obs", "next_obs"] } else { &["obs"] };
+    let groups: &[&str] = if settings.next_obs {
+        &["obs", "next_obs"]
+    } else {
+        &["obs"]
+    };
     for grp in groups {
         let Ok(og) = g.group(grp) else {
             if *grp == "next_obs" {
-                return Err(layout(&format!("{gp}/next_obs"), "a next_obs group (asked for by --next-obs)".into()));
+                return Err(layout(
+                    &format!("{gp}/next_obs"),
+                    "a next_obs group (asked for by --next-obs)".into(),
+                ));
             }
             if settings.obs_keys.is_some() {
-                return Err(layout(&format!("{gp}/obs"), "an obs group (asked for by --obs-keys)".into()));
+                return Err(layout(
+                    &format!("{gp}/obs"),
+                    "an obs group (asked for by --obs-keys)".into(),
+                ));
             }
             continue;
         };
-        let mut keys = og.member_names().map_err(|e| file_err(&format!("{gp}/{grp}"), e))?;
+        let mut keys = og
+            .member_names()
+            .map_err(|e| file_err(&format!("{gp}/{grp}"), e))?;
         if let Some(want) = &settings.obs_keys {
             for k in want {
                 if !keys.contains(k) {
-                    return Err(Error::UnknownObsKey { file: path.to_path_buf(), key: k.clone(), group: format!("{gp}/{grp}"), available: keys.clone() });
+                    return Err(Error::UnknownObsKey {
+                        file: path.to_path_buf(),
+                        key: k.clone(),
+                        group: format!("{gp}/{grp}"),
+                        available: keys.clone(),
+                    });
                 }
             }
             keys.retain(|k| want.contains(k));
         }
         for k in keys {
-            let ds = og.dataset(&k).map_err(|e| file_err(&format!("{gp}/{grp}/{k}"), e))?;
+            let ds = og
+                .dataset(&k)
+                .map_err(|e| file_err(&format!("{gp}/{grp}/{k}"), e))?;
             add(format!("{grp}/{k}"), &ds, None)?;
         }
     }
@@ -285,7 +418,11 @@ impl OpenedSource for Robomimic {
     fn read_episode(&self, index: usize) -> Result<EpisodeData> {
         let ep = &self.plan.episodes[index];
         let gp = format!("/data/{}", ep.source_name);
-        let err = |object: &str, e: hdf5::Error| Error::Hdf5 { file: self.path.clone(), object: object.to_string(), message: e.to_string() };
+        let err = |object: &str, e: hdf5::Error| Error::Hdf5 {
+            file: self.path.clone(),
+            object: object.to_string(),
+            message: e.to_string(),
+        };
         let g = self.file.group(&gp).map_err(|e| err(&gp, e))?;
         let mut columns = Vec::with_capacity(self.columns.len());
         for c in &self.columns {
@@ -293,16 +430,32 @@ impl OpenedSource for Robomimic {
             let ds = g.dataset(&c.rel).map_err(|e| err(&obj, e))?;
             let v: Values = read_values(&ds, c.feature.dtype).map_err(|e| err(&obj, e))?;
             if v.len() != ep.len * c.feature.elements() {
-                return Err(Error::Layout { file: self.path.clone(), object: obj, expected: format!("{} values, read {}", ep.len * c.feature.elements(), v.len()) });
+                return Err(Error::Layout {
+                    file: self.path.clone(),
+                    object: obj,
+                    expected: format!("{} values, read {}", ep.len * c.feature.elements(), v.len()),
+                });
             }
             if !self.allow_nonfinite {
                 if let Some(at) = v.first_nonfinite() {
                     let per = c.feature.elements().max(1);
-                    return Err(Error::NonFinite { file: self.path.clone(), object: obj, frame: at / per, element: at % per });
+                    return Err(Error::NonFinite {
+                        file: self.path.clone(),
+                        object: obj,
+                        frame: at / per,
+                        element: at % per,
+                    });
                 }
             }
             columns.push(v);
         }
-        Ok(EpisodeData { len: ep.len, columns, timestamps: self.plan.fps.map(|fps| (0..ep.len).map(|t| t as f64 / fps).collect()) })
+        Ok(EpisodeData {
+            len: ep.len,
+            columns,
+            timestamps: self
+                .plan
+                .fps
+                .map(|fps| (0..ep.len).map(|t| t as f64 / fps).collect()),
+        })
     }
 }

@@ -113,7 +113,19 @@ pub fn render(spec: &SynthSpec, ep: usize, cam: usize, t: usize, out: &mut [u8])
 /// Low-dim content of demo `ep`: (actions N×7, eef_pos N×3, eef_quat N×4, gripper N×2,
 /// states N×20, rewards N, dones N). Public so tests can check ingested values.
 #[allow(clippy::type_complexity)]
-pub fn lowdim(spec: &SynthSpec, ep: usize, n: usize) -> (Array2<f64>, Array2<f64>, Array2<f64>, Array2<f64>, Array2<f64>, Array1<f64>, Array1<i64>) {
+pub fn lowdim(
+    spec: &SynthSpec,
+    ep: usize,
+    n: usize,
+) -> (
+    Array2<f64>,
+    Array2<f64>,
+    Array2<f64>,
+    Array2<f64>,
+    Array2<f64>,
+    Array1<f64>,
+    Array1<i64>,
+) {
     let mut r = Rng(spec.seed.wrapping_mul(31).wrapping_add(ep as u64 + 7));
     let mut actions = Array2::zeros((n, 7));
     let mut pos = Array2::zeros((n, 3));
@@ -155,35 +167,62 @@ pub fn write_robomimic(path: &Path, spec: &SynthSpec) -> hdf5::Result<u64> {
         "env_kwargs": {"control_freq": 20, "camera_names": spec.cameras, "camera_height": spec.image_size, "camera_width": spec.image_size},
     });
     let vs = |s: &str| s.parse::<hdf5::types::VarLenUnicode>().expect("no NUL");
-    data.new_attr::<hdf5::types::VarLenUnicode>().create("env_args")?.write_scalar(&vs(&env_args.to_string()))?;
-    let numbers: Vec<u64> = spec.numbers.clone().unwrap_or_else(|| (0..spec.episodes as u64).collect());
+    data.new_attr::<hdf5::types::VarLenUnicode>()
+        .create("env_args")?
+        .write_scalar(&vs(&env_args.to_string()))?;
+    let numbers: Vec<u64> = spec
+        .numbers
+        .clone()
+        .unwrap_or_else(|| (0..spec.episodes as u64).collect());
     let mut total = 0u64;
     let s = spec.image_size;
     for (i, &num) in numbers.iter().enumerate() {
         let n = demo_len(spec, i);
         total += n as u64;
         let g = data.create_group(&format!("demo_{num}"))?;
-        g.new_attr::<i64>().create("num_samples")?.write_scalar(&(n as i64))?;
-        g.new_attr::<hdf5::types::VarLenUnicode>().create("model_file")?.write_scalar(&vs(&format!("<mujoco model=\"synth_{num}\"/>")))?;
+        g.new_attr::<i64>()
+            .create("num_samples")?
+            .write_scalar(&(n as i64))?;
+        g.new_attr::<hdf5::types::VarLenUnicode>()
+            .create("model_file")?
+            .write_scalar(&vs(&format!("<mujoco model=\"synth_{num}\"/>")))?;
         let (actions, pos, quat, grip, states, rewards, dones) = lowdim(spec, i, n);
-        g.new_dataset_builder().with_data(&actions).create("actions")?;
-        g.new_dataset_builder().with_data(&rewards).create("rewards")?;
+        g.new_dataset_builder()
+            .with_data(&actions)
+            .create("actions")?;
+        g.new_dataset_builder()
+            .with_data(&rewards)
+            .create("rewards")?;
         g.new_dataset_builder().with_data(&dones).create("dones")?;
-        g.new_dataset_builder().with_data(&states).create("states")?;
+        g.new_dataset_builder()
+            .with_data(&states)
+            .create("states")?;
         let obs = g.create_group("obs")?;
-        obs.new_dataset_builder().with_data(&pos).create("robot0_eef_pos")?;
-        obs.new_dataset_builder().with_data(&quat).create("robot0_eef_quat")?;
-        obs.new_dataset_builder().with_data(&grip).create("robot0_gripper_qpos")?;
+        obs.new_dataset_builder()
+            .with_data(&pos)
+            .create("robot0_eef_pos")?;
+        obs.new_dataset_builder()
+            .with_data(&quat)
+            .create("robot0_eef_quat")?;
+        obs.new_dataset_builder()
+            .with_data(&grip)
+            .create("robot0_gripper_qpos")?;
         for (c, cam) in spec.cameras.iter().enumerate() {
             let frame = s * s * 3;
             let mut px = vec![0u8; n * frame];
-            px.par_chunks_mut(frame).enumerate().for_each(|(t, out)| render(spec, i, c, t, out));
+            px.par_chunks_mut(frame)
+                .enumerate()
+                .for_each(|(t, out)| render(spec, i, c, t, out));
             match spec.gzip {
                 None => {
                     let arr = ndarray::Array4::from_shape_vec((n, s, s, 3), px).expect("sized");
-                    obs.new_dataset_builder().with_data(&arr).create(cam.as_str())?;
+                    obs.new_dataset_builder()
+                        .with_data(&arr)
+                        .create(cam.as_str())?;
                 }
-                Some(level) => write_gzip_chunked(&obs, cam, &px, n, s, spec.chunk_frames.max(1), level)?,
+                Some(level) => {
+                    write_gzip_chunked(&obs, cam, &px, n, s, spec.chunk_frames.max(1), level)?
+                }
             }
         }
     }
@@ -194,22 +233,44 @@ pub fn write_robomimic(path: &Path, spec: &SynthSpec) -> hdf5::Result<u64> {
                 .iter()
                 .enumerate()
                 .filter(|(i, _)| keep(*i))
-                .map(|(_, n)| hdf5::types::FixedAscii::from_ascii(format!("demo_{n}").as_bytes()).expect("ascii"))
+                .map(|(_, n)| {
+                    hdf5::types::FixedAscii::from_ascii(format!("demo_{n}").as_bytes())
+                        .expect("ascii")
+                })
                 .collect()
         };
         let train = names(&|i| i % 10 != 9);
         let valid = names(&|i| i % 10 == 9);
-        m.new_dataset_builder().with_data(&Array1::from(train)).create("train")?;
+        m.new_dataset_builder()
+            .with_data(&Array1::from(train))
+            .create("train")?;
         if !valid.is_empty() {
-            m.new_dataset_builder().with_data(&Array1::from(valid)).create("valid")?;
+            m.new_dataset_builder()
+                .with_data(&Array1::from(valid))
+                .create("valid")?;
         }
     }
-    data.new_attr::<i64>().create("total")?.write_scalar(&(total as i64))?;
+    data.new_attr::<i64>()
+        .create("total")?
+        .write_scalar(&(total as i64))?;
     Ok(total)
 }
 
-fn write_gzip_chunked(g: &hdf5::Group, name: &str, px: &[u8], n: usize, s: usize, cf: usize, level: u8) -> hdf5::Result<()> {
-    let ds = g.new_dataset::<u8>().shape((n, s, s, 3)).chunk((cf.min(n), s, s, 3)).deflate(level).create(name)?;
+fn write_gzip_chunked(
+    g: &hdf5::Group,
+    name: &str,
+    px: &[u8],
+    n: usize,
+    s: usize,
+    cf: usize,
+    level: u8,
+) -> hdf5::Result<()> {
+    let ds = g
+        .new_dataset::<u8>()
+        .shape((n, s, s, 3))
+        .chunk((cf.min(n), s, s, 3))
+        .deflate(level)
+        .create(name)?;
     let frame = s * s * 3;
     let chunk_bytes = cf.min(n) * frame;
     let chunks: Vec<Vec<u8>> = (0..n.div_ceil(cf))
@@ -218,7 +279,9 @@ fn write_gzip_chunked(g: &hdf5::Group, name: &str, px: &[u8], n: usize, s: usize
             let mut buf = vec![0u8; chunk_bytes];
             let src = &px[k * cf * frame..((k + 1) * cf).min(n) * frame];
             buf[..src.len()].copy_from_slice(src);
-            let mut c = libdeflater::Compressor::new(libdeflater::CompressionLvl::new(level as i32).unwrap_or_default());
+            let mut c = libdeflater::Compressor::new(
+                libdeflater::CompressionLvl::new(level as i32).unwrap_or_default(),
+            );
             let mut out = vec![0u8; c.zlib_compress_bound(buf.len())];
             let m = c.zlib_compress(&buf, &mut out).expect("bound is enough");
             out.truncate(m);
@@ -229,10 +292,19 @@ fn write_gzip_chunked(g: &hdf5::Group, name: &str, px: &[u8], n: usize, s: usize
         let offset: [u64; 4] = [(k * cf) as u64, 0, 0, 0];
         let rc = hdf5::sync::sync(|| unsafe {
             // SAFETY: offset has the dataset's rank; c holds c.len() bytes.
-            H5Dwrite_chunk(ds.id(), H5P_DEFAULT, 0, offset.as_ptr(), c.len(), c.as_ptr().cast())
+            H5Dwrite_chunk(
+                ds.id(),
+                H5P_DEFAULT,
+                0,
+                offset.as_ptr(),
+                c.len(),
+                c.as_ptr().cast(),
+            )
         });
         if rc < 0 {
-            return Err(hdf5::Error::from(format!("H5Dwrite_chunk failed for {name} chunk {k}")));
+            return Err(hdf5::Error::from(format!(
+                "H5Dwrite_chunk failed for {name} chunk {k}"
+            )));
         }
     }
     Ok(())

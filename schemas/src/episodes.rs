@@ -64,7 +64,9 @@ pub fn episodes_schema() -> SchemaRef {
 /// Writes the episode table to `root/episodes.parquet` (fsynced) and returns its file entry.
 pub fn write_episodes(root: &Path, eps: &[EpisodeRecord]) -> Result<FileEntry> {
     let i64s = |f: &dyn Fn(&EpisodeRecord) -> u64| -> ArrayRef {
-        Arc::new(Int64Array::from_iter_values(eps.iter().map(|e| f(e) as i64)))
+        Arc::new(Int64Array::from_iter_values(
+            eps.iter().map(|e| f(e) as i64),
+        ))
     };
     let mut splits = ListBuilder::new(StringBuilder::new());
     for e in eps {
@@ -77,14 +79,22 @@ pub fn write_episodes(root: &Path, eps: &[EpisodeRecord]) -> Result<FileEntry> {
         episodes_schema(),
         vec![
             i64s(&|e| e.episode_index),
-            Arc::new(StringArray::from_iter_values(eps.iter().map(|e| e.source_name.as_str()))),
+            Arc::new(StringArray::from_iter_values(
+                eps.iter().map(|e| e.source_name.as_str()),
+            )),
             i64s(&|e| e.length),
             i64s(&|e| e.from_row),
             i64s(&|e| e.to_row),
-            Arc::new(Int32Array::from_iter_values(eps.iter().map(|e| e.part as i32))),
-            Arc::new(Int32Array::from_iter_values(eps.iter().map(|e| e.row_group as i32))),
+            Arc::new(Int32Array::from_iter_values(
+                eps.iter().map(|e| e.part as i32),
+            )),
+            Arc::new(Int32Array::from_iter_values(
+                eps.iter().map(|e| e.row_group as i32),
+            )),
             Arc::new(splits.finish()),
-            Arc::new(StringArray::from_iter_values(eps.iter().map(|e| e.metadata.as_str()))),
+            Arc::new(StringArray::from_iter_values(
+                eps.iter().map(|e| e.metadata.as_str()),
+            )),
         ],
     )?;
     let path = root.join(EPISODES_FILE);
@@ -97,29 +107,56 @@ pub fn write_episodes(root: &Path, eps: &[EpisodeRecord]) -> Result<FileEntry> {
     w.write(&batch)?;
     let (file, blake3, bytes) = w.into_inner()?.finish();
     file.sync_all().map_err(|e| Error::io(&path, e))?;
-    Ok(FileEntry { path: EPISODES_FILE.into(), bytes, blake3 })
+    Ok(FileEntry {
+        path: EPISODES_FILE.into(),
+        bytes,
+        blake3,
+    })
 }
 
 /// Reads `root/episodes.parquet`.
 pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRecord>> {
     let path = root.join(EPISODES_FILE);
     let file = File::open(&path).map_err(|e| Error::io(&path, e))?;
-    let bad = |what: &str| Error::Corrupt { file: EPISODES_FILE.into(), what: what.to_string() };
+    let bad = |what: &str| Error::Corrupt {
+        file: EPISODES_FILE.into(),
+        what: what.to_string(),
+    };
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)?.build()?;
     let mut out = Vec::new();
     for batch in reader {
         let b = batch?;
-        let col = |name: &str| b.column_by_name(name).ok_or_else(|| bad(&format!("no column {name:?}")));
+        let col = |name: &str| {
+            b.column_by_name(name)
+                .ok_or_else(|| bad(&format!("no column {name:?}")))
+        };
         let i64c = |name: &str| -> Result<Int64Array> {
-            col(name)?.as_any().downcast_ref::<Int64Array>().cloned().ok_or_else(|| bad(&format!("{name} is not int64")))
+            col(name)?
+                .as_any()
+                .downcast_ref::<Int64Array>()
+                .cloned()
+                .ok_or_else(|| bad(&format!("{name} is not int64")))
         };
         let i32c = |name: &str| -> Result<Int32Array> {
-            col(name)?.as_any().downcast_ref::<Int32Array>().cloned().ok_or_else(|| bad(&format!("{name} is not int32")))
+            col(name)?
+                .as_any()
+                .downcast_ref::<Int32Array>()
+                .cloned()
+                .ok_or_else(|| bad(&format!("{name} is not int32")))
         };
         let strc = |name: &str| -> Result<StringArray> {
-            col(name)?.as_any().downcast_ref::<StringArray>().cloned().ok_or_else(|| bad(&format!("{name} is not utf8")))
+            col(name)?
+                .as_any()
+                .downcast_ref::<StringArray>()
+                .cloned()
+                .ok_or_else(|| bad(&format!("{name} is not utf8")))
         };
-        let (idx, len, from, to) = (i64c("episode_index")?, i64c("length")?, i64c("from_row")?, i64c("to_row")?);
+        let (idx, len, from, to) = (
+            i64c("episode_index")?,
+            i64c("length")?,
+            i64c("from_row")?,
+            i64c("to_row")?,
+        );
         let (part, rg) = (i32c("part")?, i32c("row_group")?);
         let (name, meta) = (strc("source_name")?, strc("metadata")?);
         let splits = col("splits")?
@@ -129,7 +166,10 @@ pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRecord>> {
             .ok_or_else(|| bad("splits is not a list"))?;
         for r in 0..b.num_rows() {
             let sv = splits.value(r);
-            let sv = sv.as_any().downcast_ref::<StringArray>().ok_or_else(|| bad("splits items are not utf8"))?;
+            let sv = sv
+                .as_any()
+                .downcast_ref::<StringArray>()
+                .ok_or_else(|| bad("splits items are not utf8"))?;
             out.push(EpisodeRecord {
                 episode_index: idx.value(r) as u64,
                 source_name: name.value(r).to_string(),

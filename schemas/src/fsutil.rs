@@ -23,12 +23,20 @@ pub struct HashingWriter<W> {
 impl<W: Write> HashingWriter<W> {
     /// Wraps `inner`.
     pub fn new(inner: W) -> Self {
-        HashingWriter { inner, hasher: blake3::Hasher::new(), bytes: 0 }
+        HashingWriter {
+            inner,
+            hasher: blake3::Hasher::new(),
+            bytes: 0,
+        }
     }
 
     /// The inner writer, the hex blake3 and the byte count.
     pub fn finish(self) -> (W, String, u64) {
-        (self.inner, self.hasher.finalize().to_hex().to_string(), self.bytes)
+        (
+            self.inner,
+            self.hasher.finalize().to_hex().to_string(),
+            self.bytes,
+        )
     }
 }
 
@@ -159,7 +167,13 @@ pub fn swap_into_place(src: &Path, dst: &Path) -> io::Result<()> {
         let b = CString::new(dst.as_os_str().as_bytes())?;
         // SAFETY: both are valid NUL-terminated paths; the syscall only reads them.
         let rc = unsafe {
-            libc::renameat2(libc::AT_FDCWD, a.as_ptr(), libc::AT_FDCWD, b.as_ptr(), libc::RENAME_EXCHANGE)
+            libc::renameat2(
+                libc::AT_FDCWD,
+                a.as_ptr(),
+                libc::AT_FDCWD,
+                b.as_ptr(),
+                libc::RENAME_EXCHANGE,
+            )
         };
         if rc == 0 {
             fs::remove_dir_all(src)?;

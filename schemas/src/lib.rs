@@ -38,7 +38,9 @@ pub use reader::Store;
 pub use stats::{FeatureStats, StatsBuilder, StoreStats};
 pub use validate::{validate, Problem, ValidationReport};
 pub use values::{EpisodeData, Values};
-pub use writer::{DatasetMeta, EpisodeInfo, PartOutput, PartWriter, StoreWriter, WriteMode, WriterOptions};
+pub use writer::{
+    DatasetMeta, EpisodeInfo, PartOutput, PartWriter, StoreWriter, WriteMode, WriterOptions,
+};
 
 /// Errors of the store.
 #[derive(Debug, thiserror::Error)]
@@ -100,7 +102,10 @@ pub enum Error {
 impl Error {
     /// An I/O error on `path`.
     pub fn io(path: &Path, source: std::io::Error) -> Self {
-        Error::Io { path: path.to_path_buf(), source }
+        Error::Io {
+            path: path.to_path_buf(),
+            source,
+        }
     }
 }
 

@@ -150,7 +150,11 @@ mod tests {
 
     #[test]
     fn content_hash_ignores_order_and_stats() {
-        let f = |p: &str, h: &str| FileEntry { path: p.into(), bytes: 1, blake3: h.into() };
+        let f = |p: &str, h: &str| FileEntry {
+            path: p.into(),
+            bytes: 1,
+            blake3: h.into(),
+        };
         let a = content_hash(&[f("b", "2"), f("a", "1"), f(STATS_FILE, "x")]);
         let b = content_hash(&[f("a", "1"), f("b", "2")]);
         assert_eq!(a, b);

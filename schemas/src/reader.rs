@@ -30,7 +30,10 @@ impl Store {
     /// manifest.
     pub fn open(root: &Path) -> Result<Store> {
         if !root.is_dir() {
-            return Err(Error::NotAStore { path: root.to_path_buf(), why: "no such directory".into() });
+            return Err(Error::NotAStore {
+                path: root.to_path_buf(),
+                why: "no such directory".into(),
+            });
         }
         let mpath = root.join(MANIFEST_FILE);
         let bytes = std::fs::read(&mpath).map_err(|e| match e.kind() {
@@ -40,15 +43,23 @@ impl Store {
             },
             _ => Error::io(&mpath, e),
         })?;
-        let manifest: Manifest = serde_json::from_slice(&bytes)
-            .map_err(|e| Error::Corrupt { file: MANIFEST_FILE.into(), what: e.to_string() })?;
+        let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|e| Error::Corrupt {
+            file: MANIFEST_FILE.into(),
+            what: e.to_string(),
+        })?;
         if manifest.format != STORE_FORMAT {
-            return Err(Error::NotAStore { path: root.to_path_buf(), why: format!("manifest format is {:?}", manifest.format) });
+            return Err(Error::NotAStore {
+                path: root.to_path_buf(),
+                why: format!("manifest format is {:?}", manifest.format),
+            });
         }
         if manifest.format_version > STORE_FORMAT_VERSION {
             return Err(Error::Corrupt {
                 file: MANIFEST_FILE.into(),
-                what: format!("format version {} is newer than this ptpdata reads ({STORE_FORMAT_VERSION})", manifest.format_version),
+                what: format!(
+                    "format version {} is newer than this ptpdata reads ({STORE_FORMAT_VERSION})",
+                    manifest.format_version
+                ),
             });
         }
         let episodes = read_episodes(root)?;
@@ -63,7 +74,12 @@ impl Store {
             offset_in_group.push(off);
             off += e.length as usize;
         }
-        Ok(Store { root: root.to_path_buf(), manifest, episodes, offset_in_group })
+        Ok(Store {
+            root: root.to_path_buf(),
+            manifest,
+            episodes,
+            offset_in_group,
+        })
     }
 
     /// The store directory.
@@ -83,26 +99,38 @@ impl Store {
 
     /// The feature named `name`, with its column position among the features.
     pub fn feature(&self, name: &str) -> Option<(usize, &Feature)> {
-        self.manifest.features.iter().enumerate().find(|(_, f)| f.name == name)
+        self.manifest
+            .features
+            .iter()
+            .enumerate()
+            .find(|(_, f)| f.name == name)
     }
 
     /// Reads `stats.json`.
     pub fn stats(&self) -> Result<StoreStats> {
         let p = self.root.join(STATS_FILE);
         let b = std::fs::read(&p).map_err(|e| Error::io(&p, e))?;
-        serde_json::from_slice(&b).map_err(|e| Error::Corrupt { file: STATS_FILE.into(), what: e.to_string() })
+        serde_json::from_slice(&b).map_err(|e| Error::Corrupt {
+            file: STATS_FILE.into(),
+            what: e.to_string(),
+        })
     }
 
     /// Bytes of all files listed in the manifest, plus the manifest.
     pub fn size_on_disk(&self) -> u64 {
-        let m = std::fs::metadata(self.root.join(MANIFEST_FILE)).map(|m| m.len()).unwrap_or(0);
+        let m = std::fs::metadata(self.root.join(MANIFEST_FILE))
+            .map(|m| m.len())
+            .unwrap_or(0);
         self.manifest.files.iter().map(|f| f.bytes).sum::<u64>() + m
     }
 
     /// Reads all frames of episode `index` (columns `episode_index, frame_index, timestamp`,
     /// then the features). Touches one row group of one part.
     pub fn read_episode(&self, index: usize) -> Result<RecordBatch> {
-        let e = self.episodes.get(index).ok_or(Error::NoSuchEpisode(index as u64))?;
+        let e = self
+            .episodes
+            .get(index)
+            .ok_or(Error::NoSuchEpisode(index as u64))?;
         let rel = part_path(e.part as usize);
         let path = self.root.join(&rel);
         let file = File::open(&path).map_err(|err| Error::io(&path, err))?;
@@ -111,18 +139,31 @@ impl Store {
             .with_batch_size(usize::MAX >> 1)
             .build()?;
         let batches: Vec<RecordBatch> = reader.collect::<std::result::Result<_, _>>()?;
-        let schema = batches.first().map(|b| b.schema()).ok_or_else(|| Error::Corrupt { file: rel.clone(), what: format!("row group {} is empty", e.row_group) })?;
+        let schema = batches
+            .first()
+            .map(|b| b.schema())
+            .ok_or_else(|| Error::Corrupt {
+                file: rel.clone(),
+                what: format!("row group {} is empty", e.row_group),
+            })?;
         let all = arrow_select_concat(&schema, &batches)?;
         let off = self.offset_in_group[index];
         if off + e.length as usize > all.num_rows() {
-            return Err(Error::Corrupt { file: rel, what: format!("row group {} is shorter than episode {index}", e.row_group) });
+            return Err(Error::Corrupt {
+                file: rel,
+                what: format!("row group {} is shorter than episode {index}", e.row_group),
+            });
         }
         Ok(all.slice(off, e.length as usize))
     }
 
     /// Calls `f(feature_position, values)` for every batch of the selected features over the
     /// whole store, in row order. Reads only those columns.
-    pub fn for_each_column_values(&self, features: &[usize], mut f: impl FnMut(usize, &Values)) -> Result<()> {
+    pub fn for_each_column_values(
+        &self,
+        features: &[usize],
+        mut f: impl FnMut(usize, &Values),
+    ) -> Result<()> {
         if features.is_empty() {
             return Ok(());
         }
@@ -134,16 +175,20 @@ impl Store {
             let b = ParquetRecordBatchReaderBuilder::try_new(file)?;
             let mask = ProjectionMask::columns(
                 b.parquet_schema(),
-                features.iter().map(|&i| self.manifest.features[i].name.as_str()),
+                features
+                    .iter()
+                    .map(|&i| self.manifest.features[i].name.as_str()),
             );
             for batch in b.with_projection(mask).build()? {
                 let batch = batch?;
                 for &i in features {
                     let feat = &self.manifest.features[i];
-                    let col = batch.column_by_name(&feat.name).ok_or_else(|| Error::Corrupt {
-                        file: part_path(p as usize),
-                        what: format!("no column {:?}", feat.name),
-                    })?;
+                    let col = batch
+                        .column_by_name(&feat.name)
+                        .ok_or_else(|| Error::Corrupt {
+                            file: part_path(p as usize),
+                            what: format!("no column {:?}", feat.name),
+                        })?;
                     f(i, &values_from_arrow(feat, col)?);
                 }
             }
@@ -152,7 +197,10 @@ impl Store {
     }
 }
 
-fn arrow_select_concat(schema: &arrow_schema::SchemaRef, batches: &[RecordBatch]) -> Result<RecordBatch> {
+fn arrow_select_concat(
+    schema: &arrow_schema::SchemaRef,
+    batches: &[RecordBatch],
+) -> Result<RecordBatch> {
     if batches.len() == 1 {
         return Ok(batches[0].clone());
     }
@@ -163,12 +211,22 @@ fn arrow_select_concat(schema: &arrow_schema::SchemaRef, batches: &[RecordBatch]
 pub fn values_from_arrow(feature: &Feature, col: &ArrayRef) -> Result<Values> {
     use arrow_array::cast::AsArray;
     use arrow_array::types::*;
-    let wrong = || Error::Schema(format!("column {:?} is {}, expected {}", feature.name, col.data_type(), feature.arrow_type()));
+    let wrong = || {
+        Error::Schema(format!(
+            "column {:?} is {}, expected {}",
+            feature.name,
+            col.data_type(),
+            feature.arrow_type()
+        ))
+    };
     if col.data_type() != &feature.arrow_type() {
         return Err(wrong());
     }
     if feature.is_image() {
-        let a = col.as_any().downcast_ref::<FixedSizeBinaryArray>().ok_or_else(wrong)?;
+        let a = col
+            .as_any()
+            .downcast_ref::<FixedSizeBinaryArray>()
+            .ok_or_else(wrong)?;
         let start = a.offset() * a.value_length() as usize;
         let bytes = &a.value_data()[start..start + a.len() * a.value_length() as usize];
         return Ok(Values::Uint8(bytes.to_vec()));
@@ -176,12 +234,20 @@ pub fn values_from_arrow(feature: &Feature, col: &ArrayRef) -> Result<Values> {
     let flat: ArrayRef = if feature.shape.is_empty() {
         col.clone()
     } else {
-        let l = col.as_any().downcast_ref::<FixedSizeListArray>().ok_or_else(wrong)?;
+        let l = col
+            .as_any()
+            .downcast_ref::<FixedSizeListArray>()
+            .ok_or_else(wrong)?;
         let n = l.value_length() as usize;
         l.values().slice(l.offset() * n, l.len() * n)
     };
     Ok(match feature.dtype {
-        DType::Bool => Values::Bool(flat.as_boolean().iter().map(|v| v.unwrap_or(false)).collect()),
+        DType::Bool => Values::Bool(
+            flat.as_boolean()
+                .iter()
+                .map(|v| v.unwrap_or(false))
+                .collect(),
+        ),
         DType::Uint8 => Values::Uint8(flat.as_primitive::<UInt8Type>().values().to_vec()),
         DType::Int8 => Values::Int8(flat.as_primitive::<Int8Type>().values().to_vec()),
         DType::Uint16 => Values::Uint16(flat.as_primitive::<UInt16Type>().values().to_vec()),

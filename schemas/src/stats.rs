@@ -33,15 +33,31 @@ pub const QUANTILES: [f64; 5] = [0.01, 0.10, 0.50, 0.90, 0.99];
 pub struct FeatureStats {
     /// Frames covered.
     pub count: u64,
+    #[serde(deserialize_with = "nan_vec")]
     pub min: Vec<f64>,
+    #[serde(deserialize_with = "nan_vec")]
     pub max: Vec<f64>,
+    #[serde(deserialize_with = "nan_vec")]
     pub mean: Vec<f64>,
+    #[serde(deserialize_with = "nan_vec")]
     pub std: Vec<f64>,
+    #[serde(deserialize_with = "nan_vec")]
     pub q01: Vec<f64>,
+    #[serde(deserialize_with = "nan_vec")]
     pub q10: Vec<f64>,
+    #[serde(deserialize_with = "nan_vec")]
     pub q50: Vec<f64>,
+    #[serde(deserialize_with = "nan_vec")]
     pub q90: Vec<f64>,
+    #[serde(deserialize_with = "nan_vec")]
     pub q99: Vec<f64>,
+}
+
+/// JSON has no NaN: serde_json writes it as `null` (a feature holding NaN with
+/// `--allow-nonfinite`), and this reads `null` back as NaN.
+fn nan_vec<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+    let v: Vec<Option<f64>> = Deserialize::deserialize(d)?;
+    Ok(v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect())
 }
 
 /// Per-episode statistics.
@@ -113,7 +129,13 @@ struct Moments {
 }
 
 impl Moments {
-    const EMPTY: Moments = Moments { n: 0, min: f64::INFINITY, max: f64::NEG_INFINITY, mean: 0.0, m2: 0.0 };
+    const EMPTY: Moments = Moments {
+        n: 0,
+        min: f64::INFINITY,
+        max: f64::NEG_INFINITY,
+        mean: 0.0,
+        m2: 0.0,
+    };
 
     /// Chan et al.'s parallel combination.
     fn merge(&mut self, o: &Moments) {
@@ -214,22 +236,41 @@ impl StatsBuilder {
             .map(|f| Accum {
                 moments: vec![Moments::EMPTY; dims_of(f)],
                 hist: f.is_image().then(|| vec![vec![0u64; 256]; f.shape[2]]),
-                sketch: if f.is_image() { Vec::new() } else { vec![Sketch::default(); dims_of(f)] },
+                sketch: if f.is_image() {
+                    Vec::new()
+                } else {
+                    vec![Sketch::default(); dims_of(f)]
+                },
             })
             .collect();
-        StatsBuilder { features: features.to_vec(), accums, episodes: Vec::new() }
+        StatsBuilder {
+            features: features.to_vec(),
+            accums,
+            episodes: Vec::new(),
+        }
     }
 
     /// Computes the exact statistics of one episode and folds them into the global ones.
     pub fn add_episode(&mut self, episode_index: u64, data: &EpisodeData) {
         let mut per = BTreeMap::new();
-        for ((f, acc), col) in self.features.iter().zip(&mut self.accums).zip(&data.columns) {
+        for ((f, acc), col) in self
+            .features
+            .iter()
+            .zip(&mut self.accums)
+            .zip(&data.columns)
+        {
             let st = if f.is_image() {
                 let Values::Uint8(px) = col else { continue };
                 let c = f.shape[2];
                 let mut hist = vec![vec![0u64; 256]; c];
                 count_channels(px, c, &mut hist);
-                for (g, h) in acc.hist.as_mut().expect("image accum").iter_mut().zip(&hist) {
+                for (g, h) in acc
+                    .hist
+                    .as_mut()
+                    .expect("image accum")
+                    .iter_mut()
+                    .zip(&hist)
+                {
                     for (a, b) in g.iter_mut().zip(h) {
                         *a += *b;
                     }
@@ -258,7 +299,10 @@ impl StatsBuilder {
             }
             per.insert(f.name.clone(), st);
         }
-        self.episodes.push(EpisodeStats { episode_index, features: per });
+        self.episodes.push(EpisodeStats {
+            episode_index,
+            features: per,
+        });
     }
 
     /// Appends `other`'s episodes after this builder's and merges the global accumulators.
@@ -403,7 +447,11 @@ fn stats_from_hist(hist: &[Vec<u64>], frames: u64) -> FeatureStats {
         let mut m = Moments::EMPTY;
         m.n = n;
         if n > 0 {
-            let sum: f64 = h.iter().enumerate().map(|(b, &c)| b as f64 * SCALE * c as f64).sum();
+            let sum: f64 = h
+                .iter()
+                .enumerate()
+                .map(|(b, &c)| b as f64 * SCALE * c as f64)
+                .sum();
             m.mean = sum / n as f64;
             m.m2 = h
                 .iter()
@@ -461,7 +509,12 @@ mod tests {
     use crate::feature::{DType, FeatureKind};
 
     fn feat(name: &str, dtype: DType, shape: Vec<usize>, kind: FeatureKind) -> Feature {
-        Feature { name: name.into(), dtype, shape, kind }
+        Feature {
+            name: name.into(),
+            dtype,
+            shape,
+            kind,
+        }
     }
 
     #[test]
@@ -511,7 +564,10 @@ mod tests {
         let img = &st.features["img"];
         assert_eq!(img.count, 4);
         // channel 0 holds pixels 0,3,6,..,15 and 100,103
-        let ch0: Vec<f64> = [0, 3, 6, 9, 12, 15, 100, 103].iter().map(|&v| v as f64 / 255.0).collect();
+        let ch0: Vec<f64> = [0, 3, 6, 9, 12, 15, 100, 103]
+            .iter()
+            .map(|&v| v as f64 / 255.0)
+            .collect();
         let m0 = ch0.iter().sum::<f64>() / 8.0;
         assert!((img.mean[0] - m0).abs() < 1e-12);
         assert_eq!(img.max[0], 103.0 / 255.0);

@@ -63,7 +63,11 @@ pub fn validate(store: &Store) -> ValidationReport {
     let mut r = ValidationReport::default();
     let m = store.manifest();
     let root = store.root();
-    let p = |file: &str, loc: Option<String>, msg: String| Problem { file: file.to_string(), location: loc, message: msg };
+    let p = |file: &str, loc: Option<String>, msg: String| Problem {
+        file: file.to_string(),
+        location: loc,
+        message: msg,
+    };
 
     // 1. files, sizes, hashes, content hash
     for f in &m.files {
@@ -71,23 +75,38 @@ pub fn validate(store: &Store) -> ValidationReport {
             Ok((h, n)) => {
                 r.files_checked += 1;
                 if n != f.bytes {
-                    r.problems.push(p(&f.path, None, format!("size is {n} bytes, manifest says {}", f.bytes)));
+                    r.problems.push(p(
+                        &f.path,
+                        None,
+                        format!("size is {n} bytes, manifest says {}", f.bytes),
+                    ));
                 } else if h != f.blake3 {
-                    r.problems.push(p(&f.path, None, format!("blake3 is {h}, manifest says {}", f.blake3)));
+                    r.problems.push(p(
+                        &f.path,
+                        None,
+                        format!("blake3 is {h}, manifest says {}", f.blake3),
+                    ));
                 }
             }
-            Err(e) => r.problems.push(p(&f.path, None, format!("cannot read: {e}"))),
+            Err(e) => r
+                .problems
+                .push(p(&f.path, None, format!("cannot read: {e}"))),
         }
     }
     if content_hash(&m.files) != m.content_hash {
-        r.problems.push(p("manifest.json", Some("content_hash".into()), "content hash does not match the file list".into()));
+        r.problems.push(p(
+            "manifest.json",
+            Some("content_hash".into()),
+            "content hash does not match the file list".into(),
+        ));
     }
     let listed: BTreeSet<&str> = m.files.iter().map(|f| f.path.as_str()).collect();
     if let Ok(rd) = std::fs::read_dir(root.join(FRAMES_DIR)) {
         for e in rd.flatten() {
             let rel = format!("{FRAMES_DIR}/{}", e.file_name().to_string_lossy());
             if !listed.contains(rel.as_str()) {
-                r.problems.push(p(&rel, None, "file is not listed in the manifest".into()));
+                r.problems
+                    .push(p(&rel, None, "file is not listed in the manifest".into()));
             }
         }
     }
@@ -98,18 +117,42 @@ pub fn validate(store: &Store) -> ValidationReport {
     for (i, e) in eps.iter().enumerate() {
         let loc = Some(format!("episode {i} ({})", e.source_name));
         if e.episode_index != i as u64 {
-            r.problems.push(p("episodes.parquet", loc.clone(), format!("episode_index is {}, expected {i}", e.episode_index)));
+            r.problems.push(p(
+                "episodes.parquet",
+                loc.clone(),
+                format!("episode_index is {}, expected {i}", e.episode_index),
+            ));
         }
         if e.from_row != row || e.to_row != e.from_row + e.length {
-            r.problems.push(p("episodes.parquet", loc.clone(), format!("rows {}..{} for length {}, expected {row}..{}", e.from_row, e.to_row, e.length, row + e.length)));
+            r.problems.push(p(
+                "episodes.parquet",
+                loc.clone(),
+                format!(
+                    "rows {}..{} for length {}, expected {row}..{}",
+                    e.from_row,
+                    e.to_row,
+                    e.length,
+                    row + e.length
+                ),
+            ));
         }
         if e.length == 0 {
-            r.problems.push(p("episodes.parquet", loc, "episode has no frames".into()));
+            r.problems
+                .push(p("episodes.parquet", loc, "episode has no frames".into()));
         }
         row = e.from_row.max(row) + e.length;
     }
     if eps.len() as u64 != m.num_episodes || row != m.num_frames {
-        r.problems.push(p("episodes.parquet", None, format!("{} episodes / {row} frames, manifest says {} / {}", eps.len(), m.num_episodes, m.num_frames)));
+        r.problems.push(p(
+            "episodes.parquet",
+            None,
+            format!(
+                "{} episodes / {row} frames, manifest says {} / {}",
+                eps.len(),
+                m.num_episodes,
+                m.num_frames
+            ),
+        ));
     }
 
     // 3. frame parts
@@ -128,18 +171,34 @@ pub fn validate(store: &Store) -> ValidationReport {
         let builder = match ParquetRecordBatchReaderBuilder::try_new(file) {
             Ok(b) => b,
             Err(e) => {
-                r.problems.push(p(&rel, None, format!("not a readable parquet file: {e}")));
+                r.problems
+                    .push(p(&rel, None, format!("not a readable parquet file: {e}")));
                 continue;
             }
         };
-        let got: Vec<_> = builder.schema().fields().iter().map(|f| (f.name().clone(), f.data_type().clone())).collect();
-        let want: Vec<_> = expected_schema.fields().iter().map(|f| (f.name().clone(), f.data_type().clone())).collect();
+        let got: Vec<_> = builder
+            .schema()
+            .fields()
+            .iter()
+            .map(|f| (f.name().clone(), f.data_type().clone()))
+            .collect();
+        let want: Vec<_> = expected_schema
+            .fields()
+            .iter()
+            .map(|f| (f.name().clone(), f.data_type().clone()))
+            .collect();
         if got != want {
-            r.problems.push(p(&rel, None, format!("schema {got:?} differs from the manifest's features {want:?}")));
+            r.problems.push(p(
+                &rel,
+                None,
+                format!("schema {got:?} differs from the manifest's features {want:?}"),
+            ));
             continue;
         }
         let groups = builder.metadata().num_row_groups();
-        let row_group_rows: Vec<i64> = (0..groups).map(|g| builder.metadata().row_group(g).num_rows()).collect();
+        let row_group_rows: Vec<i64> = (0..groups)
+            .map(|g| builder.metadata().row_group(g).num_rows())
+            .collect();
         let reader = match builder.with_batch_size(8192).build() {
             Ok(rd) => rd,
             Err(e) => {
@@ -148,13 +207,24 @@ pub fn validate(store: &Store) -> ValidationReport {
             }
         };
         // Expected sequence of (episode, length, row_group) in this part.
-        let mine: Vec<(usize, &crate::episodes::EpisodeRecord)> = eps.iter().enumerate().filter(|(_, e)| e.part == part).collect();
+        let mine: Vec<(usize, &crate::episodes::EpisodeRecord)> = eps
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| e.part == part)
+            .collect();
         let mut group_rows = vec![0i64; groups];
         for (_, e) in &mine {
             if let Some(g) = group_rows.get_mut(e.row_group as usize) {
                 *g += e.length as i64;
             } else {
-                r.problems.push(p(&rel, Some(format!("episode {}", e.episode_index)), format!("row group {} does not exist ({groups} in file)", e.row_group)));
+                r.problems.push(p(
+                    &rel,
+                    Some(format!("episode {}", e.episode_index)),
+                    format!(
+                        "row group {} does not exist ({groups} in file)",
+                        e.row_group
+                    ),
+                ));
             }
         }
         if group_rows != row_group_rows {
@@ -170,9 +240,19 @@ pub fn validate(store: &Store) -> ValidationReport {
                     break;
                 }
             };
-            let epi = batch.column(0).as_any().downcast_ref::<Int64Array>().cloned();
-            let fri = batch.column(1).as_any().downcast_ref::<Int64Array>().cloned();
-            let (Some(epi), Some(fri)) = (epi, fri) else { break };
+            let epi = batch
+                .column(0)
+                .as_any()
+                .downcast_ref::<Int64Array>()
+                .cloned();
+            let fri = batch
+                .column(1)
+                .as_any()
+                .downcast_ref::<Int64Array>()
+                .cloned();
+            let (Some(epi), Some(fri)) = (epi, fri) else {
+                break;
+            };
             let mut first_row_ep = Vec::with_capacity(batch.num_rows());
             for row in 0..batch.num_rows() {
                 while k < mine.len() && frame >= mine[k].1.length {
@@ -181,13 +261,19 @@ pub fn validate(store: &Store) -> ValidationReport {
                 }
                 let Some((_, e)) = mine.get(k) else {
                     if !reported_order {
-                        r.problems.push(p(&rel, None, "more rows than the episode table lists".into()));
+                        r.problems.push(p(
+                            &rel,
+                            None,
+                            "more rows than the episode table lists".into(),
+                        ));
                         reported_order = true;
                     }
                     break;
                 };
                 first_row_ep.push((e.episode_index, frame));
-                if !reported_order && (epi.value(row) as u64 != e.episode_index || fri.value(row) as u64 != frame) {
+                if !reported_order
+                    && (epi.value(row) as u64 != e.episode_index || fri.value(row) as u64 != frame)
+                {
                     r.problems.push(p(
                         &rel,
                         Some(format!("episode {} frame {frame}", e.episode_index)),
@@ -202,11 +288,17 @@ pub fn validate(store: &Store) -> ValidationReport {
                 if !feat.dtype.is_float() {
                     continue;
                 }
-                let Ok(v) = values_from_arrow(feat, batch.column(3 + fi)) else { continue };
+                let Ok(v) = values_from_arrow(feat, batch.column(3 + fi)) else {
+                    continue;
+                };
                 if let Some(at) = v.first_nonfinite() {
                     let row = at / feat.elements().max(1);
                     let (ep, fr) = first_row_ep.get(row).copied().unwrap_or((u64::MAX, 0));
-                    let prob = p(&rel, Some(format!("episode {ep} frame {fr} column {}", feat.name)), "NaN or Inf value".into());
+                    let prob = p(
+                        &rel,
+                        Some(format!("episode {ep} frame {fr} column {}", feat.name)),
+                        "NaN or Inf value".into(),
+                    );
                     if m.allow_nonfinite {
                         r.warnings.push(prob);
                     } else {
@@ -216,7 +308,11 @@ pub fn validate(store: &Store) -> ValidationReport {
             }
         }
         if k + 1 < mine.len() || (k < mine.len() && frame < mine[k].1.length) {
-            r.problems.push(p(&rel, None, "fewer rows than the episode table lists".into()));
+            r.problems.push(p(
+                &rel,
+                None,
+                "fewer rows than the episode table lists".into(),
+            ));
         }
     }
     r.episodes = eps.len() as u64;
@@ -226,11 +322,23 @@ pub fn validate(store: &Store) -> ValidationReport {
         Ok(s) => {
             for f in &m.features {
                 if !s.features.contains_key(&f.name) {
-                    r.problems.push(p("stats.json", None, format!("no statistics for feature {:?}", f.name)));
+                    r.problems.push(p(
+                        "stats.json",
+                        None,
+                        format!("no statistics for feature {:?}", f.name),
+                    ));
                 }
             }
             if s.episodes.len() != eps.len() {
-                r.problems.push(p("stats.json", None, format!("{} per-episode entries for {} episodes", s.episodes.len(), eps.len())));
+                r.problems.push(p(
+                    "stats.json",
+                    None,
+                    format!(
+                        "{} per-episode entries for {} episodes",
+                        s.episodes.len(),
+                        eps.len()
+                    ),
+                ));
             }
         }
         Err(e) => r.problems.push(p("stats.json", None, e.to_string())),

@@ -126,7 +126,9 @@ impl Values {
             )));
         }
         if feature.is_image() {
-            let Values::Uint8(v) = self else { unreachable!("checked dtype") };
+            let Values::Uint8(v) = self else {
+                unreachable!("checked dtype")
+            };
             let arr = FixedSizeBinaryArray::try_new(per_frame as i32, Buffer::from_vec(v), None)?;
             return Ok(Arc::new(arr));
         }
@@ -147,7 +149,12 @@ impl Values {
             return Ok(flat);
         }
         let item = Arc::new(Field::new("item", feature.dtype.arrow(), false));
-        Ok(Arc::new(FixedSizeListArray::try_new(item, per_frame as i32, flat, None)?))
+        Ok(Arc::new(FixedSizeListArray::try_new(
+            item,
+            per_frame as i32,
+            flat,
+            None,
+        )?))
     }
 }
 

@@ -100,7 +100,9 @@ pub struct DatasetMeta {
 /// dictionary encoding only where it pays (the index columns).
 pub(crate) fn writer_properties(features: &[Feature], zstd_level: i32) -> WriterProperties {
     let mut b = WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(zstd_level).unwrap_or_default()))
+        .set_compression(Compression::ZSTD(
+            ZstdLevel::try_new(zstd_level).unwrap_or_default(),
+        ))
         .set_statistics_enabled(EnabledStatistics::Page)
         .set_max_row_group_row_count(None)
         .set_max_row_group_bytes(None)
@@ -111,7 +113,10 @@ pub(crate) fn writer_properties(features: &[Feature], zstd_level: i32) -> Writer
     for f in features {
         if f.is_image() {
             // Min/max of whole images are meaningless; keep the page index (offsets) only.
-            b = b.set_column_statistics_enabled(ColumnPath::from(f.name.as_str()), EnabledStatistics::None);
+            b = b.set_column_statistics_enabled(
+                ColumnPath::from(f.name.as_str()),
+                EnabledStatistics::None,
+            );
         }
     }
     b.build()
@@ -126,8 +131,14 @@ pub fn frames_schema(features: &[Feature]) -> SchemaRef {
     ];
     fields.extend(features.iter().map(Feature::arrow_field));
     let meta = std::collections::HashMap::from([
-        (META_FORMAT_VERSION.to_string(), STORE_FORMAT_VERSION.to_string()),
-        (META_FEATURES.to_string(), serde_json::to_string(features).expect("features serialize")),
+        (
+            META_FORMAT_VERSION.to_string(),
+            STORE_FORMAT_VERSION.to_string(),
+        ),
+        (
+            META_FEATURES.to_string(),
+            serde_json::to_string(features).expect("features serialize"),
+        ),
     ]);
     Arc::new(Schema::new(fields).with_metadata(meta))
 }
@@ -151,13 +162,27 @@ pub struct StoreWriter {
 
 impl StoreWriter {
     /// Prepares a write of `features` to `target`.
-    pub fn create(target: &Path, features: Vec<Feature>, mode: WriteMode, options: WriterOptions) -> Result<Self> {
+    pub fn create(
+        target: &Path,
+        features: Vec<Feature>,
+        mode: WriteMode,
+        options: WriterOptions,
+    ) -> Result<Self> {
         let exists = target.exists();
         if exists && mode == WriteMode::CreateNew {
             return Err(Error::Exists(target.to_path_buf()));
         }
-        if exists && !target.join(MANIFEST_FILE).exists() && fs::read_dir(target).map(|mut d| d.next().is_some()).unwrap_or(true) {
-            return Err(Error::NotAStore { path: target.to_path_buf(), why: "it exists, is not empty, and has no manifest.json; refusing to replace it".into() });
+        if exists
+            && !target.join(MANIFEST_FILE).exists()
+            && fs::read_dir(target)
+                .map(|mut d| d.next().is_some())
+                .unwrap_or(true)
+        {
+            return Err(Error::NotAStore {
+                path: target.to_path_buf(),
+                why: "it exists, is not empty, and has no manifest.json; refusing to replace it"
+                    .into(),
+            });
         }
         let tmp = TempDir::beside(target).map_err(|e| Error::io(target, e))?;
         fs::create_dir(tmp.path().join(FRAMES_DIR)).map_err(|e| Error::io(tmp.path(), e))?;
@@ -180,11 +205,24 @@ impl StoreWriter {
             }
             let mut stats = StatsBuilder::new(&features);
             stats.seed_from(&old.stats()?);
-            let lowdim: Vec<usize> = (0..features.len()).filter(|&i| !features[i].is_image()).collect();
+            let lowdim: Vec<usize> = (0..features.len())
+                .filter(|&i| !features[i].is_image())
+                .collect();
             old.for_each_column_values(&lowdim, |i, v| stats.feed_values(i, v))?;
-            base = Some(Base { manifest: old.manifest().clone(), episodes: old.episodes().to_vec(), stats });
+            base = Some(Base {
+                manifest: old.manifest().clone(),
+                episodes: old.episodes().to_vec(),
+                stats,
+            });
         }
-        Ok(StoreWriter { target: target.to_path_buf(), tmp, mode, features, options, base })
+        Ok(StoreWriter {
+            target: target.to_path_buf(),
+            tmp,
+            mode,
+            features,
+            options,
+            base,
+        })
     }
 
     /// The features being written.
@@ -204,7 +242,13 @@ impl StoreWriter {
 
     /// Index of the first new frame part (after the existing ones when appending).
     pub fn first_part_index(&self) -> usize {
-        self.base.as_ref().map_or(0, |b| b.episodes.iter().map(|e| e.part as usize + 1).max().unwrap_or(0))
+        self.base.as_ref().map_or(0, |b| {
+            b.episodes
+                .iter()
+                .map(|e| e.part as usize + 1)
+                .max()
+                .unwrap_or(0)
+        })
     }
 
     /// A writer for frame part `index` (see [`StoreWriter::first_part_index`]).
@@ -219,10 +263,28 @@ impl StoreWriter {
         let root = self.tmp.path().to_path_buf();
         let (mut episodes, mut stats, mut files, mut sources, version) = match self.base {
             Some(b) => {
-                let files: Vec<FileEntry> = b.manifest.files.iter().filter(|f| f.path.starts_with(FRAMES_DIR)).cloned().collect();
-                (b.episodes, b.stats, files, b.manifest.sources, b.manifest.version + 1)
+                let files: Vec<FileEntry> = b
+                    .manifest
+                    .files
+                    .iter()
+                    .filter(|f| f.path.starts_with(FRAMES_DIR))
+                    .cloned()
+                    .collect();
+                (
+                    b.episodes,
+                    b.stats,
+                    files,
+                    b.manifest.sources,
+                    b.manifest.version + 1,
+                )
             }
-            None => (Vec::new(), StatsBuilder::new(&self.features), Vec::new(), Vec::new(), 1),
+            None => (
+                Vec::new(),
+                StatsBuilder::new(&self.features),
+                Vec::new(),
+                Vec::new(),
+                1,
+            ),
         };
         for p in parts {
             episodes.extend(p.episodes);
@@ -233,7 +295,10 @@ impl StoreWriter {
         let mut row = 0u64;
         for (i, e) in episodes.iter_mut().enumerate() {
             if e.episode_index != i as u64 {
-                return Err(Error::Schema(format!("episode indices are not contiguous: expected {i}, got {}", e.episode_index)));
+                return Err(Error::Schema(format!(
+                    "episode indices are not contiguous: expected {i}, got {}",
+                    e.episode_index
+                )));
             }
             e.from_row = row;
             row += e.length;
@@ -277,7 +342,8 @@ impl StoreWriter {
         };
         fsync_dir(&root.join(FRAMES_DIR)).map_err(|e| Error::io(&root, e))?;
         let mpath = root.join(MANIFEST_FILE);
-        write_synced(&mpath, &serde_json::to_vec_pretty(&manifest)?).map_err(|e| Error::io(&mpath, e))?;
+        write_synced(&mpath, &serde_json::to_vec_pretty(&manifest)?)
+            .map_err(|e| Error::io(&mpath, e))?;
         fsync_dir(&root).map_err(|e| Error::io(&root, e))?;
         let _ = self.mode;
         let tmp = self.tmp.keep();
@@ -290,7 +356,10 @@ impl StoreWriter {
 }
 
 fn describe(f: &[Feature]) -> String {
-    f.iter().map(|f| format!("{} {}{:?}", f.name, f.dtype, f.shape)).collect::<Vec<_>>().join(", ")
+    f.iter()
+        .map(|f| format!("{} {}{:?}", f.name, f.dtype, f.shape))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// What a finished part contributes to the commit.
@@ -335,16 +404,28 @@ pub struct PartWriter {
 }
 
 impl PartWriter {
-    fn create(root: &Path, index: usize, features: &[Feature], opts: &WriterOptions) -> Result<Self> {
+    fn create(
+        root: &Path,
+        index: usize,
+        features: &[Feature],
+        opts: &WriterOptions,
+    ) -> Result<Self> {
         let rel = part_path(index);
         let path = root.join(&rel);
         let file = File::create(&path).map_err(|e| Error::io(&path, e))?;
         let schema = frames_schema(features);
         let mut props = writer_properties(features, opts.zstd_level);
         props = WriterProperties::into_builder(props)
-            .set_key_value_metadata(Some(vec![KeyValue::new(META_FORMAT_VERSION.into(), STORE_FORMAT_VERSION.to_string())]))
+            .set_key_value_metadata(Some(vec![KeyValue::new(
+                META_FORMAT_VERSION.into(),
+                STORE_FORMAT_VERSION.to_string(),
+            )]))
             .build();
-        let writer = ArrowWriter::try_new(HashingWriter::new(BufWriter::with_capacity(1 << 20, file)), schema.clone(), Some(props))?;
+        let writer = ArrowWriter::try_new(
+            HashingWriter::new(BufWriter::with_capacity(1 << 20, file)),
+            schema.clone(),
+            Some(props),
+        )?;
         Ok(PartWriter {
             index,
             path,
@@ -363,7 +444,11 @@ impl PartWriter {
     /// Appends one episode: computes its statistics, writes its frames.
     pub fn write_episode(&mut self, info: EpisodeInfo, data: EpisodeData) -> Result<()> {
         if data.columns.len() != self.features.len() {
-            return Err(Error::Schema(format!("{} columns for {} features", data.columns.len(), self.features.len())));
+            return Err(Error::Schema(format!(
+                "{} columns for {} features",
+                data.columns.len(),
+                self.features.len()
+            )));
         }
         for (f, c) in self.features.iter().zip(&data.columns) {
             if c.len() != data.len * f.elements() {
@@ -416,11 +501,17 @@ impl PartWriter {
     /// Closes the file (footer, fsync) and hands over what the commit needs.
     pub fn finish(self) -> Result<PartOutput> {
         let (buf, blake3, bytes) = self.writer.into_inner()?.finish();
-        let file = buf.into_inner().map_err(|e| Error::io(&self.path, e.into_error()))?;
+        let file = buf
+            .into_inner()
+            .map_err(|e| Error::io(&self.path, e.into_error()))?;
         file.sync_all().map_err(|e| Error::io(&self.path, e))?;
         Ok(PartOutput {
             index: self.index,
-            file: FileEntry { path: self.rel, bytes, blake3 },
+            file: FileEntry {
+                path: self.rel,
+                bytes,
+                blake3,
+            },
             episodes: self.episodes,
             stats: self.stats,
         })

@@ -1,1 +1,9 @@
+//! End-to-end tests: the real `ptpdata` binary on real files (../shared/testdata) and on files
+//! written by h5py, checked by an independent h5py + pyarrow oracle (`py/check_store.py`).
+//!
+//! The Python side runs in the project venv made by `scripts/setup.sh` (`PTPDATA_PYTHON`).
 
+mod bad_input;
+mod robomimic;
+mod store_ops;
+mod util;

@@ -58,7 +58,11 @@ struct Run {
 /// Runs `cmd` to completion and returns wall time and the child's peak RSS (from `wait4`).
 fn timed(cmd: &mut Command) -> anyhow::Result<(Run, String)> {
     let t0 = Instant::now();
-    let child = cmd.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().with_context(|| format!("cannot start {cmd:?}"))?;
+    let child = cmd
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .with_context(|| format!("cannot start {cmd:?}"))?;
     let pid = child.id() as libc::pid_t;
     let mut status: libc::c_int = 0;
     // SAFETY: rusage is plain old data; wait4 fills it for our own child.
@@ -89,7 +93,13 @@ fn timed(cmd: &mut Command) -> anyhow::Result<(Run, String)> {
     if rc < 0 || !libc::WIFEXITED(status) || libc::WEXITSTATUS(status) != 0 {
         bail!("{cmd:?} failed: {err}");
     }
-    Ok((Run { seconds, peak_rss_bytes: usage.ru_maxrss as u64 * 1024 }, out))
+    Ok((
+        Run {
+            seconds,
+            peak_rss_bytes: usage.ru_maxrss as u64 * 1024,
+        },
+        out,
+    ))
 }
 
 fn median(mut v: Vec<Run>) -> Run {
@@ -122,21 +132,38 @@ impl IngestBench {
         if !self.python.exists() {
             bail!("{} not found: run scripts/setup.sh (it makes the project venv with h5py and pyarrow) or pass --python", self.python.display());
         }
-        std::fs::create_dir_all(&self.dir).with_context(|| format!("cannot create {}", self.dir.display()))?;
+        std::fs::create_dir_all(&self.dir)
+            .with_context(|| format!("cannot create {}", self.dir.display()))?;
         let frame_bytes = 2 * 84 * 84 * 3;
         let frames_wanted = (self.mib << 20) / frame_bytes;
         let episodes = (frames_wanted / 150).max(1);
-        let spec = SynthSpec { episodes, min_len: 120, max_len: 180, chunk_frames: 16, gzip: Some(4), seed: 7, ..SynthSpec::default() };
-        let src = self.dir.join(format!("robomimic-{}mib-gzip4.hdf5", self.mib));
+        let spec = SynthSpec {
+            episodes,
+            min_len: 120,
+            max_len: 180,
+            chunk_frames: 16,
+            gzip: Some(4),
+            seed: 7,
+            ..SynthSpec::default()
+        };
+        let src = self
+            .dir
+            .join(format!("robomimic-{}mib-gzip4.hdf5", self.mib));
         let marker = src.with_extension("done");
         if !marker.exists() {
-            eprintln!("generating {} ({episodes} demos, two 84x84 cameras, gzip 4 chunks of 16 frames) …", src.display());
+            eprintln!(
+                "generating {} ({episodes} demos, two 84x84 cameras, gzip 4 chunks of 16 frames) …",
+                src.display()
+            );
             let _ = std::fs::remove_file(&src);
-            write_robomimic(&src, &spec).with_context(|| format!("cannot write {}", src.display()))?;
+            write_robomimic(&src, &spec)
+                .with_context(|| format!("cannot write {}", src.display()))?;
             std::fs::write(&marker, b"ok")?;
         }
         let file_bytes = std::fs::metadata(&src)?.len();
-        let frames: u64 = (0..episodes).map(|i| ptpdata_ingest::synth::demo_len(&spec, i) as u64).sum();
+        let frames: u64 = (0..episodes)
+            .map(|i| ptpdata_ingest::synth::demo_len(&spec, i) as u64)
+            .sum();
         let exe = std::env::current_exe()?;
         let store = self.dir.join("store");
         let ref_out = self.dir.join("reference.parquet");
@@ -145,15 +172,29 @@ impl IngestBench {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let ours = |threads: usize| -> anyhow::Result<Run> {
             let mut cmd = Command::new(&exe);
-            cmd.args(["ingest", "--overwrite", "--quiet", "--threads", &threads.to_string(), "--out"]).arg(&store).arg(&src);
+            cmd.args([
+                "ingest",
+                "--overwrite",
+                "--quiet",
+                "--threads",
+                &threads.to_string(),
+                "--out",
+            ])
+            .arg(&store)
+            .arg(&src);
             Ok(timed(&mut cmd)?.0)
         };
         let python = || -> anyhow::Result<Run> {
             let mut cmd = Command::new(&self.python);
             cmd.arg(&script).arg(&src).arg(&ref_out);
             let (run, out) = timed(&mut cmd)?;
-            let v: serde_json::Value = serde_json::from_str(out.trim()).with_context(|| format!("reference printed {out:?}"))?;
-            anyhow::ensure!(v["frames"].as_u64() == Some(frames), "reference converted {} frames, expected {frames}", v["frames"]);
+            let v: serde_json::Value = serde_json::from_str(out.trim())
+                .with_context(|| format!("reference printed {out:?}"))?;
+            anyhow::ensure!(
+                v["frames"].as_u64() == Some(frames),
+                "reference converted {} frames, expected {frames}",
+                v["frames"]
+            );
             Ok(run)
         };
         let (mut all, mut one, mut py) = (Vec::new(), Vec::new(), Vec::new());
@@ -164,7 +205,11 @@ impl IngestBench {
             py.push(python()?);
         }
         let check = ptpdata_schemas::Store::open(&store)?;
-        anyhow::ensure!(check.manifest().num_frames == frames, "store has {} frames, expected {frames}", check.manifest().num_frames);
+        anyhow::ensure!(
+            check.manifest().num_frames == frames,
+            "store has {} frames, expected {frames}",
+            check.manifest().num_frames
+        );
         let (all, one, py) = (median(all), median(one), median(py));
         let fps = |r: &Run| frames as f64 / r.seconds;
         let res = IngestResult {
@@ -187,9 +232,21 @@ impl IngestBench {
             print_json(&res)?;
         } else {
             println!("bench ingest: {} ({}, {frames} frames, {episodes} demos), median of {} runs, {cores} cores, warm page cache", res.file, human_bytes(file_bytes), res.runs);
-            println!("  {:34} {:>10} {:>12} {:>12}", "", "seconds", "frames/s", "peak RSS");
-            for (name, r) in [(format!("ptpdata ({cores} threads)"), &all), ("ptpdata (1 thread)".to_string(), &one), ("python h5py -> pyarrow zstd".to_string(), &py)] {
-                println!("  {name:34} {:>10.2} {:>12.0} {:>12}", r.seconds, fps(r), human_bytes(r.peak_rss_bytes));
+            println!(
+                "  {:34} {:>10} {:>12} {:>12}",
+                "", "seconds", "frames/s", "peak RSS"
+            );
+            for (name, r) in [
+                (format!("ptpdata ({cores} threads)"), &all),
+                ("ptpdata (1 thread)".to_string(), &one),
+                ("python h5py -> pyarrow zstd".to_string(), &py),
+            ] {
+                println!(
+                    "  {name:34} {:>10.2} {:>12.0} {:>12}",
+                    r.seconds,
+                    fps(r),
+                    human_bytes(r.peak_rss_bytes)
+                );
             }
             println!("  ratio ptpdata/python: {:.2}x all cores, {:.2}x one thread (target >= 3x; peak RSS target < 1 GiB)", res.ratio_all_cores, res.ratio_one_thread);
         }

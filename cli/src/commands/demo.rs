@@ -25,23 +25,43 @@ pub struct Args {
 
 impl Args {
     pub fn run(&self) -> anyhow::Result<i32> {
-        std::fs::create_dir_all(&self.out).with_context(|| format!("cannot create {}", self.out.display()))?;
+        std::fs::create_dir_all(&self.out)
+            .with_context(|| format!("cannot create {}", self.out.display()))?;
         let src = self.out.join("demo.hdf5");
-        let spec = SynthSpec { episodes: self.episodes, numbers: Some((0..self.episodes as u64).map(|i| i * 2 + 1).collect()), ..SynthSpec::default() };
-        let frames = write_robomimic(&src, &spec).with_context(|| format!("cannot write {}", src.display()))?;
-        eprintln!("wrote {} ({} demos, {frames} frames, two 84x84 cameras + low-dim, gzip chunks)", src.display(), self.episodes);
+        let spec = SynthSpec {
+            episodes: self.episodes,
+            numbers: Some((0..self.episodes as u64).map(|i| i * 2 + 1).collect()),
+            ..SynthSpec::default()
+        };
+        let frames = write_robomimic(&src, &spec)
+            .with_context(|| format!("cannot write {}", src.display()))?;
+        eprintln!(
+            "wrote {} ({} demos, {frames} frames, two 84x84 cameras + low-dim, gzip chunks)",
+            src.display(),
+            self.episodes
+        );
         let store_dir = self.out.join("store");
-        let opts = IngestOptions { mode: WriteMode::Overwrite, ..IngestOptions::default() };
+        let opts = IngestOptions {
+            mode: WriteMode::Overwrite,
+            ..IngestOptions::default()
+        };
         let bar = EpisodeBar::new(self.json, "ingest");
         let report = ptpdata_ingest::ingest(&src, &store_dir, &opts, &bar);
         bar.finish();
         report.with_context(|| format!("ingest of {} failed", src.display()))?;
         let store = Store::open(&store_dir)?;
         let check = ptpdata_schemas::validate(&store);
-        anyhow::ensure!(check.ok(), "the demo store failed validation: {:?}", check.problems);
+        anyhow::ensure!(
+            check.ok(),
+            "the demo store failed validation: {:?}",
+            check.problems
+        );
         super::info::print_info(&store, self.json)?;
         if !self.json {
-            eprintln!("validated OK. Next: ptpdata stats {0}   ptpdata validate {0}", store_dir.display());
+            eprintln!(
+                "validated OK. Next: ptpdata stats {0}   ptpdata validate {0}",
+                store_dir.display()
+            );
         }
         Ok(0)
     }

@@ -48,7 +48,8 @@ pub struct LengthSummary {
 
 impl Args {
     pub fn run(&self) -> anyhow::Result<i32> {
-        let store = Store::open(&self.store).with_context(|| format!("cannot open store {}", self.store.display()))?;
+        let store = Store::open(&self.store)
+            .with_context(|| format!("cannot open store {}", self.store.display()))?;
         print_info(&store, self.json)?;
         Ok(0)
     }
@@ -69,7 +70,11 @@ pub fn print_info(store: &Store, json: bool) -> anyhow::Result<()> {
         episode_length: LengthSummary {
             min: lens.iter().copied().min().unwrap_or(0),
             max: lens.iter().copied().max().unwrap_or(0),
-            mean: if lens.is_empty() { 0.0 } else { lens.iter().sum::<u64>() as f64 / lens.len() as f64 },
+            mean: if lens.is_empty() {
+                0.0
+            } else {
+                lens.iter().sum::<u64>() as f64 / lens.len() as f64
+            },
         },
         size_on_disk: store.size_on_disk(),
         content_hash: &m.content_hash,
@@ -84,26 +89,72 @@ pub fn print_info(store: &Store, json: bool) -> anyhow::Result<()> {
     }
     use std::io::Write;
     let mut o = std::io::stdout().lock();
-    writeln!(o, "store        {} (version {}, format {})", info.store, info.version, info.format_version)?;
-    writeln!(o, "dataset      {}{}", info.dataset_name, info.fps.map(|f| format!("  ({f} fps)")).unwrap_or_default())?;
+    writeln!(
+        o,
+        "store        {} (version {}, format {})",
+        info.store, info.version, info.format_version
+    )?;
+    writeln!(
+        o,
+        "dataset      {}{}",
+        info.dataset_name,
+        info.fps.map(|f| format!("  ({f} fps)")).unwrap_or_default()
+    )?;
     writeln!(
         o,
         "episodes     {}   frames {}   length min/mean/max {}/{:.1}/{}",
-        info.episodes, info.frames, info.episode_length.min, info.episode_length.mean, info.episode_length.max
+        info.episodes,
+        info.frames,
+        info.episode_length.min,
+        info.episode_length.mean,
+        info.episode_length.max
     )?;
     writeln!(o, "size         {} on disk", human_bytes(info.size_on_disk))?;
     writeln!(o, "content      {}", info.content_hash)?;
     writeln!(o, "created      {}", info.created_at)?;
-    let splits: Vec<String> = info.splits.iter().map(|(k, v)| format!("{k} ({v})")).collect();
-    writeln!(o, "splits       {}", if splits.is_empty() { "none".into() } else { splits.join(", ") })?;
+    let splits: Vec<String> = info
+        .splits
+        .iter()
+        .map(|(k, v)| format!("{k} ({v})"))
+        .collect();
+    writeln!(
+        o,
+        "splits       {}",
+        if splits.is_empty() {
+            "none".into()
+        } else {
+            splits.join(", ")
+        }
+    )?;
     for s in info.sources {
-        writeln!(o, "source       {} {}  ({} episodes, {}, blake3 {})", s.format, s.path, s.episodes, human_bytes(s.bytes), &s.blake3[..16])?;
+        writeln!(
+            o,
+            "source       {} {}  ({} episodes, {}, blake3 {})",
+            s.format,
+            s.path,
+            s.episodes,
+            human_bytes(s.bytes),
+            &s.blake3[..16]
+        )?;
     }
     writeln!(o, "features")?;
-    let w = info.features.iter().map(|f| f.name.len()).max().unwrap_or(4).max(4);
+    let w = info
+        .features
+        .iter()
+        .map(|f| f.name.len())
+        .max()
+        .unwrap_or(4)
+        .max(4);
     writeln!(o, "  {:w$}  {:7} {:8} shape", "name", "kind", "dtype")?;
     for f in info.features {
-        writeln!(o, "  {:w$}  {:7} {:8} {:?}", f.name, f.kind.to_string(), f.dtype.name(), f.shape)?;
+        writeln!(
+            o,
+            "  {:w$}  {:7} {:8} {:?}",
+            f.name,
+            f.kind.to_string(),
+            f.dtype.name(),
+            f.shape
+        )?;
     }
     Ok(())
 }

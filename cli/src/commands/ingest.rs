@@ -104,15 +104,27 @@ impl Args {
                 allow_nonfinite: self.allow_nonfinite,
             },
             mode,
-            writer: WriterOptions { part_bytes: self.part_mib.max(1) << 20, zstd_level: self.zstd_level, ..WriterOptions::default() },
-            threads: self.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            writer: WriterOptions {
+                part_bytes: self.part_mib.max(1) << 20,
+                zstd_level: self.zstd_level,
+                ..WriterOptions::default()
+            },
+            threads: self
+                .threads
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
             dataset_name: self.name.clone(),
         };
         let bar = EpisodeBar::new(self.quiet || self.json, "ingest");
         let t0 = std::time::Instant::now();
         let res = ptpdata_ingest::ingest(&self.src, &self.out, &opts, &bar);
         bar.finish();
-        let report = res.with_context(|| format!("ingest of {} failed; nothing was written to {}", self.src.display(), self.out.display()))?;
+        let report = res.with_context(|| {
+            format!(
+                "ingest of {} failed; nothing was written to {}",
+                self.src.display(),
+                self.out.display()
+            )
+        })?;
         let secs = t0.elapsed().as_secs_f64();
         let m = &report.manifest;
         if self.json {

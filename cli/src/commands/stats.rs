@@ -34,12 +34,16 @@ fn fmt_vec(v: &[f64]) -> String {
 
 impl Args {
     pub fn run(&self) -> anyhow::Result<i32> {
-        let store = Store::open(&self.store).with_context(|| format!("cannot open store {}", self.store.display()))?;
+        let store = Store::open(&self.store)
+            .with_context(|| format!("cannot open store {}", self.store.display()))?;
         let mut stats = store.stats().context("cannot read stats.json")?;
         if let Some(f) = &self.feature {
             if !stats.features.contains_key(f) {
                 let names: Vec<&String> = stats.features.keys().collect();
-                anyhow::bail!("no feature {f:?} in {}; features: {names:?}", self.store.display());
+                anyhow::bail!(
+                    "no feature {f:?} in {}; features: {names:?}",
+                    self.store.display()
+                );
             }
             stats.features.retain(|k, _| k == f);
             stats.image_histograms.retain(|k, _| k == f);
@@ -57,10 +61,28 @@ impl Args {
         use std::io::Write;
         let mut o = std::io::stdout().lock();
         for feat in &store.manifest().features {
-            let Some(s) = stats.features.get(&feat.name) else { continue };
-            let unit = if feat.is_image() { "  (per channel, scaled to [0, 1])" } else { "" };
-            writeln!(o, "{}  {} {:?}  count {}{unit}", feat.name, feat.dtype, feat.shape, s.count)?;
-            for (name, v) in [("mean", &s.mean), ("std", &s.std), ("min", &s.min), ("max", &s.max), ("q01", &s.q01), ("q50", &s.q50), ("q99", &s.q99)] {
+            let Some(s) = stats.features.get(&feat.name) else {
+                continue;
+            };
+            let unit = if feat.is_image() {
+                "  (per channel, scaled to [0, 1])"
+            } else {
+                ""
+            };
+            writeln!(
+                o,
+                "{}  {} {:?}  count {}{unit}",
+                feat.name, feat.dtype, feat.shape, s.count
+            )?;
+            for (name, v) in [
+                ("mean", &s.mean),
+                ("std", &s.std),
+                ("min", &s.min),
+                ("max", &s.max),
+                ("q01", &s.q01),
+                ("q50", &s.q50),
+                ("q99", &s.q99),
+            ] {
                 writeln!(o, "  {name:5} {}", fmt_vec(v))?;
             }
         }

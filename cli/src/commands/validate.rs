@@ -19,17 +19,34 @@ pub struct Args {
 
 impl Args {
     pub fn run(&self) -> anyhow::Result<i32> {
-        let store = Store::open(&self.store).with_context(|| format!("cannot open store {}", self.store.display()))?;
+        let store = Store::open(&self.store)
+            .with_context(|| format!("cannot open store {}", self.store.display()))?;
         let t0 = std::time::Instant::now();
         let report = ptpdata_schemas::validate(&store);
         if self.json {
             print_json(&report)?;
         } else {
             for w in &report.warnings {
-                eprintln!("warning: {}: {}{}", w.file, w.location.as_deref().map(|l| format!("{l}: ")).unwrap_or_default(), w.message);
+                eprintln!(
+                    "warning: {}: {}{}",
+                    w.file,
+                    w.location
+                        .as_deref()
+                        .map(|l| format!("{l}: "))
+                        .unwrap_or_default(),
+                    w.message
+                );
             }
             for p in &report.problems {
-                eprintln!("FAIL {}: {}{}", p.file, p.location.as_deref().map(|l| format!("{l}: ")).unwrap_or_default(), p.message);
+                eprintln!(
+                    "FAIL {}: {}{}",
+                    p.file,
+                    p.location
+                        .as_deref()
+                        .map(|l| format!("{l}: "))
+                        .unwrap_or_default(),
+                    p.message
+                );
             }
             eprintln!(
                 "{}: {} files, {} episodes, {} frames checked in {:.2} s; {} problem(s), {} warning(s)",

@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# README command 2: the whole test suite (unit + end-to-end), after making sure the set-up is done.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+scripts/setup.sh
+export PTPDATA_PYTHON="$PWD/.venv/bin/python"
+cargo test --workspace --all-targets -- --test-threads 2

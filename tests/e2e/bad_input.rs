@@ -1,0 +1,194 @@
+//! Every bad input fails with exit code 2, a message naming the file, the HDF5 object and what
+//! was expected, and leaves nothing on disk.
+
+use std::path::{Path, PathBuf};
+
+use crate::util::*;
+
+/// Ingests `src` into `dir/out`, asserts the clean failure, returns stderr.
+fn fails(dir: &Path, src: &Path, extra: &[&str], needles: &[&str]) -> String {
+    let out: PathBuf = dir.join("out");
+    let mut args: Vec<std::ffi::OsString> = vec![
+        "ingest".into(),
+        src.into(),
+        "--out".into(),
+        out.clone().into(),
+        "-q".into(),
+    ];
+    args.extend(extra.iter().map(|s| s.into()));
+    let o = ptpdata(&args);
+    assert_eq!(
+        o.code, 2,
+        "expected exit 2\nstdout:{}\nstderr:{}",
+        o.stdout, o.stderr
+    );
+    assert!(
+        o.stderr.contains(&src.display().to_string()),
+        "message names the file: {}",
+        o.stderr
+    );
+    for n in needles {
+        assert!(
+            o.stderr.contains(n),
+            "message should contain {n:?}: {}",
+            o.stderr
+        );
+    }
+    assert!(!o.stderr.contains("panicked"), "{}", o.stderr);
+    assert!(!out.exists(), "nothing may be written on failure");
+    assert!(
+        temp_leftovers(dir).is_empty(),
+        "temporary store left behind: {:?}",
+        temp_leftovers(dir)
+    );
+    o.stderr
+}
+
+#[test]
+fn not_an_hdf5_file() {
+    let d = tmp();
+    let src = d.path().join("notes.hdf5");
+    std::fs::write(&src, b"this is a text file, not HDF5\n").unwrap();
+    fails(d.path(), &src, &[], &["no source can read"]);
+    fails(
+        d.path(),
+        &src,
+        &["--format", "robomimic"],
+        &["not an HDF5 file"],
+    );
+}
+
+#[test]
+fn truncated_hdf5() {
+    let d = tmp();
+    let good = fixture(d.path(), "good");
+    let bytes = std::fs::read(&good).unwrap();
+    let src = d.path().join("truncated.hdf5");
+    std::fs::write(&src, &bytes[..bytes.len() / 3]).unwrap();
+    fails(d.path(), &src, &[], &["truncated"]);
+}
+
+#[test]
+fn no_data_group() {
+    let d = tmp();
+    let src = fixture(d.path(), "no_data");
+    fails(
+        d.path(),
+        &src,
+        &[],
+        &["/data", "expected a group `data`", "demos"],
+    );
+}
+
+#[test]
+fn obs_length_differs_from_actions() {
+    let d = tmp();
+    let src = fixture(d.path(), "len_mismatch");
+    fails(
+        d.path(),
+        &src,
+        &[],
+        &[
+            "/data/demo_10/obs/robot0_eef_pos",
+            "rows like /data/demo_10/actions",
+        ],
+    );
+}
+
+#[test]
+fn nan_in_actions_refused_unless_allowed() {
+    let d = tmp();
+    let src = fixture(d.path(), "nan_actions");
+    fails(
+        d.path(),
+        &src,
+        &[],
+        &[
+            "/data/demo_10/actions",
+            "NaN or Inf at frame 3",
+            "--allow-nonfinite",
+        ],
+    );
+    let out = d.path().join("allowed");
+    ptpdata(&[
+        "ingest".as_ref(),
+        src.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--allow-nonfinite".as_ref(),
+        "-q".as_ref(),
+    ])
+    .ok();
+    let v = ptpdata(&["validate".as_ref(), out.as_os_str()]).ok();
+    assert!(
+        v.stderr.contains("warning") && v.stderr.contains("NaN"),
+        "{}",
+        v.stderr
+    );
+}
+
+#[test]
+fn empty_demo() {
+    let d = tmp();
+    let src = fixture(d.path(), "empty_demo");
+    fails(d.path(), &src, &[], &["/data/demo_2", "empty demo"]);
+}
+
+#[test]
+fn float_image() {
+    let d = tmp();
+    let src = fixture(d.path(), "float_image");
+    fails(
+        d.path(),
+        &src,
+        &[],
+        &["/data/demo_0/obs/agentview_image", "uint8", "float32"],
+    );
+}
+
+#[test]
+fn wrongly_ranked_image() {
+    let d = tmp();
+    let src = fixture(d.path(), "rank3_image");
+    fails(
+        d.path(),
+        &src,
+        &[],
+        &[
+            "/data/demo_0/obs/agentview_image",
+            "(N, H, W, C)",
+            "[5, 32, 96]",
+        ],
+    );
+    let src = fixture(d.path(), "chw_image");
+    fails(
+        d.path(),
+        &src,
+        &[],
+        &["/data/demo_0/obs/agentview_image", "channels last"],
+    );
+}
+
+#[test]
+fn unknown_filter_key_lists_the_existing_ones() {
+    let d = tmp();
+    let src = fixture(d.path(), "good");
+    fails(
+        d.path(),
+        &src,
+        &["--filter-key", "test"],
+        &["\"test\"", "\"odd\", \"train\", \"valid\""],
+    );
+}
+
+#[test]
+fn unknown_obs_key_lists_the_existing_ones() {
+    let d = tmp();
+    let src = fixture(d.path(), "good");
+    fails(
+        d.path(),
+        &src,
+        &["--obs-keys", "wrist_image"],
+        &["wrist_image", "agentview_image"],
+    );
+}

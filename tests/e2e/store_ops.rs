@@ -1,0 +1,207 @@
+//! Store life cycle through the CLI: refuse / overwrite / append, validate on damage, info,
+//! stats, and recovery from a killed writer.
+
+use crate::util::*;
+
+fn ingest(src: &std::path::Path, out: &std::path::Path, extra: &[&str]) -> Out {
+    let mut args: Vec<std::ffi::OsString> = vec![
+        "ingest".into(),
+        src.into(),
+        "--out".into(),
+        out.into(),
+        "-q".into(),
+    ];
+    args.extend(extra.iter().map(|s| s.into()));
+    ptpdata(&args)
+}
+
+#[test]
+fn existing_store_is_refused_then_overwritten() {
+    let d = tmp();
+    let store = d.path().join("s");
+    let lift = testdata("robosuite/lift-1.4.1.hdf5");
+    let stack = testdata("robosuite/stack-1.0.1.hdf5");
+    ingest(&lift, &store, &[]).ok();
+    let before = manifest(&store);
+    let o = ingest(&stack, &store, &[]);
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("already exists") && o.stderr.contains("--overwrite"),
+        "{}",
+        o.stderr
+    );
+    assert_eq!(
+        manifest(&store),
+        before,
+        "a refused ingest must not touch the store"
+    );
+    ingest(&stack, &store, &["--overwrite"]).ok();
+    let after = manifest(&store);
+    assert_eq!(after["num_episodes"], 1);
+    assert!(after["sources"][0]["path"]
+        .as_str()
+        .unwrap()
+        .ends_with("stack-1.0.1.hdf5"));
+    check_store(&stack, &store, "{}");
+    assert!(temp_leftovers(d.path()).is_empty());
+}
+
+#[test]
+fn append_adds_episodes_as_a_new_version() {
+    let d = tmp();
+    let store = d.path().join("s");
+    let lift = testdata("robosuite/lift-1.4.1.hdf5");
+    ingest(&lift, &store, &[]).ok();
+    let v1 = manifest(&store);
+    let s1: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(store.join("stats.json")).unwrap()).unwrap();
+    ingest(&lift, &store, &["--append"]).ok();
+    let v2 = manifest(&store);
+    assert_eq!(v2["version"], 2);
+    assert_eq!(v2["num_episodes"], 6);
+    assert_eq!(v2["num_frames"], 2 * v1["num_frames"].as_u64().unwrap());
+    assert_ne!(v2["content_hash"], v1["content_hash"]);
+    assert_eq!(v2["sources"].as_array().unwrap().len(), 2);
+    ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
+    let s2: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(store.join("stats.json")).unwrap()).unwrap();
+    let a1 = &s1["features"]["actions"];
+    let a2 = &s2["features"]["actions"];
+    assert_eq!(a2["count"], 2 * a1["count"].as_u64().unwrap());
+    for k in ["min", "max", "q01", "q50", "q99"] {
+        assert_eq!(a1[k], a2[k], "{k}: the same data twice has the same {k}");
+    }
+    for (x, y) in a1["mean"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(a2["mean"].as_array().unwrap())
+    {
+        assert!((x.as_f64().unwrap() - y.as_f64().unwrap()).abs() < 1e-12);
+    }
+    for (x, y) in a1["std"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(a2["std"].as_array().unwrap())
+    {
+        assert!((x.as_f64().unwrap() - y.as_f64().unwrap()).abs() < 1e-9);
+    }
+    let info = ptpdata(&["info".as_ref(), store.as_os_str(), "--json".as_ref()]).ok();
+    let j: serde_json::Value = serde_json::from_str(&info.stdout).unwrap();
+    assert_eq!(j["episodes"], 6);
+    // a store with other features refuses the append
+    let stack = testdata("robosuite/stack-1.0.1.hdf5");
+    let o = ingest(&stack, &store, &["--append"]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("cannot append"), "{}", o.stderr);
+    assert_eq!(manifest(&store), v2);
+}
+
+#[test]
+fn validate_reports_damage_with_file_and_exit_1() {
+    let d = tmp();
+    let store = d.path().join("s");
+    ingest(&testdata("robosuite/lift-1.4.1.hdf5"), &store, &[]).ok();
+    let part = store.join("frames/part-00000.parquet");
+    let mut bytes = std::fs::read(&part).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&part, &bytes).unwrap();
+    let o = ptpdata(&["validate".as_ref(), store.as_os_str()]);
+    assert_eq!(o.code, 1, "{}", o.stderr);
+    assert!(
+        o.stderr.contains("frames/part-00000.parquet") && o.stderr.contains("blake3"),
+        "{}",
+        o.stderr
+    );
+    let j = ptpdata(&["validate".as_ref(), store.as_os_str(), "--json".as_ref()]);
+    let r: serde_json::Value = serde_json::from_str(&j.stdout).unwrap();
+    assert!(!r["problems"].as_array().unwrap().is_empty());
+    std::fs::remove_file(store.join("stats.json")).unwrap();
+    let o = ptpdata(&["validate".as_ref(), store.as_os_str()]);
+    assert_eq!(o.code, 1);
+    assert!(o.stderr.contains("stats.json"), "{}", o.stderr);
+}
+
+#[test]
+fn uncommitted_or_missing_stores_are_not_stores() {
+    let d = tmp();
+    let half = d.path().join("half");
+    std::fs::create_dir_all(half.join("frames")).unwrap();
+    std::fs::write(half.join("episodes.parquet"), b"partial").unwrap();
+    for cmd in ["info", "validate", "stats"] {
+        let o = ptpdata(&[cmd.as_ref(), half.as_os_str()]);
+        assert_eq!(o.code, 2, "{cmd}");
+        assert!(o.stderr.contains("no manifest.json"), "{cmd}: {}", o.stderr);
+    }
+    // a non-empty directory that is not a store is never replaced
+    let o = ingest(
+        &testdata("robosuite/stack-1.0.1.hdf5"),
+        &half,
+        &["--overwrite"],
+    );
+    assert_eq!(o.code, 2);
+    assert!(half.join("episodes.parquet").exists());
+}
+
+#[test]
+fn stale_temporary_directory_of_a_killed_writer_is_cleaned() {
+    let d = tmp();
+    // pid 2^22+1 exceeds Linux's pid_max ceiling, so it is never alive.
+    let stale = d.path().join(".s.tmp-4194305-1");
+    std::fs::create_dir_all(stale.join("frames")).unwrap();
+    let store = d.path().join("s");
+    ingest(&testdata("robosuite/stack-1.0.1.hdf5"), &store, &[]).ok();
+    assert!(!stale.exists());
+    assert!(temp_leftovers(d.path()).is_empty());
+}
+
+#[test]
+fn info_and_stats_human_and_json() {
+    let d = tmp();
+    let store = d.path().join("s");
+    let src = fixture(d.path(), "good");
+    ingest(&src, &store, &[]).ok();
+    let o = ptpdata(&["info".as_ref(), store.as_os_str()]).ok();
+    for needle in [
+        "episodes     5",
+        "obs.agentview_image",
+        "image",
+        "[32, 32, 3]",
+        "train (4)",
+        "robomimic",
+    ] {
+        assert!(o.stdout.contains(needle), "{needle:?} in\n{}", o.stdout);
+    }
+    let o = ptpdata(&["stats".as_ref(), store.as_os_str()]).ok();
+    assert!(
+        o.stdout.contains("per channel, scaled to [0, 1]") && o.stdout.contains("q50"),
+        "{}",
+        o.stdout
+    );
+    let o = ptpdata(&[
+        "stats".as_ref(),
+        store.as_os_str(),
+        "--json".as_ref(),
+        "--episodes".as_ref(),
+        "--feature".as_ref(),
+        "actions".as_ref(),
+    ])
+    .ok();
+    let s: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    assert_eq!(s["features"].as_object().unwrap().len(), 1);
+    assert_eq!(s["episodes"].as_array().unwrap().len(), 5);
+    let o = ptpdata(&[
+        "stats".as_ref(),
+        store.as_os_str(),
+        "--feature".as_ref(),
+        "nope".as_ref(),
+    ]);
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("actions"),
+        "lists the features: {}",
+        o.stderr
+    );
+}
