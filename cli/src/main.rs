@@ -10,6 +10,15 @@ mod util;
 use clap::Parser;
 
 fn main() {
+    // Ingest allocates and frees episode-sized buffers (megabytes) in a loop. glibc would map
+    // and unmap each one, paying a page fault per 4 KiB every time; keeping freed memory in the
+    // heap makes the next episode reuse it. Peak memory is unchanged (it is bounded by the
+    // episodes in flight).
+    // SAFETY: mallopt only tunes the allocator; called before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+    }
     let cli = commands::Cli::parse();
     let code = match cli.run() {
         Ok(code) => code,

@@ -64,6 +64,12 @@ pub fn read_values(ds: &Dataset, dtype: DType) -> hdf5::Result<Values> {
     })
 }
 
+/// Chunks are inflated on the current rayon pool when called inside one (the ingest pipeline
+/// installs a pool when it has threads to spare), sequentially otherwise.
+fn in_pool() -> bool {
+    rayon::current_thread_index().is_some()
+}
+
 /// The parallel path for 1-byte, deflate-only chunked datasets; `None` when it does not apply.
 fn read_deflate_chunks(ds: &Dataset) -> hdf5::Result<Option<Vec<u8>>> {
     use hdf5::filters::Filter;
@@ -106,31 +112,77 @@ fn read_deflate_chunks(ds: &Dataset) -> hdf5::Result<Option<Vec<u8>>> {
         }
         raw.push((info.offset, mask, buf));
     }
-    let inflated: Vec<Vec<u8>> = raw
-        .par_iter()
-        .map(|(_, mask, buf)| {
-            if mask & (1 << deflate_pos) != 0 {
-                // Deflate was skipped for this chunk: stored as is.
-                return Ok(buf.clone());
-            }
-            let mut out = vec![0u8; chunk_elems];
-            let mut d = libdeflater::Decompressor::new();
-            let n = d.zlib_decompress(buf, &mut out).map_err(|e| {
-                hdf5::Error::from(format!("corrupt gzip chunk in {}: {e}", ds.name()))
-            })?;
-            if n != chunk_elems {
-                return Err(hdf5::Error::from(format!(
-                    "gzip chunk in {} inflated to {n} bytes, expected {chunk_elems}",
-                    ds.name()
-                )));
-            }
-            Ok(out)
-        })
-        .collect::<hdf5::Result<_>>()?;
     let mut out = vec![0u8; total];
     if nchunks == 0 {
         return Ok(Some(out)); // never written: the fill value, zero
     }
+    let inflate = |mask: u32, buf: &[u8], dst: &mut [u8]| -> hdf5::Result<()> {
+        if mask & (1 << deflate_pos) != 0 {
+            // Deflate was skipped for this chunk: stored as is.
+            let n = dst.len().min(buf.len());
+            dst[..n].copy_from_slice(&buf[..n]);
+            return Ok(());
+        }
+        let mut d = libdeflater::Decompressor::new();
+        let n = d
+            .zlib_decompress(buf, dst)
+            .map_err(|e| hdf5::Error::from(format!("corrupt gzip chunk in {}: {e}", ds.name())))?;
+        if n != dst.len() {
+            return Err(hdf5::Error::from(format!("gzip chunk in {} inflated to {n} bytes, expected {}", ds.name(), dst.len())));
+        }
+        Ok(())
+    };
+    if shape.len() > 1 && chunk[1..] == shape[1..] {
+        // Chunked along time only (robomimic's usual layout): every chunk is one contiguous run
+        // of the output, so inflate straight into place, in parallel, with no scatter copy.
+        let frame: usize = shape[1..].iter().product();
+        raw.sort_by_key(|(o, _, _)| o[0]);
+        let mut jobs = Vec::with_capacity(raw.len());
+        let mut rest: &mut [u8] = &mut out;
+        let mut pos = 0usize;
+        for (offset, mask, buf) in &raw {
+            let start = offset[0] as usize * frame;
+            if start < pos || start > total {
+                return Ok(None);
+            }
+            let (_, tail) = std::mem::take(&mut rest).split_at_mut(start - pos);
+            let len = (chunk_elems).min(total - start);
+            let (dst, tail) = tail.split_at_mut(len);
+            rest = tail;
+            pos = start + len;
+            jobs.push((*mask, buf.as_slice(), dst));
+        }
+        let job = |(mask, buf, dst): (u32, &[u8], &mut [u8])| {
+            if dst.len() == chunk_elems {
+                inflate(mask, buf, dst)
+            } else {
+                // The last chunk is stored padded to the full chunk shape.
+                let mut full = vec![0u8; chunk_elems];
+                inflate(mask, buf, &mut full)?;
+                let n = dst.len();
+                dst.copy_from_slice(&full[..n]);
+                Ok(())
+            }
+        };
+        if in_pool() {
+            jobs.into_par_iter().try_for_each(job)?;
+        } else {
+            jobs.into_iter().try_for_each(job)?;
+        }
+        return Ok(Some(out));
+    }
+    // General chunk shapes (h5py's automatic chunking splits every axis): inflate in parallel,
+    // then scatter each chunk's valid region.
+    let one = |(_, mask, buf): &(Vec<u64>, u32, Vec<u8>)| {
+        let mut full = vec![0u8; chunk_elems];
+        inflate(*mask, buf, &mut full)?;
+        Ok(full)
+    };
+    let inflated: Vec<Vec<u8>> = if in_pool() {
+        raw.par_iter().map(one).collect::<hdf5::Result<_>>()?
+    } else {
+        raw.iter().map(one).collect::<hdf5::Result<_>>()?
+    };
     for ((offset, _, _), data) in raw.iter().zip(&inflated) {
         scatter_chunk(&mut out, &shape, &chunk, offset, data);
     }
@@ -138,18 +190,24 @@ fn read_deflate_chunks(ds: &Dataset) -> hdf5::Result<Option<Vec<u8>>> {
 }
 
 /// Copies one decoded chunk (full chunk shape, edge chunks padded) into a row-major array.
+/// Trailing axes that the chunk spans completely are merged into one contiguous run per copy.
 fn scatter_chunk(out: &mut [u8], shape: &[usize], chunk: &[usize], offset: &[u64], data: &[u8]) {
     let r = shape.len();
     if r == 0 {
         out.copy_from_slice(&data[..out.len()]);
         return;
     }
-    let valid: Vec<usize> = (0..r)
-        .map(|k| chunk[k].min(shape[k].saturating_sub(offset[k] as usize)))
-        .collect();
+    let valid: Vec<usize> = (0..r).map(|k| chunk[k].min(shape[k].saturating_sub(offset[k] as usize))).collect();
     if valid.contains(&0) {
         return;
     }
+    // Axis j is the last one iterated; axes after it are spanned whole by the chunk.
+    let mut j = r - 1;
+    while j > 0 && chunk[j] == shape[j] && offset[j] == 0 {
+        j -= 1;
+    }
+    let inner: usize = shape[j + 1..].iter().product();
+    let run = valid[j] * inner;
     // Strides of the output and of the chunk.
     let mut os = vec![1usize; r];
     let mut cs = vec![1usize; r];
@@ -157,18 +215,17 @@ fn scatter_chunk(out: &mut [u8], shape: &[usize], chunk: &[usize], offset: &[u64
         os[k] = os[k + 1] * shape[k + 1];
         cs[k] = cs[k + 1] * chunk[k + 1];
     }
-    let run = valid[r - 1];
-    let mut idx = vec![0usize; r - 1];
+    let mut idx = vec![0usize; j];
     loop {
-        let mut o = offset[r - 1] as usize;
+        let mut o = offset[j] as usize * os[j];
         let mut c = 0;
-        for k in 0..r - 1 {
+        for k in 0..j {
             o += (offset[k] as usize + idx[k]) * os[k];
             c += idx[k] * cs[k];
         }
         out[o..o + run].copy_from_slice(&data[c..c + run]);
-        // advance the multi-index over dims 0..r-1 (last of them fastest)
-        let mut k = r - 1;
+        // advance the multi-index over axes 0..j (the last of them fastest)
+        let mut k = j;
         loop {
             if k == 0 {
                 return;
@@ -344,6 +401,22 @@ fn read_fixed_strings(
 #[cfg(test)]
 mod tests {
     use super::scatter_chunk;
+
+    #[test]
+    fn scatter_merges_whole_trailing_axes() {
+        // 5x2x3 array, chunks 2x2x3 (whole trailing axes): three chunks, the last one padded.
+        let shape = [5usize, 2, 3];
+        let chunk = [2usize, 2, 3];
+        let want: Vec<u8> = (0..30).collect();
+        let mut out = vec![0u8; 30];
+        for o in [0usize, 2, 4] {
+            let mut data = vec![77u8; 12];
+            let n = (12).min(30 - o * 6);
+            data[..n].copy_from_slice(&want[o * 6..o * 6 + n]);
+            scatter_chunk(&mut out, &shape, &chunk, &[o as u64, 0, 0], &data);
+        }
+        assert_eq!(out, want);
+    }
 
     #[test]
     fn scatter_handles_edge_chunks() {

@@ -28,7 +28,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 use ptpdata_schemas::{
-    DatasetMeta, EpisodeInfo, Manifest, PartOutput, StoreWriter, WriteMode, WriterOptions,
+    DatasetMeta, EpisodeInfo, Manifest, PartOutput, StatsBuilder, StoreWriter, WriteMode, WriterOptions,
 };
 
 pub use source::{
@@ -197,6 +197,73 @@ pub struct IngestReport {
     pub warnings: Vec<String>,
 }
 
+/// Writes one frame part as a two-stage pipeline: a reader thread reads episodes (inflating on
+/// the pool) and computes their statistics while this thread encodes the previous one, with one
+/// episode in flight between them, so reading and Parquet/zstd encoding overlap even when a
+/// store has a single part.
+#[allow(clippy::too_many_arguments)]
+fn write_part(
+    writer: &StoreWriter,
+    opened: &dyn OpenedSource,
+    plan: &DatasetPlan,
+    episodes: &[usize],
+    part: usize,
+    first_episode: u64,
+    pool: Option<&rayon::ThreadPool>,
+    abort: &AtomicBool,
+    progress: &dyn Progress,
+) -> Result<PartOutput> {
+    let mut pw = writer.part_writer(part)?;
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, ptpdata_schemas::EpisodeData)>>(1);
+    std::thread::scope(|s| {
+        let reader = s.spawn(move || {
+            let mut stats = StatsBuilder::new(&plan.features);
+            for &i in episodes {
+                if abort.load(Ordering::SeqCst) {
+                    break;
+                }
+                let read = match pool {
+                    Some(p) => p.install(|| opened.read_episode(i)),
+                    None => opened.read_episode(i),
+                };
+                match read {
+                    Ok(data) => {
+                        stats.add_episode(first_episode + i as u64, &data);
+                        if tx.send(Ok((i, data))).is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        let _ = tx.send(Err(e));
+                        break;
+                    }
+                }
+            }
+            stats
+        });
+        let mut written = 0usize;
+        for msg in rx.iter() {
+            let (i, data) = msg?;
+            let ep = &plan.episodes[i];
+            let info = EpisodeInfo {
+                episode_index: first_episode + i as u64,
+                source_name: ep.source_name.clone(),
+                splits: ep.splits.clone(),
+                metadata: ep.metadata.to_string(),
+            };
+            pw.write_episode(info, data)?;
+            progress.episode_done(ep.len as u64);
+            written += 1;
+        }
+        let stats = reader.join().expect("reader thread does not panic");
+        if written != episodes.len() {
+            // aborted by another worker's error
+            return Err(Error::Io { path: PathBuf::from("."), source: std::io::Error::other("ingest aborted") });
+        }
+        Ok(pw.finish(stats)?)
+    })
+}
+
 /// Converts `src` into the store `out`.
 pub fn ingest(
     src: &Path,
@@ -231,14 +298,20 @@ pub fn ingest(
         }
     }
 
+    // Whole parts are the unit of parallelism; threads left over (a store with fewer parts than
+    // threads) inflate chunks inside each episode. A pool of one is not used at all: rayon's
+    // idle workers spin, which costs more than it brings when every core already has a part.
     let threads = opts.threads.max(1);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .map_err(|e| Error::Io {
+    let workers = threads.min(parts.len()).max(1);
+    let inner = threads / workers;
+    let pool = if inner > 1 {
+        Some(rayon::ThreadPoolBuilder::new().num_threads(inner).build().map_err(|e| Error::Io {
             path: src.to_path_buf(),
             source: std::io::Error::other(e.to_string()),
-        })?;
+        })?)
+    } else {
+        None
+    };
     let first_episode = writer.first_episode_index();
     let first_part = writer.first_part_index();
     let next = AtomicUsize::new(0);
@@ -246,31 +319,13 @@ pub fn ingest(
     let outputs: Mutex<Vec<PartOutput>> = Mutex::new(Vec::new());
     let errors: Mutex<Vec<(usize, Error)>> = Mutex::new(Vec::new());
     std::thread::scope(|s| {
-        for _ in 0..threads.min(parts.len()) {
+        for _ in 0..workers {
             s.spawn(|| loop {
                 let k = next.fetch_add(1, Ordering::SeqCst);
                 if k >= parts.len() || abort.load(Ordering::SeqCst) {
                     return;
                 }
-                let res = (|| -> Result<PartOutput> {
-                    let mut pw = writer.part_writer(first_part + k)?;
-                    for &i in &parts[k] {
-                        if abort.load(Ordering::SeqCst) {
-                            break;
-                        }
-                        let data = pool.install(|| opened.read_episode(i))?;
-                        let ep = &plan.episodes[i];
-                        let info = EpisodeInfo {
-                            episode_index: first_episode + i as u64,
-                            source_name: ep.source_name.clone(),
-                            splits: ep.splits.clone(),
-                            metadata: ep.metadata.to_string(),
-                        };
-                        pw.write_episode(info, data)?;
-                        progress.episode_done(ep.len as u64);
-                    }
-                    Ok(pw.finish()?)
-                })();
+                let res = write_part(&writer, &*opened, &plan, &parts[k], first_part + k, first_episode, pool.as_ref(), &abort, progress);
                 match res {
                     Ok(o) => outputs.lock().expect("not poisoned").push(o),
                     Err(e) => {

@@ -39,6 +39,8 @@ pub struct SynthSpec {
     pub masks: bool,
     /// Seed of all content.
     pub seed: u64,
+    /// Stop adding demos once the file reaches this size (then `episodes` is an upper bound).
+    pub target_file_bytes: Option<u64>,
 }
 
 impl Default for SynthSpec {
@@ -54,6 +56,7 @@ impl Default for SynthSpec {
             numbers: None,
             masks: true,
             seed: 0,
+            target_file_bytes: None,
         }
     }
 }
@@ -81,31 +84,43 @@ pub fn demo_len(spec: &SynthSpec, i: usize) -> usize {
 }
 
 /// Renders frame `t` of camera `cam` of demo `ep` (HWC, RGB).
+///
+/// Like a small MuJoCo render, not like noise: a wood-grain table and a backdrop under smooth
+/// lighting, a moving "gripper" bar and a cube with shaded faces. gzip-4 stores it at roughly
+/// the ratio of real robomimic 84×84 renders (about a third to a half of the raw bytes), so
+/// inflate and zstd costs are representative.
 pub fn render(spec: &SynthSpec, ep: usize, cam: usize, t: usize, out: &mut [u8]) {
-    let s = spec.image_size;
+    let s = spec.image_size as f64;
     let phase = (spec.seed as f64 * 0.37 + ep as f64 * 1.3 + cam as f64 * 2.1) % 6.283;
     let tt = t as f64 * 0.05;
-    let cx = (s as f64) * (0.5 + 0.3 * (tt + phase).sin());
-    let cy = (s as f64) * (0.5 + 0.3 * (0.7 * tt + phase).cos());
-    let r2 = (s as f64 * 0.12).powi(2);
-    let mut noise = (ep as u64) << 32 ^ (t as u64) << 8 ^ cam as u64 ^ spec.seed;
-    for y in 0..s {
-        for x in 0..s {
-            noise ^= noise << 13;
-            noise ^= noise >> 7;
-            noise ^= noise << 17;
-            let n = (noise & 3) as u8;
-            let i = (y * s + x) * 3;
-            let (dx, dy) = (x as f64 - cx, y as f64 - cy);
-            if dx * dx + dy * dy < r2 {
-                out[i] = 200 + n;
-                out[i + 1] = 40 + n;
-                out[i + 2] = 30 + (cam as u8) * 60;
+    let (cx, cy) = (s * (0.5 + 0.3 * (tt + phase).sin()), s * (0.55 + 0.25 * (0.7 * tt + phase).cos()));
+    let (bx, by) = (s * (0.3 + 0.1 * (ep % 5) as f64), s * (0.7 - 0.05 * (ep % 3) as f64));
+    let half = s * 0.08;
+    let horizon = s * (0.35 + 0.1 * cam as f64);
+    let (lx, ly) = (s * (0.5 + 0.2 * (0.3 * tt).cos()), s * 0.2);
+    let n = spec.image_size;
+    let shade = |c: f64, k: f64| -> u8 { (c * k).clamp(0.0, 255.0) as u8 };
+    for y in 0..n {
+        for x in 0..n {
+            let i = (y * n + x) * 3;
+            let (fx, fy) = (x as f64, y as f64);
+            let d2 = ((fx - lx).powi(2) + (fy - ly).powi(2)) / (s * s);
+            let light = 1.1 - 0.6 * d2.sqrt();
+            let px: [u8; 3] = if (fx - cx).abs() < half * 0.5 && (fy - cy).abs() < half * 1.6 {
+                let k = light * (0.8 + 0.2 * ((fx - cx) / half));
+                [shade(70.0, k), shade(70.0, k), shade(80.0, k)] // gripper
+            } else if (fx - bx).abs() < half && (fy - by).abs() < half {
+                let k = light * if fy < by - half * 0.4 { 1.2 } else { 0.9 + 0.1 * ((fx - bx) / half) };
+                [shade(190.0, k), shade(40.0 + cam as f64 * 20.0, k), shade(35.0, k)] // cube
+            } else if fy < horizon {
+                let g = fy / horizon;
+                [shade(100.0 + 40.0 * g, light), shade(115.0 + 30.0 * g, light), shade(150.0 + 20.0 * g, light)]
             } else {
-                out[i] = (x * 255 / s) as u8 / 2 + 40 + n;
-                out[i + 1] = (y * 255 / s) as u8 / 2 + 60;
-                out[i + 2] = 90 + (cam as u8) * 40 + n;
-            }
+                let grain = 0.92 + 0.08 * ((fx * 0.9 + 3.0 * (fy * 0.21).sin()).sin());
+                let k = light * grain;
+                [shade(160.0, k), shade(125.0, k), shade(92.0, k)] // table
+            };
+            out[i..i + 3].copy_from_slice(&px);
         }
     }
 }
@@ -156,8 +171,8 @@ pub fn lowdim(
     (actions, pos, quat, grip, states, rewards, dones)
 }
 
-/// Writes a robomimic-layout HDF5 file; returns total frames.
-pub fn write_robomimic(path: &Path, spec: &SynthSpec) -> hdf5::Result<u64> {
+/// Writes a robomimic-layout HDF5 file; returns (demos, total frames).
+pub fn write_robomimic(path: &Path, spec: &SynthSpec) -> hdf5::Result<(usize, u64)> {
     hdf5::silence_errors(true);
     let f = File::create(path)?;
     let data = f.create_group("data")?;
@@ -170,13 +185,16 @@ pub fn write_robomimic(path: &Path, spec: &SynthSpec) -> hdf5::Result<u64> {
     data.new_attr::<hdf5::types::VarLenUnicode>()
         .create("env_args")?
         .write_scalar(&vs(&env_args.to_string()))?;
-    let numbers: Vec<u64> = spec
-        .numbers
-        .clone()
-        .unwrap_or_else(|| (0..spec.episodes as u64).collect());
+    let count = spec.numbers.as_ref().map_or(spec.episodes, |v| v.len());
+    let mut numbers: Vec<u64> = Vec::new();
     let mut total = 0u64;
     let s = spec.image_size;
-    for (i, &num) in numbers.iter().enumerate() {
+    for i in 0..count {
+        if spec.target_file_bytes.is_some_and(|b| f.size() >= b) {
+            break;
+        }
+        let num = spec.numbers.as_ref().map_or(i as u64, |v| v[i]);
+        numbers.push(num);
         let n = demo_len(spec, i);
         total += n as u64;
         let g = data.create_group(&format!("demo_{num}"))?;
@@ -253,7 +271,7 @@ pub fn write_robomimic(path: &Path, spec: &SynthSpec) -> hdf5::Result<u64> {
     data.new_attr::<i64>()
         .create("total")?
         .write_scalar(&(total as i64))?;
-    Ok(total)
+    Ok((numbers.len(), total))
 }
 
 fn write_gzip_chunked(

@@ -408,16 +408,32 @@ impl StatsBuilder {
     }
 }
 
+/// Per-channel histograms of interleaved pixels. For 3 channels, two pixels per step into two
+/// sets of `u32` bins, so consecutive increments rarely hit the same counter (the dependency
+/// chain that makes a naive histogram slow); blocks keep the `u32` bins from overflowing.
 fn count_channels(px: &[u8], c: usize, hist: &mut [Vec<u64>]) {
     if c == 3 {
-        let (mut h0, mut h1, mut h2) = ([0u64; 256], [0u64; 256], [0u64; 256]);
-        for p in px.chunks_exact(3) {
-            h0[p[0] as usize] += 1;
-            h1[p[1] as usize] += 1;
-            h2[p[2] as usize] += 1;
-        }
-        for (dst, src) in hist.iter_mut().zip([h0, h1, h2]) {
-            dst.copy_from_slice(&src);
+        for block in px.chunks(3 << 30) {
+            let mut h = [[0u32; 256]; 6];
+            let mut pairs = block.chunks_exact(6);
+            for p in &mut pairs {
+                h[0][p[0] as usize] += 1;
+                h[1][p[1] as usize] += 1;
+                h[2][p[2] as usize] += 1;
+                h[3][p[3] as usize] += 1;
+                h[4][p[4] as usize] += 1;
+                h[5][p[5] as usize] += 1;
+            }
+            for p in pairs.remainder().chunks_exact(3) {
+                h[0][p[0] as usize] += 1;
+                h[1][p[1] as usize] += 1;
+                h[2][p[2] as usize] += 1;
+            }
+            for (ch, dst) in hist.iter_mut().enumerate() {
+                for (b, d) in dst.iter_mut().enumerate() {
+                    *d += u64::from(h[ch][b]) + u64::from(h[ch + 3][b]);
+                }
+            }
         }
     } else {
         for (i, &p) in px.iter().enumerate() {

@@ -387,8 +387,8 @@ pub struct EpisodeInfo {
     pub metadata: String,
 }
 
-/// Writes whole episodes into one frame part, starting a new row group once the current one
-/// holds at least `row_group_bytes` of raw data.
+/// Writes whole episodes into one frame part, starting a new row group before the current one
+/// would exceed `row_group_bytes` of raw data.
 pub struct PartWriter {
     index: usize,
     path: PathBuf,
@@ -400,7 +400,6 @@ pub struct PartWriter {
     buffered: usize,
     row_group: u32,
     episodes: Vec<EpisodeRecord>,
-    stats: StatsBuilder,
 }
 
 impl PartWriter {
@@ -437,11 +436,10 @@ impl PartWriter {
             buffered: 0,
             row_group: 0,
             episodes: Vec::new(),
-            stats: StatsBuilder::new(features),
         })
     }
 
-    /// Appends one episode: computes its statistics, writes its frames.
+    /// Appends one episode's frames (statistics are the caller's: see [`PartWriter::finish`]).
     pub fn write_episode(&mut self, info: EpisodeInfo, data: EpisodeData) -> Result<()> {
         if data.columns.len() != self.features.len() {
             return Err(Error::Schema(format!(
@@ -462,7 +460,6 @@ impl PartWriter {
                 )));
             }
         }
-        self.stats.add_episode(info.episode_index, &data);
         let n = data.len;
         let raw: usize = self.features.iter().map(|f| f.frame_bytes()).sum::<usize>() * n;
         let mut cols: Vec<ArrayRef> = vec![
@@ -498,8 +495,10 @@ impl PartWriter {
         Ok(())
     }
 
-    /// Closes the file (footer, fsync) and hands over what the commit needs.
-    pub fn finish(self) -> Result<PartOutput> {
+    /// Closes the file (footer, fsync) and hands over what the commit needs, with `stats`
+    /// holding the statistics of exactly the episodes written (computed by the caller, which
+    /// may do so on another thread while this one encodes).
+    pub fn finish(self, stats: StatsBuilder) -> Result<PartOutput> {
         let (buf, blake3, bytes) = self.writer.into_inner()?.finish();
         let file = buf
             .into_inner()
@@ -513,7 +512,7 @@ impl PartWriter {
                 blake3,
             },
             episodes: self.episodes,
-            stats: self.stats,
+            stats,
         })
     }
 }

@@ -134,36 +134,27 @@ impl IngestBench {
         }
         std::fs::create_dir_all(&self.dir)
             .with_context(|| format!("cannot create {}", self.dir.display()))?;
-        let frame_bytes = 2 * 84 * 84 * 3;
-        let frames_wanted = (self.mib << 20) / frame_bytes;
-        let episodes = (frames_wanted / 150).max(1);
         let spec = SynthSpec {
-            episodes,
+            episodes: 1 << 20,
             min_len: 120,
             max_len: 180,
             chunk_frames: 16,
             gzip: Some(4),
             seed: 7,
+            target_file_bytes: Some((self.mib as u64) << 20),
             ..SynthSpec::default()
         };
-        let src = self
-            .dir
-            .join(format!("robomimic-{}mib-gzip4.hdf5", self.mib));
-        let marker = src.with_extension("done");
+        let src = self.dir.join(format!("robomimic-{}mib-gzip4-v2.hdf5", self.mib));
+        let marker = src.with_extension("json");
         if !marker.exists() {
-            eprintln!(
-                "generating {} ({episodes} demos, two 84x84 cameras, gzip 4 chunks of 16 frames) …",
-                src.display()
-            );
+            eprintln!("generating {} (~{} MiB on disk: two 84x84 cameras, gzip 4 chunks of 16 frames) …", src.display(), self.mib);
             let _ = std::fs::remove_file(&src);
-            write_robomimic(&src, &spec)
-                .with_context(|| format!("cannot write {}", src.display()))?;
-            std::fs::write(&marker, b"ok")?;
+            let (episodes, frames) = write_robomimic(&src, &spec).with_context(|| format!("cannot write {}", src.display()))?;
+            std::fs::write(&marker, serde_json::json!({"episodes": episodes, "frames": frames}).to_string())?;
         }
+        let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&marker)?)?;
+        let (episodes, frames) = (m["episodes"].as_u64().unwrap_or(0) as usize, m["frames"].as_u64().unwrap_or(0));
         let file_bytes = std::fs::metadata(&src)?.len();
-        let frames: u64 = (0..episodes)
-            .map(|i| ptpdata_ingest::synth::demo_len(&spec, i) as u64)
-            .sum();
         let exe = std::env::current_exe()?;
         let store = self.dir.join("store");
         let ref_out = self.dir.join("reference.parquet");

@@ -33,7 +33,7 @@ impl Args {
             numbers: Some((0..self.episodes as u64).map(|i| i * 2 + 1).collect()),
             ..SynthSpec::default()
         };
-        let frames = write_robomimic(&src, &spec)
+        let (_, frames) = write_robomimic(&src, &spec)
             .with_context(|| format!("cannot write {}", src.display()))?;
         eprintln!(
             "wrote {} ({} demos, {frames} frames, two 84x84 cameras + low-dim, gzip chunks)",
