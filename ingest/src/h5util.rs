@@ -92,10 +92,11 @@ fn read_deflate_chunks(ds: &Dataset) -> hdf5::Result<Option<Vec<u8>>> {
         let Some(info) = ds.chunk_info(i) else {
             return Ok(None);
         };
-        let mut buf = vec![0u8; info.size as usize];
+        let mut buf: Vec<u8> = Vec::with_capacity(info.size as usize);
         let mut mask: u32 = 0;
         let rc = hdf5::sync::sync(|| unsafe {
-            // SAFETY: buf holds the chunk's stored size, as reported by H5Dget_chunk_info.
+            // SAFETY: buf has capacity for the chunk's stored size, as reported by
+            // H5Dget_chunk_info; H5Dread_chunk writes exactly that many bytes.
             H5Dread_chunk(
                 ds.id(),
                 H5P_DEFAULT,
@@ -110,67 +111,70 @@ fn read_deflate_chunks(ds: &Dataset) -> hdf5::Result<Option<Vec<u8>>> {
                 ds.name()
             )));
         }
+        // SAFETY: the call succeeded, so the first info.size bytes are initialised.
+        unsafe { buf.set_len(info.size as usize) };
         raw.push((info.offset, mask, buf));
     }
-    let mut out = vec![0u8; total];
     if nchunks == 0 {
-        return Ok(Some(out)); // never written: the fill value, zero
+        return Ok(Some(vec![0u8; total])); // never written: the fill value, zero
     }
-    let inflate = |mask: u32, buf: &[u8], dst: &mut [u8]| -> hdf5::Result<()> {
-        if mask & (1 << deflate_pos) != 0 {
-            // Deflate was skipped for this chunk: stored as is.
-            let n = dst.len().min(buf.len());
-            dst[..n].copy_from_slice(&buf[..n]);
-            return Ok(());
-        }
-        let mut d = libdeflater::Decompressor::new();
-        let n = d
-            .zlib_decompress(buf, dst)
-            .map_err(|e| hdf5::Error::from(format!("corrupt gzip chunk in {}: {e}", ds.name())))?;
-        if n != dst.len() {
-            return Err(hdf5::Error::from(format!("gzip chunk in {} inflated to {n} bytes, expected {}", ds.name(), dst.len())));
-        }
-        Ok(())
-    };
     if shape.len() > 1 && chunk[1..] == shape[1..] {
         // Chunked along time only (robomimic's usual layout): every chunk is one contiguous run
-        // of the output, so inflate straight into place, in parallel, with no scatter copy.
+        // of the output. When the chunks tile the whole dataset, inflate them straight into an
+        // uninitialised output buffer, in parallel: no zero-fill, no scatter copy.
         let frame: usize = shape[1..].iter().product();
         raw.sort_by_key(|(o, _, _)| o[0]);
-        let mut jobs = Vec::with_capacity(raw.len());
-        let mut rest: &mut [u8] = &mut out;
         let mut pos = 0usize;
-        for (offset, mask, buf) in &raw {
+        let mut tiles = true;
+        for (offset, _, _) in &raw {
             let start = offset[0] as usize * frame;
-            if start < pos || start > total {
-                return Ok(None);
-            }
-            let (_, tail) = std::mem::take(&mut rest).split_at_mut(start - pos);
-            let len = (chunk_elems).min(total - start);
-            let (dst, tail) = tail.split_at_mut(len);
-            rest = tail;
-            pos = start + len;
-            jobs.push((*mask, buf.as_slice(), dst));
+            tiles &= start == pos;
+            pos = (start + chunk_elems).min(total);
         }
-        let job = |(mask, buf, dst): (u32, &[u8], &mut [u8])| {
-            if dst.len() == chunk_elems {
-                inflate(mask, buf, dst)
+        if tiles && pos == total {
+            let mut out: Vec<u8> = Vec::with_capacity(total);
+            let base = SendPtr(out.as_mut_ptr());
+            let name = ds.name();
+            let job = |(offset, mask, buf): &(Vec<u64>, u32, Vec<u8>)| -> hdf5::Result<()> {
+                let start = offset[0] as usize * frame;
+                let len = chunk_elems.min(total - start);
+                // SAFETY: chunks tile [0, total) without overlap, so each job writes its own
+                // range of the allocation.
+                unsafe {
+                    inflate_into(
+                        *mask & (1 << deflate_pos) != 0,
+                        buf,
+                        base.get().add(start),
+                        len,
+                        chunk_elems,
+                        &name,
+                    )
+                }
+            };
+            if in_pool() {
+                raw.par_iter().try_for_each(job)?;
             } else {
-                // The last chunk is stored padded to the full chunk shape.
-                let mut full = vec![0u8; chunk_elems];
-                inflate(mask, buf, &mut full)?;
-                let n = dst.len();
-                dst.copy_from_slice(&full[..n]);
-                Ok(())
+                raw.iter().try_for_each(job)?;
             }
-        };
-        if in_pool() {
-            jobs.into_par_iter().try_for_each(job)?;
-        } else {
-            jobs.into_iter().try_for_each(job)?;
+            // SAFETY: every job succeeded, and together they wrote all `total` bytes.
+            unsafe { out.set_len(total) };
+            return Ok(Some(out));
         }
-        return Ok(Some(out));
     }
+    let mut out = vec![0u8; total];
+    let inflate = |mask: u32, buf: &[u8], dst: &mut [u8]| -> hdf5::Result<()> {
+        // SAFETY: dst is a valid, initialised slice of dst.len() bytes.
+        unsafe {
+            inflate_into(
+                mask & (1 << deflate_pos) != 0,
+                buf,
+                dst.as_mut_ptr(),
+                dst.len(),
+                dst.len(),
+                &ds.name(),
+            )
+        }
+    };
     // General chunk shapes (h5py's automatic chunking splits every axis): inflate in parallel,
     // then scatter each chunk's valid region.
     let one = |(_, mask, buf): &(Vec<u64>, u32, Vec<u8>)| {
@@ -189,6 +193,84 @@ fn read_deflate_chunks(ds: &Dataset) -> hdf5::Result<Option<Vec<u8>>> {
     Ok(Some(out))
 }
 
+/// A raw output pointer shared by inflate jobs that write disjoint ranges.
+#[derive(Clone, Copy)]
+struct SendPtr(*mut u8);
+// SAFETY: only used to hand disjoint ranges of one allocation to parallel jobs.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    fn get(self) -> *mut u8 {
+        self.0
+    }
+}
+
+/// Inflates one zlib-wrapped chunk (or copies a stored one when `skipped`) into `dst[..len]`.
+/// The chunk holds `chunk_bytes` bytes when inflated; the last chunk of a dataset is stored
+/// padded to the full chunk, so `len` may be smaller.
+///
+/// # Safety
+/// `dst` must be valid for writes of `len` bytes (it may be uninitialised).
+unsafe fn inflate_into(
+    skipped: bool,
+    buf: &[u8],
+    dst: *mut u8,
+    len: usize,
+    chunk_bytes: usize,
+    name: &str,
+) -> hdf5::Result<()> {
+    use libdeflate_sys::*;
+    if skipped {
+        if buf.len() < len {
+            return Err(hdf5::Error::from(format!(
+                "stored chunk in {name} has {} bytes, expected {len}",
+                buf.len()
+            )));
+        }
+        std::ptr::copy_nonoverlapping(buf.as_ptr(), dst, len);
+        return Ok(());
+    }
+    let mut tmp = Vec::new();
+    let target = if len == chunk_bytes {
+        dst
+    } else {
+        tmp = vec![0u8; chunk_bytes];
+        tmp.as_mut_ptr()
+    };
+    let d = libdeflate_alloc_decompressor();
+    if d.is_null() {
+        return Err(hdf5::Error::from(
+            "out of memory allocating a decompressor".to_string(),
+        ));
+    }
+    let mut actual = 0usize;
+    let rc = libdeflate_zlib_decompress(
+        d,
+        buf.as_ptr().cast(),
+        buf.len(),
+        target.cast(),
+        chunk_bytes,
+        &mut actual,
+    );
+    libdeflate_free_decompressor(d);
+    if rc != libdeflate_result_LIBDEFLATE_SUCCESS || actual != chunk_bytes {
+        let why = if rc == libdeflate_result_LIBDEFLATE_SUCCESS {
+            format!("inflated to {actual} bytes, expected {chunk_bytes}")
+        } else if rc == libdeflate_result_LIBDEFLATE_BAD_DATA {
+            "bad deflate data".to_string()
+        } else {
+            format!("does not inflate to the chunk size {chunk_bytes}")
+        };
+        return Err(hdf5::Error::from(format!(
+            "corrupt gzip chunk in {name}: {why}"
+        )));
+    }
+    if len != chunk_bytes {
+        std::ptr::copy_nonoverlapping(tmp.as_ptr(), dst, len);
+    }
+    Ok(())
+}
+
 /// Copies one decoded chunk (full chunk shape, edge chunks padded) into a row-major array.
 /// Trailing axes that the chunk spans completely are merged into one contiguous run per copy.
 fn scatter_chunk(out: &mut [u8], shape: &[usize], chunk: &[usize], offset: &[u64], data: &[u8]) {
@@ -197,7 +279,9 @@ fn scatter_chunk(out: &mut [u8], shape: &[usize], chunk: &[usize], offset: &[u64
         out.copy_from_slice(&data[..out.len()]);
         return;
     }
-    let valid: Vec<usize> = (0..r).map(|k| chunk[k].min(shape[k].saturating_sub(offset[k] as usize))).collect();
+    let valid: Vec<usize> = (0..r)
+        .map(|k| chunk[k].min(shape[k].saturating_sub(offset[k] as usize)))
+        .collect();
     if valid.contains(&0) {
         return;
     }

@@ -28,7 +28,8 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 use ptpdata_schemas::{
-    DatasetMeta, EpisodeInfo, Manifest, PartOutput, StatsBuilder, StoreWriter, WriteMode, WriterOptions,
+    DatasetMeta, EpisodeInfo, Manifest, PartOutput, StatsBuilder, StoreWriter, WriteMode,
+    WriterOptions,
 };
 
 pub use source::{
@@ -214,7 +215,8 @@ fn write_part(
     progress: &dyn Progress,
 ) -> Result<PartOutput> {
     let mut pw = writer.part_writer(part)?;
-    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, ptpdata_schemas::EpisodeData)>>(1);
+    let (tx, rx) =
+        std::sync::mpsc::sync_channel::<Result<(usize, ptpdata_schemas::EpisodeData)>>(1);
     std::thread::scope(|s| {
         let reader = s.spawn(move || {
             let mut stats = StatsBuilder::new(&plan.features);
@@ -258,7 +260,10 @@ fn write_part(
         let stats = reader.join().expect("reader thread does not panic");
         if written != episodes.len() {
             // aborted by another worker's error
-            return Err(Error::Io { path: PathBuf::from("."), source: std::io::Error::other("ingest aborted") });
+            return Err(Error::Io {
+                path: PathBuf::from("."),
+                source: std::io::Error::other("ingest aborted"),
+            });
         }
         Ok(pw.finish(stats)?)
     })
@@ -305,10 +310,15 @@ pub fn ingest(
     let workers = threads.min(parts.len()).max(1);
     let inner = threads / workers;
     let pool = if inner > 1 {
-        Some(rayon::ThreadPoolBuilder::new().num_threads(inner).build().map_err(|e| Error::Io {
-            path: src.to_path_buf(),
-            source: std::io::Error::other(e.to_string()),
-        })?)
+        Some(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(inner)
+                .build()
+                .map_err(|e| Error::Io {
+                    path: src.to_path_buf(),
+                    source: std::io::Error::other(e.to_string()),
+                })?,
+        )
     } else {
         None
     };
@@ -325,7 +335,17 @@ pub fn ingest(
                 if k >= parts.len() || abort.load(Ordering::SeqCst) {
                     return;
                 }
-                let res = write_part(&writer, &*opened, &plan, &parts[k], first_part + k, first_episode, pool.as_ref(), &abort, progress);
+                let res = write_part(
+                    &writer,
+                    &*opened,
+                    &plan,
+                    &parts[k],
+                    first_part + k,
+                    first_episode,
+                    pool.as_ref(),
+                    &abort,
+                    progress,
+                );
                 match res {
                     Ok(o) => outputs.lock().expect("not poisoned").push(o),
                     Err(e) => {
@@ -349,7 +369,7 @@ pub fn ingest(
             .unwrap_or(plan.dataset_name.clone()),
         fps: plan.fps,
         env: plan.env.clone(),
-        sources: plan.sources.clone(),
+        sources: opened.provenance()?,
         allow_nonfinite: opts.settings.allow_nonfinite,
     };
     let manifest = writer.commit(outputs.into_inner().expect("not poisoned"), meta)?;

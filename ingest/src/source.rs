@@ -51,7 +51,8 @@ pub struct DatasetPlan {
     pub features: Vec<Feature>,
     /// Episodes, in store order.
     pub episodes: Vec<EpisodePlan>,
-    /// Provenance of the input files.
+    /// Provenance of the input files (hashes may still be empty here: the complete record comes
+    /// from [`OpenedSource::provenance`]).
     pub sources: Vec<SourceInfo>,
     /// Things worth telling the user that are not errors (skipped groups, …).
     pub warnings: Vec<String>,
@@ -76,6 +77,12 @@ pub trait OpenedSource: Send + Sync {
 
     /// Reads episode `index` of the plan. May be called from several threads at once.
     fn read_episode(&self, index: usize) -> Result<EpisodeData>;
+
+    /// The provenance of the inputs, with content hashes; called once, after the last episode
+    /// (so that a source can hash its files while episodes are being read).
+    fn provenance(&self) -> Result<Vec<SourceInfo>> {
+        Ok(self.plan().sources.clone())
+    }
 }
 
 /// The built-in sources, in auto-detection order.

@@ -72,12 +72,17 @@ struct Column {
     rel: String,
 }
 
+/// A background blake3 of a source file: (hex hash, bytes).
+type HashJob = std::thread::JoinHandle<std::io::Result<(String, u64)>>;
+
 struct Robomimic {
     path: PathBuf,
     file: File,
     plan: DatasetPlan,
     columns: Vec<Column>,
     allow_nonfinite: bool,
+    /// The source file's blake3, being computed in the background.
+    hashing: std::sync::Mutex<Option<HashJob>>,
 }
 
 fn demo_number(name: &str) -> Option<u64> {
@@ -234,10 +239,10 @@ impl Robomimic {
                 .or_else(|| v.get("control_freq"))
                 .and_then(|x| x.as_f64())
         });
-        let (hash, bytes) = ptpdata_schemas::fsutil::hash_file(path).map_err(|e| Error::Io {
-            path: path.to_path_buf(),
-            source: e,
-        })?;
+        // Hashing reads the whole file: do it beside the ingest instead of before it.
+        let hash_path = path.to_path_buf();
+        let hashing = std::thread::spawn(move || ptpdata_schemas::fsutil::hash_file(&hash_path));
+        let bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
         let abs = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
         let plan = DatasetPlan {
             dataset_name: path
@@ -250,7 +255,7 @@ impl Robomimic {
             sources: vec![SourceInfo {
                 path: abs.display().to_string(),
                 format: "robomimic".into(),
-                blake3: hash,
+                blake3: String::new(),
                 bytes,
                 episodes: episodes.len() as u64,
             }],
@@ -263,6 +268,7 @@ impl Robomimic {
             plan,
             columns,
             allow_nonfinite: settings.allow_nonfinite,
+            hashing: std::sync::Mutex::new(Some(hashing)),
         })
     }
 }
@@ -413,6 +419,28 @@ fn discover_columns(
 impl OpenedSource for Robomimic {
     fn plan(&self) -> &DatasetPlan {
         &self.plan
+    }
+
+    fn provenance(&self) -> Result<Vec<SourceInfo>> {
+        let io = |e: std::io::Error| Error::Io {
+            path: self.path.clone(),
+            source: e,
+        };
+        let handle = self
+            .hashing
+            .lock()
+            .map_err(|_| io(std::io::Error::other("hash thread poisoned")))?
+            .take();
+        let mut sources = self.plan.sources.clone();
+        if let Some(h) = handle {
+            let (hash, bytes) = h
+                .join()
+                .map_err(|_| io(std::io::Error::other("hash thread panicked")))?
+                .map_err(io)?;
+            sources[0].blake3 = hash;
+            sources[0].bytes = bytes;
+        }
+        Ok(sources)
     }
 
     fn read_episode(&self, index: usize) -> Result<EpisodeData> {

@@ -91,10 +91,16 @@ pub fn demo_len(spec: &SynthSpec, i: usize) -> usize {
 /// inflate and zstd costs are representative.
 pub fn render(spec: &SynthSpec, ep: usize, cam: usize, t: usize, out: &mut [u8]) {
     let s = spec.image_size as f64;
-    let phase = (spec.seed as f64 * 0.37 + ep as f64 * 1.3 + cam as f64 * 2.1) % 6.283;
+    let phase = (spec.seed as f64 * 0.37 + ep as f64 * 1.3 + cam as f64 * 2.1) % std::f64::consts::TAU;
     let tt = t as f64 * 0.05;
-    let (cx, cy) = (s * (0.5 + 0.3 * (tt + phase).sin()), s * (0.55 + 0.25 * (0.7 * tt + phase).cos()));
-    let (bx, by) = (s * (0.3 + 0.1 * (ep % 5) as f64), s * (0.7 - 0.05 * (ep % 3) as f64));
+    let (cx, cy) = (
+        s * (0.5 + 0.3 * (tt + phase).sin()),
+        s * (0.55 + 0.25 * (0.7 * tt + phase).cos()),
+    );
+    let (bx, by) = (
+        s * (0.3 + 0.1 * (ep % 5) as f64),
+        s * (0.7 - 0.05 * (ep % 3) as f64),
+    );
     let half = s * 0.08;
     let horizon = s * (0.35 + 0.1 * cam as f64);
     let (lx, ly) = (s * (0.5 + 0.2 * (0.3 * tt).cos()), s * 0.2);
@@ -110,11 +116,24 @@ pub fn render(spec: &SynthSpec, ep: usize, cam: usize, t: usize, out: &mut [u8])
                 let k = light * (0.8 + 0.2 * ((fx - cx) / half));
                 [shade(70.0, k), shade(70.0, k), shade(80.0, k)] // gripper
             } else if (fx - bx).abs() < half && (fy - by).abs() < half {
-                let k = light * if fy < by - half * 0.4 { 1.2 } else { 0.9 + 0.1 * ((fx - bx) / half) };
-                [shade(190.0, k), shade(40.0 + cam as f64 * 20.0, k), shade(35.0, k)] // cube
+                let k = light
+                    * if fy < by - half * 0.4 {
+                        1.2
+                    } else {
+                        0.9 + 0.1 * ((fx - bx) / half)
+                    };
+                [
+                    shade(190.0, k),
+                    shade(40.0 + cam as f64 * 20.0, k),
+                    shade(35.0, k),
+                ] // cube
             } else if fy < horizon {
                 let g = fy / horizon;
-                [shade(100.0 + 40.0 * g, light), shade(115.0 + 30.0 * g, light), shade(150.0 + 20.0 * g, light)]
+                [
+                    shade(100.0 + 40.0 * g, light),
+                    shade(115.0 + 30.0 * g, light),
+                    shade(150.0 + 20.0 * g, light),
+                ]
             } else {
                 let grain = 0.92 + 0.08 * ((fx * 0.9 + 3.0 * (fy * 0.21).sin()).sin());
                 let k = light * grain;

@@ -187,7 +187,7 @@ impl Sketch {
         if self.stride == 0 {
             self.stride = 1;
         }
-        if self.seen % self.stride == 0 {
+        if self.seen.is_multiple_of(self.stride) {
             self.values.push(v);
             if self.values.len() > QUANTILE_EXACT_CAP {
                 self.values = self.values.iter().step_by(2).copied().collect();

@@ -117,7 +117,7 @@ impl Values {
                 feature.dtype
             )));
         }
-        if per_frame == 0 || self.len() % per_frame != 0 {
+        if per_frame == 0 || !self.len().is_multiple_of(per_frame) {
             return Err(Error::Schema(format!(
                 "feature {:?}: {} values do not divide into frames of {} elements",
                 feature.name,

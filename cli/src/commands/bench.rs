@@ -17,7 +17,7 @@ const INGEST_REFERENCE_PY: &str = include_str!("../../../bench/ingest_reference.
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
     /// Ingest of a ~1 GiB robomimic image file (two 84x84 cameras, gzip chunks): ptpdata (all
-    /// cores and one thread) vs h5py → pyarrow parquet zstd, frames/s, ratio and peak RSS.
+    /// cores and one core) vs h5py → pyarrow parquet zstd, frames/s, ratio and peak RSS.
     Ingest(IngestBench),
 }
 
@@ -102,6 +102,28 @@ fn timed(cmd: &mut Command) -> anyhow::Result<(Run, String)> {
     ))
 }
 
+/// Restricts the child to the first CPU this process may use, so that "one core" means one
+/// core (ptpdata overlaps reading and encoding on two threads even with `--threads 1`).
+fn pin_to_one_cpu(cmd: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: the closure only calls async-signal-safe sched_{get,set}affinity between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+                return Ok(());
+            }
+            let first = (0..libc::CPU_SETSIZE as usize).find(|&c| libc::CPU_ISSET(c, &set));
+            if let Some(c) = first {
+                let mut one: libc::cpu_set_t = std::mem::zeroed();
+                libc::CPU_SET(c, &mut one);
+                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &one);
+            }
+            Ok(())
+        });
+    }
+}
+
 fn median(mut v: Vec<Run>) -> Run {
     v.sort_by(|a, b| a.seconds.total_cmp(&b.seconds));
     let mut m = v[v.len() / 2];
@@ -118,13 +140,13 @@ struct IngestResult {
     runs: usize,
     cores: usize,
     ptpdata_all_cores: Run,
-    ptpdata_one_thread: Run,
+    ptpdata_one_core: Run,
     python_reference: Run,
     ptpdata_frames_per_second: f64,
-    ptpdata_one_thread_frames_per_second: f64,
+    ptpdata_one_core_frames_per_second: f64,
     python_frames_per_second: f64,
     ratio_all_cores: f64,
-    ratio_one_thread: f64,
+    ratio_one_core: f64,
 }
 
 impl IngestBench {
@@ -144,16 +166,29 @@ impl IngestBench {
             target_file_bytes: Some((self.mib as u64) << 20),
             ..SynthSpec::default()
         };
-        let src = self.dir.join(format!("robomimic-{}mib-gzip4-v2.hdf5", self.mib));
+        let src = self
+            .dir
+            .join(format!("robomimic-{}mib-gzip4-v3.hdf5", self.mib));
         let marker = src.with_extension("json");
         if !marker.exists() {
-            eprintln!("generating {} (~{} MiB on disk: two 84x84 cameras, gzip 4 chunks of 16 frames) …", src.display(), self.mib);
+            eprintln!(
+                "generating {} (~{} MiB on disk: two 84x84 cameras, gzip 4 chunks of 16 frames) …",
+                src.display(),
+                self.mib
+            );
             let _ = std::fs::remove_file(&src);
-            let (episodes, frames) = write_robomimic(&src, &spec).with_context(|| format!("cannot write {}", src.display()))?;
-            std::fs::write(&marker, serde_json::json!({"episodes": episodes, "frames": frames}).to_string())?;
+            let (episodes, frames) = write_robomimic(&src, &spec)
+                .with_context(|| format!("cannot write {}", src.display()))?;
+            std::fs::write(
+                &marker,
+                serde_json::json!({"episodes": episodes, "frames": frames}).to_string(),
+            )?;
         }
         let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&marker)?)?;
-        let (episodes, frames) = (m["episodes"].as_u64().unwrap_or(0) as usize, m["frames"].as_u64().unwrap_or(0));
+        let (episodes, frames) = (
+            m["episodes"].as_u64().unwrap_or(0) as usize,
+            m["frames"].as_u64().unwrap_or(0),
+        );
         let file_bytes = std::fs::metadata(&src)?.len();
         let exe = std::env::current_exe()?;
         let store = self.dir.join("store");
@@ -163,6 +198,9 @@ impl IngestBench {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let ours = |threads: usize| -> anyhow::Result<Run> {
             let mut cmd = Command::new(&exe);
+            if threads == 1 {
+                pin_to_one_cpu(&mut cmd);
+            }
             cmd.args([
                 "ingest",
                 "--overwrite",
@@ -211,13 +249,13 @@ impl IngestBench {
             runs: self.runs.max(1),
             cores,
             ptpdata_all_cores: all,
-            ptpdata_one_thread: one,
+            ptpdata_one_core: one,
             python_reference: py,
             ptpdata_frames_per_second: fps(&all),
-            ptpdata_one_thread_frames_per_second: fps(&one),
+            ptpdata_one_core_frames_per_second: fps(&one),
             python_frames_per_second: fps(&py),
             ratio_all_cores: fps(&all) / fps(&py),
-            ratio_one_thread: fps(&one) / fps(&py),
+            ratio_one_core: fps(&one) / fps(&py),
         };
         if self.json {
             print_json(&res)?;
@@ -229,7 +267,7 @@ impl IngestBench {
             );
             for (name, r) in [
                 (format!("ptpdata ({cores} threads)"), &all),
-                ("ptpdata (1 thread)".to_string(), &one),
+                ("ptpdata (1 core)".to_string(), &one),
                 ("python h5py -> pyarrow zstd".to_string(), &py),
             ] {
                 println!(
@@ -239,7 +277,7 @@ impl IngestBench {
                     human_bytes(r.peak_rss_bytes)
                 );
             }
-            println!("  ratio ptpdata/python: {:.2}x all cores, {:.2}x one thread (target >= 3x; peak RSS target < 1 GiB)", res.ratio_all_cores, res.ratio_one_thread);
+            println!("  ratio ptpdata/python: {:.2}x all cores, {:.2}x on one core (target >= 3x; peak RSS target < 1 GiB)", res.ratio_all_cores, res.ratio_one_core);
         }
         let _ = Path::new(&ref_out);
         Ok(0)
