@@ -91,7 +91,8 @@ pub fn demo_len(spec: &SynthSpec, i: usize) -> usize {
 /// inflate and zstd costs are representative.
 pub fn render(spec: &SynthSpec, ep: usize, cam: usize, t: usize, out: &mut [u8]) {
     let s = spec.image_size as f64;
-    let phase = (spec.seed as f64 * 0.37 + ep as f64 * 1.3 + cam as f64 * 2.1) % std::f64::consts::TAU;
+    let phase =
+        (spec.seed as f64 * 0.37 + ep as f64 * 1.3 + cam as f64 * 2.1) % std::f64::consts::TAU;
     let tt = t as f64 * 0.05;
     let (cx, cy) = (
         s * (0.5 + 0.3 * (tt + phase).sin()),
