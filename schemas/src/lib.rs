@@ -23,6 +23,7 @@ pub mod episodes;
 pub mod feature;
 pub mod fsutil;
 pub mod manifest;
+pub mod part;
 pub mod reader;
 pub mod stats;
 pub mod validate;
@@ -34,13 +35,12 @@ use std::path::{Path, PathBuf};
 pub use episodes::EpisodeRecord;
 pub use feature::{DType, Feature, FeatureKind};
 pub use manifest::{FileEntry, Manifest, SourceInfo};
+pub use part::PartWriter;
 pub use reader::Store;
 pub use stats::{FeatureStats, StatsBuilder, StoreStats};
 pub use validate::{validate, Problem, ValidationReport};
 pub use values::{EpisodeData, Values};
-pub use writer::{
-    DatasetMeta, EpisodeInfo, PartOutput, PartWriter, StoreWriter, WriteMode, WriterOptions,
-};
+pub use writer::{DatasetMeta, EpisodeInfo, PartOutput, StoreWriter, WriteMode, WriterOptions};
 
 /// Errors of the store.
 #[derive(Debug, thiserror::Error)]

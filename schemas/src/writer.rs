@@ -15,26 +15,21 @@
 //! Dropping the writer before `commit` removes the temporary directory.
 
 use std::collections::BTreeMap;
-use std::fs::{self, File};
-use std::io::BufWriter;
+use std::fs;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
-use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
-use parquet::file::metadata::KeyValue;
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 
 use crate::episodes::{write_episodes, EpisodeRecord};
 use crate::feature::Feature;
-use crate::fsutil::{fsync_dir, swap_into_place, write_synced, HashingWriter, TempDir};
+use crate::fsutil::{fsync_dir, swap_into_place, write_synced, TempDir};
 use crate::manifest::*;
 use crate::reader::Store;
 use crate::stats::StatsBuilder;
-use crate::values::EpisodeData;
 use crate::{Error, Result};
 
 /// Default bound on the raw (uncompressed) bytes of one row group. Row groups hold whole
@@ -252,8 +247,8 @@ impl StoreWriter {
     }
 
     /// A writer for frame part `index` (see [`StoreWriter::first_part_index`]).
-    pub fn part_writer(&self, index: usize) -> Result<PartWriter> {
-        PartWriter::create(self.tmp.path(), index, &self.features, &self.options)
+    pub fn part_writer(&self, index: usize) -> Result<crate::part::PartWriter> {
+        crate::part::PartWriter::create(self.tmp.path(), index, &self.features, &self.options)
     }
 
     /// Stitches the parts into a store version, writes the episode table, statistics and the
@@ -385,134 +380,4 @@ pub struct EpisodeInfo {
     pub splits: Vec<String>,
     /// JSON object of source metadata.
     pub metadata: String,
-}
-
-/// Writes whole episodes into one frame part, starting a new row group before the current one
-/// would exceed `row_group_bytes` of raw data.
-pub struct PartWriter {
-    index: usize,
-    path: PathBuf,
-    rel: String,
-    schema: SchemaRef,
-    features: Vec<Feature>,
-    writer: ArrowWriter<HashingWriter<BufWriter<File>>>,
-    row_group_bytes: usize,
-    buffered: usize,
-    row_group: u32,
-    episodes: Vec<EpisodeRecord>,
-}
-
-impl PartWriter {
-    fn create(
-        root: &Path,
-        index: usize,
-        features: &[Feature],
-        opts: &WriterOptions,
-    ) -> Result<Self> {
-        let rel = part_path(index);
-        let path = root.join(&rel);
-        let file = File::create(&path).map_err(|e| Error::io(&path, e))?;
-        let schema = frames_schema(features);
-        let mut props = writer_properties(features, opts.zstd_level);
-        props = WriterProperties::into_builder(props)
-            .set_key_value_metadata(Some(vec![KeyValue::new(
-                META_FORMAT_VERSION.into(),
-                STORE_FORMAT_VERSION.to_string(),
-            )]))
-            .build();
-        let writer = ArrowWriter::try_new(
-            HashingWriter::new(BufWriter::with_capacity(1 << 20, file)),
-            schema.clone(),
-            Some(props),
-        )?;
-        Ok(PartWriter {
-            index,
-            path,
-            rel,
-            schema,
-            features: features.to_vec(),
-            writer,
-            row_group_bytes: opts.row_group_bytes,
-            buffered: 0,
-            row_group: 0,
-            episodes: Vec::new(),
-        })
-    }
-
-    /// Appends one episode's frames (statistics are the caller's: see [`PartWriter::finish`]).
-    pub fn write_episode(&mut self, info: EpisodeInfo, data: EpisodeData) -> Result<()> {
-        if data.columns.len() != self.features.len() {
-            return Err(Error::Schema(format!(
-                "{} columns for {} features",
-                data.columns.len(),
-                self.features.len()
-            )));
-        }
-        for (f, c) in self.features.iter().zip(&data.columns) {
-            if c.len() != data.len * f.elements() {
-                return Err(Error::Schema(format!(
-                    "episode {}: feature {:?} has {} values, expected {} frames x {}",
-                    info.source_name,
-                    f.name,
-                    c.len(),
-                    data.len,
-                    f.elements()
-                )));
-            }
-        }
-        let n = data.len;
-        let raw: usize = self.features.iter().map(|f| f.frame_bytes()).sum::<usize>() * n;
-        let mut cols: Vec<ArrayRef> = vec![
-            Arc::new(Int64Array::from(vec![info.episode_index as i64; n])),
-            Arc::new(Int64Array::from_iter_values(0..n as i64)),
-            Arc::new(match &data.timestamps {
-                Some(t) => Float64Array::from(t.clone()),
-                None => Float64Array::new_null(n),
-            }),
-        ];
-        for (f, v) in self.features.iter().zip(data.columns) {
-            cols.push(v.into_arrow(f)?);
-        }
-        let batch = RecordBatch::try_new(self.schema.clone(), cols)?;
-        if self.buffered > 0 && self.buffered + raw > self.row_group_bytes {
-            self.writer.flush()?;
-            self.row_group += 1;
-            self.buffered = 0;
-        }
-        self.writer.write(&batch)?;
-        self.buffered += raw;
-        self.episodes.push(EpisodeRecord {
-            episode_index: info.episode_index,
-            source_name: info.source_name,
-            length: n as u64,
-            from_row: 0,
-            to_row: 0,
-            part: self.index as u32,
-            row_group: self.row_group,
-            splits: info.splits,
-            metadata: info.metadata,
-        });
-        Ok(())
-    }
-
-    /// Closes the file (footer, fsync) and hands over what the commit needs, with `stats`
-    /// holding the statistics of exactly the episodes written (computed by the caller, which
-    /// may do so on another thread while this one encodes).
-    pub fn finish(self, stats: StatsBuilder) -> Result<PartOutput> {
-        let (buf, blake3, bytes) = self.writer.into_inner()?.finish();
-        let file = buf
-            .into_inner()
-            .map_err(|e| Error::io(&self.path, e.into_error()))?;
-        file.sync_all().map_err(|e| Error::io(&self.path, e))?;
-        Ok(PartOutput {
-            index: self.index,
-            file: FileEntry {
-                path: self.rel,
-                bytes,
-                blake3,
-            },
-            episodes: self.episodes,
-            stats,
-        })
-    }
 }

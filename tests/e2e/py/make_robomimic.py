@@ -6,7 +6,7 @@ VARIANT `good` exercises: demo numbering with gaps and numbers past 9 (demo_0, d
 demo_11, demo_100, stored in h5py's alphabetical order), two uint8 HWC cameras with gzip and
 h5py's automatic chunking (which splits every axis), one camera with explicit odd chunks and
 shuffle+gzip, float32 and float64 low-dim obs, a bool obs (h5py enum), next_obs, masks as
-fixed-length byte strings, env_args JSON. The other variants are each one bad input.
+fixed-length byte strings, env_args JSON, and one obs per integer width at its extremes. The other variants are each one bad input.
 """
 import json
 import sys
@@ -37,6 +37,11 @@ def demo(g, rng, n, variant, num):
         o.create_dataset("robot0_eef_pos", data=rng.normal(size=(n, 3)).astype(np.float32))
         o.create_dataset("object", data=rng.normal(size=(n, 10)))
         o.create_dataset("flag", data=rng.integers(0, 2, size=n).astype(bool))
+        # every other integer width, signed and unsigned, at the extremes of their ranges
+        for dt in (np.int8, np.uint16, np.int16, np.uint32, np.int32, np.uint64):
+            info = np.iinfo(dt)
+            v = rng.integers(0, 3, size=(n, 2)).astype(np.float64)
+            o.create_dataset(f"ints_{np.dtype(dt).name}", data=np.where(v == 0, info.min, np.where(v == 1, info.max, 7)).astype(dt))
     if variant == "len_mismatch" and num == 10:
         del g["obs/robot0_eef_pos"]
         g["obs"].create_dataset("robot0_eef_pos", data=np.zeros((n - 1, 3), dtype=np.float32))
