@@ -85,6 +85,24 @@ struct Robomimic {
     hashing: std::sync::Mutex<Option<HashJob>>,
 }
 
+/// A libhdf5 failure on `object` of `path`.
+fn hdf5_error(path: &Path, object: &str, e: hdf5::Error) -> Error {
+    Error::Hdf5 {
+        file: path.to_path_buf(),
+        object: object.to_string(),
+        message: e.to_string(),
+    }
+}
+
+/// `object` of `path` does not have the expected layout.
+fn layout_error(path: &Path, object: &str, expected: String) -> Error {
+    Error::Layout {
+        file: path.to_path_buf(),
+        object: object.to_string(),
+        expected,
+    }
+}
+
 fn demo_number(name: &str) -> Option<u64> {
     name.strip_prefix("demo_").and_then(|n| n.parse().ok())
 }
@@ -96,16 +114,8 @@ fn looks_like_image(key: &str) -> bool {
 
 impl Robomimic {
     fn open(path: &Path, settings: &SourceSettings) -> Result<Self> {
-        let file_err = |object: &str, e: hdf5::Error| Error::Hdf5 {
-            file: path.to_path_buf(),
-            object: object.to_string(),
-            message: e.to_string(),
-        };
-        let layout = |object: &str, expected: String| Error::Layout {
-            file: path.to_path_buf(),
-            object: object.to_string(),
-            expected,
-        };
+        let file_err = |object: &str, e: hdf5::Error| hdf5_error(path, object, e);
+        let layout = |object: &str, expected: String| layout_error(path, object, expected);
         if !path.exists() {
             return Err(Error::Io {
                 path: path.to_path_buf(),
@@ -280,16 +290,8 @@ fn discover_columns(
     gp: &str,
     settings: &SourceSettings,
 ) -> Result<Vec<Column>> {
-    let file_err = |object: &str, e: hdf5::Error| Error::Hdf5 {
-        file: path.to_path_buf(),
-        object: object.to_string(),
-        message: e.to_string(),
-    };
-    let layout = |object: &str, expected: String| Error::Layout {
-        file: path.to_path_buf(),
-        object: object.to_string(),
-        expected,
-    };
+    let file_err = |object: &str, e: hdf5::Error| hdf5_error(path, object, e);
+    let layout = |object: &str, expected: String| layout_error(path, object, expected);
     let mut cols = Vec::new();
     let mut add = |rel: String, ds: &Dataset, kind_hint: Option<FeatureKind>| -> Result<()> {
         let obj = format!("{gp}/{rel}");
@@ -446,11 +448,7 @@ impl OpenedSource for Robomimic {
     fn read_episode(&self, index: usize) -> Result<EpisodeData> {
         let ep = &self.plan.episodes[index];
         let gp = format!("/data/{}", ep.source_name);
-        let err = |object: &str, e: hdf5::Error| Error::Hdf5 {
-            file: self.path.clone(),
-            object: object.to_string(),
-            message: e.to_string(),
-        };
+        let err = |object: &str, e: hdf5::Error| hdf5_error(&self.path, object, e);
         let g = self.file.group(&gp).map_err(|e| err(&gp, e))?;
         let mut columns = Vec::with_capacity(self.columns.len());
         for c in &self.columns {

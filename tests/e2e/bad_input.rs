@@ -110,15 +110,7 @@ fn nan_in_actions_refused_unless_allowed() {
         ],
     );
     let out = d.path().join("allowed");
-    ptpdata(&[
-        "ingest".as_ref(),
-        src.as_os_str(),
-        "--out".as_ref(),
-        out.as_os_str(),
-        "--allow-nonfinite".as_ref(),
-        "-q".as_ref(),
-    ])
-    .ok();
+    ingest(&src, &out, &["--allow-nonfinite"]).ok();
     let v = ptpdata(&["validate".as_ref(), out.as_os_str()]).ok();
     assert!(
         v.stderr.contains("warning") && v.stderr.contains("NaN"),

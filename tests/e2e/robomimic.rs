@@ -7,14 +7,7 @@ fn h5py_fixture_every_value_matches() {
     let d = tmp();
     let src = fixture(d.path(), "good");
     let store = d.path().join("store");
-    ptpdata(&[
-        "ingest".as_ref(),
-        src.as_os_str(),
-        "--out".as_ref(),
-        store.as_os_str(),
-        "-q".as_ref(),
-    ])
-    .ok();
+    ingest(&src, &store, &[]).ok();
     check_store(&src, &store, "{}");
     let m = manifest(&store);
     // numeric order despite h5py's alphabetical storage (demo_0, demo_10, demo_100, …)
@@ -46,29 +39,10 @@ fn filter_key_next_obs_and_obs_keys() {
     let d = tmp();
     let src = fixture(d.path(), "good");
     let a = d.path().join("a");
-    ptpdata(&[
-        "ingest".as_ref(),
-        src.as_os_str(),
-        "--out".as_ref(),
-        a.as_os_str(),
-        "--filter-key".as_ref(),
-        "train".as_ref(),
-        "--next-obs".as_ref(),
-        "-q".as_ref(),
-    ])
-    .ok();
+    ingest(&src, &a, &["--filter-key", "train", "--next-obs"]).ok();
     check_store(&src, &a, r#"{"filter_key": "train", "next_obs": true}"#);
     let b = d.path().join("b");
-    ptpdata(&[
-        "ingest".as_ref(),
-        src.as_os_str(),
-        "--out".as_ref(),
-        b.as_os_str(),
-        "--obs-keys".as_ref(),
-        "agentview_image,object".as_ref(),
-        "-q".as_ref(),
-    ])
-    .ok();
+    ingest(&src, &b, &["--obs-keys", "agentview_image,object"]).ok();
     check_store(&src, &b, r#"{"obs_keys": ["agentview_image", "object"]}"#);
     let names: Vec<String> = manifest(&b)["features"]
         .as_array()
@@ -99,14 +73,7 @@ fn robosuite_raw_demo_files() {
     ] {
         let src = testdata(&format!("robosuite/{file}"));
         let store = d.path().join(file);
-        ptpdata(&[
-            "ingest".as_ref(),
-            src.as_os_str(),
-            "--out".as_ref(),
-            store.as_os_str(),
-            "-q".as_ref(),
-        ])
-        .ok();
+        ingest(&src, &store, &[]).ok();
         check_store(&src, &store, "{}");
         let m = manifest(&store);
         assert_eq!(m["num_episodes"], episodes);
@@ -154,28 +121,8 @@ fn many_parts_and_threads_give_the_same_store_contents() {
     check_store(&src, &demo_dir.join("store"), "{}");
     let one = d.path().join("one");
     let many = d.path().join("many");
-    ptpdata(&[
-        "ingest".as_ref(),
-        src.as_os_str(),
-        "--out".as_ref(),
-        one.as_os_str(),
-        "--threads".as_ref(),
-        "1".as_ref(),
-        "-q".as_ref(),
-    ])
-    .ok();
-    ptpdata(&[
-        "ingest".as_ref(),
-        src.as_os_str(),
-        "--out".as_ref(),
-        many.as_os_str(),
-        "--threads".as_ref(),
-        "2".as_ref(),
-        "--part-mib".as_ref(),
-        "1".as_ref(),
-        "-q".as_ref(),
-    ])
-    .ok();
+    ingest(&src, &one, &["--threads", "1"]).ok();
+    ingest(&src, &many, &["--threads", "2", "--part-mib", "1"]).ok();
     check_store(&src, &many, "{}");
     let parts = std::fs::read_dir(many.join("frames")).unwrap().count();
     assert!(parts >= 3, "expected several parts, got {parts}");

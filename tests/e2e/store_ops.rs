@@ -3,18 +3,6 @@
 
 use crate::util::*;
 
-fn ingest(src: &std::path::Path, out: &std::path::Path, extra: &[&str]) -> Out {
-    let mut args: Vec<std::ffi::OsString> = vec![
-        "ingest".into(),
-        src.into(),
-        "--out".into(),
-        out.into(),
-        "-q".into(),
-    ];
-    args.extend(extra.iter().map(|s| s.into()));
-    ptpdata(&args)
-}
-
 #[test]
 fn existing_store_is_refused_then_overwritten() {
     let d = tmp();

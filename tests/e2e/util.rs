@@ -38,6 +38,19 @@ pub fn ptpdata<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Out {
     run(Command::new(env!("CARGO_BIN_EXE_ptpdata")).args(args))
 }
 
+/// Runs `ptpdata ingest SRC --out OUT -q EXTRA…`.
+pub fn ingest(src: &Path, out: &Path, extra: &[&str]) -> Out {
+    let mut args: Vec<std::ffi::OsString> = vec![
+        "ingest".into(),
+        src.into(),
+        "--out".into(),
+        out.into(),
+        "-q".into(),
+    ];
+    args.extend(extra.iter().map(|s| s.into()));
+    ptpdata(&args)
+}
+
 /// The repository root.
 pub fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

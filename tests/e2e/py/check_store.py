@@ -89,7 +89,9 @@ def main(src, store, opts):
         for key, ref in [("mean", v.mean(0)), ("std", v.std(0)), ("min", v.min(0)), ("max", v.max(0)),
                          ("q01", np.quantile(v, 0.01, axis=0)), ("q50", np.quantile(v, 0.5, axis=0)),
                          ("q99", np.quantile(v, 0.99, axis=0))]:
-            assert np.allclose(s[key], ref, rtol=1e-9, atol=1e-9), (x["name"], key, s[key], ref)
+            # float64 accumulation error scales with the magnitude of the data (int32 extremes)
+            atol = 1e-9 * max(1.0, float(np.abs(v).max()))
+            assert np.allclose(s[key], ref, rtol=1e-9, atol=atol), (x["name"], key, s[key], ref)
     print("OK", len(eps), "episodes", frames.num_rows, "frames")
 
 
