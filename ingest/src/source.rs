@@ -63,6 +63,9 @@ pub trait Source: Send + Sync {
     /// Stable name, as accepted by `--format`.
     fn name(&self) -> &'static str;
 
+    /// What this source reads, for error messages ("an HDF5 file in robomimic layout").
+    fn expects(&self) -> &'static str;
+
     /// A cheap check (magic bytes, a marker file) that this source could read `path`.
     fn can_read(&self, path: &Path) -> bool;
 
@@ -114,9 +117,9 @@ pub fn find_source(name: Option<&str>, path: &Path) -> Result<&'static dyn Sourc
             .ok_or_else(|| crate::Error::NoSource {
                 path: path.to_path_buf(),
                 tried: iter_sources()
-                    .map(|s| s.name())
+                    .map(|s| format!("{}, which expects {}", s.name(), s.expects()))
                     .collect::<Vec<_>>()
-                    .join(", "),
+                    .join("; "),
             }),
     }
 }

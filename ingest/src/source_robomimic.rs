@@ -55,6 +55,10 @@ impl Source for RobomimicSource {
         "robomimic"
     }
 
+    fn expects(&self) -> &'static str {
+        "an HDF5 file in robomimic or robosuite layout (data/demo_N/...)"
+    }
+
     fn can_read(&self, path: &Path) -> bool {
         path.is_file() && is_hdf5(path)
     }
