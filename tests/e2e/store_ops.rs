@@ -193,3 +193,69 @@ fn info_and_stats_human_and_json() {
         o.stderr
     );
 }
+
+#[test]
+fn kill_9_mid_ingest_leaves_no_store_and_a_rerun_completes() {
+    let d = tmp();
+    let demo_dir = d.path().join("demo");
+    ptpdata(&[
+        "demo".as_ref(),
+        "--out".as_ref(),
+        demo_dir.as_os_str(),
+        "--episodes".as_ref(),
+        "120".as_ref(),
+        "--json".as_ref(),
+    ])
+    .ok();
+    let src = demo_dir.join("demo.hdf5");
+    let store = d.path().join("s");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
+        .args(["ingest", "-q", "--threads", "1", "--part-mib", "1", "--out"])
+        .arg(&store)
+        .arg(&src)
+        .spawn()
+        .unwrap();
+    // Wait until the writer is demonstrably mid-way (its temporary store holds a frame part).
+    let t0 = std::time::Instant::now();
+    let mut killed_mid_write = false;
+    while t0.elapsed() < std::time::Duration::from_secs(30) {
+        let tmp_dirs = temp_leftovers(d.path());
+        if let Some(t) = tmp_dirs.first() {
+            if std::fs::read_dir(d.path().join(t).join("frames"))
+                .map(|r| r.count() > 1)
+                .unwrap_or(false)
+            {
+                child.kill().unwrap(); // SIGKILL
+                killed_mid_write = true;
+                break;
+            }
+        }
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    let _ = child.wait();
+    if killed_mid_write {
+        assert!(
+            !store.exists(),
+            "a killed ingest must not leave a visible store"
+        );
+        assert_eq!(
+            temp_leftovers(d.path()).len(),
+            1,
+            "the killed writer's temporary directory is left"
+        );
+    }
+    ingest(&src, &store, &[]).ok();
+    assert!(
+        temp_leftovers(d.path()).is_empty(),
+        "the rerun removes the dead writer's temporary directory"
+    );
+    ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
+    assert_eq!(manifest(&store)["num_episodes"], 120);
+    assert!(
+        killed_mid_write,
+        "the ingest finished before it could be killed; make the input larger"
+    );
+}
