@@ -173,12 +173,9 @@ impl Store {
             let path = self.root.join(part_path(p as usize));
             let file = File::open(&path).map_err(|e| Error::io(&path, e))?;
             let b = ParquetRecordBatchReaderBuilder::try_new(file)?;
-            let mask = ProjectionMask::columns(
-                b.parquet_schema(),
-                features
-                    .iter()
-                    .map(|&i| self.manifest.features[i].name.as_str()),
-            );
+            // By root position (the three index columns, then the features): feature names
+            // contain dots, which ProjectionMask::columns would read as path separators.
+            let mask = ProjectionMask::roots(b.parquet_schema(), features.iter().map(|&i| 3 + i));
             for batch in b.with_projection(mask).build()? {
                 let batch = batch?;
                 for &i in features {

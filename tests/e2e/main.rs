@@ -5,5 +5,6 @@
 
 mod bad_input;
 mod robomimic;
+mod sampler;
 mod store_ops;
 mod util;

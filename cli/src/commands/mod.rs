@@ -4,6 +4,7 @@ mod bench;
 mod demo;
 mod info;
 mod ingest;
+mod sample;
 mod stats;
 mod validate;
 
@@ -40,6 +41,10 @@ enum Command {
     ///
     /// Example: ptpdata validate stores/square
     Validate(validate::Args),
+    /// Show the training windows (anchor, rows, pad masks) the sampler makes from a store.
+    ///
+    /// Example: ptpdata sample stores/square --n-obs 16 --horizon 32 --show 3
+    Sample(sample::Args),
     /// Print the per-feature statistics (min, max, mean, std, quantiles) of a store.
     ///
     /// Example: ptpdata stats stores/square --json
@@ -63,6 +68,7 @@ impl Cli {
             Command::Info(a) => a.run(),
             Command::Validate(a) => a.run(),
             Command::Stats(a) => a.run(),
+            Command::Sample(a) => a.run(),
             Command::Demo(a) => a.run(),
             Command::Bench(b) => b.run(),
         }

@@ -56,9 +56,23 @@ def demo(g, rng, n, variant, num):
         g["obs"].create_dataset("agentview_image", data=np.zeros((n, 3, 32, 32), dtype=np.uint8))
 
 
+def lowdim_random(f, rng):
+    """Low-dim demos of random lengths, some shorter than any window (sampler parity)."""
+    data = f.create_group("data")
+    lens = [1, 2] + list(rng.integers(3, 40, size=6))
+    for i, n in enumerate(lens):
+        g = data.create_group(f"demo_{i}")
+        g.create_dataset("actions", data=rng.uniform(-1, 1, size=(n, 3)))
+        g.create_dataset("obs/pos", data=rng.normal(size=(n, 2)).astype(np.float32))
+        g.create_dataset("obs/vel", data=rng.normal(size=(n, 4)))
+
+
 def main(out, variant):
     rng = np.random.default_rng(1234)
     with h5py.File(out, "w") as f:
+        if variant == "lowdim_random":
+            lowdim_random(f, rng)
+            return
         if variant == "no_data":
             f.create_group("demos")
             return

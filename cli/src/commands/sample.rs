@@ -1,0 +1,246 @@
+//! `ptpdata sample STORE`: show the training windows the sampler makes, for debugging.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use ptpdata_sampler::{Batch, Sampler, Selection, WindowInfo, WindowSpec};
+use ptpdata_schemas::{FeatureKind, Store};
+use serde::Serialize;
+
+use crate::util::print_json;
+
+/// Arguments of `ptpdata sample`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The store directory.
+    pub store: PathBuf,
+    /// History length (observations per window).
+    #[arg(long, default_value_t = 16)]
+    pub n_obs: usize,
+    /// Action tokens per window (past + current + future).
+    #[arg(long, default_value_t = 32)]
+    pub horizon: usize,
+    /// History stride (ldp's subsample); the future stays dense.
+    #[arg(long, default_value_t = 1)]
+    pub subsample: usize,
+    /// Steps a window may start before its episode (clamped to sequence_length - 1).
+    #[arg(long, default_value_t = 1)]
+    pub pad_before: usize,
+    /// Steps a window may run past its episode (clamped to sequence_length - 1).
+    #[arg(long, default_value_t = 16)]
+    pub pad_after: usize,
+    /// Observation features (default: every low-dim state feature).
+    #[arg(long, num_args = 1.., value_delimiter = ',')]
+    pub obs: Option<Vec<String>>,
+    /// Action feature (default: the store's first action feature).
+    #[arg(long)]
+    pub action: Option<String>,
+    /// Only episodes of this split / filter key.
+    #[arg(long, conflicts_with = "val_ratio")]
+    pub split: Option<String>,
+    /// Hold out this fraction of episodes (seeded); windows come from the rest, or from the
+    /// held-out ones with --val.
+    #[arg(long)]
+    pub val_ratio: Option<f64>,
+    /// Seed of the --val-ratio split.
+    #[arg(long, default_value_t = 42)]
+    pub split_seed: u64,
+    /// With --val-ratio: the held-out episodes.
+    #[arg(long, requires = "val_ratio")]
+    pub val: bool,
+    /// Windows to show.
+    #[arg(long, default_value_t = 3)]
+    pub show: usize,
+    /// Show every window.
+    #[arg(long)]
+    pub all: bool,
+    /// Include the window contents (observation and action values) in --json output.
+    #[arg(long)]
+    pub contents: bool,
+    /// Machine-readable output.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+struct Shown {
+    #[serde(flatten)]
+    info: WindowInfo,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    obs: Option<Vec<Vec<f32>>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    actions: Option<Vec<f32>>,
+}
+
+#[derive(Serialize)]
+struct Report<'a> {
+    spec: &'a WindowSpec,
+    sequence_length: usize,
+    obs_keys: &'a [String],
+    action_key: &'a str,
+    episodes: usize,
+    skipped_episodes: usize,
+    windows: usize,
+    shown: Vec<Shown>,
+}
+
+fn mask(m: &[bool]) -> String {
+    m.iter().map(|&p| if p { '1' } else { '0' }).collect()
+}
+
+fn ranges(rows: &[u64]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < rows.len() {
+        let mut j = i;
+        while j + 1 < rows.len() && rows[j + 1] == rows[j] {
+            j += 1;
+        }
+        let mut k = j;
+        while k + 1 < rows.len() && rows[k + 1] == rows[k] + 1 {
+            k += 1;
+        }
+        out.push(match (j > i, k > j) {
+            (true, _) => format!("{}x{}", rows[i], j - i + 1),
+            (false, true) => format!("{}..={}", rows[i], rows[k]),
+            (false, false) => rows[i].to_string(),
+        });
+        i = if j > i { j + 1 } else { k + 1 };
+    }
+    out.join(" ")
+}
+
+impl Args {
+    pub fn run(&self) -> anyhow::Result<i32> {
+        let store = Store::open(&self.store)
+            .with_context(|| format!("cannot open store {}", self.store.display()))?;
+        let feats = &store.manifest().features;
+        let obs_keys: Vec<String> = match &self.obs {
+            Some(k) => k.clone(),
+            None => feats
+                .iter()
+                .filter(|f| f.kind == FeatureKind::State && !f.is_image())
+                .map(|f| f.name.clone())
+                .collect(),
+        };
+        anyhow::ensure!(
+            !obs_keys.is_empty(),
+            "the store has no low-dim state features; name some with --obs"
+        );
+        let action_key = match &self.action {
+            Some(a) => a.clone(),
+            None => feats
+                .iter()
+                .find(|f| f.kind == FeatureKind::Action)
+                .map(|f| f.name.clone())
+                .context("the store has no action feature; name one with --action")?,
+        };
+        let spec = WindowSpec {
+            n_obs: self.n_obs,
+            horizon: self.horizon,
+            subsample: self.subsample,
+            pad_before: self.pad_before,
+            pad_after: self.pad_after,
+        };
+        let selection = match (&self.split, self.val_ratio) {
+            (Some(s), _) => Selection::Split(s.clone()),
+            (None, Some(r)) if self.val => Selection::Val {
+                val_ratio: r,
+                seed: self.split_seed,
+            },
+            (None, Some(r)) => Selection::Train {
+                val_ratio: r,
+                seed: self.split_seed,
+            },
+            (None, None) => Selection::All,
+        };
+        let sampler = Sampler::from_store(&store, spec, &obs_keys, &action_key, &selection)
+            .with_context(|| format!("cannot sample {}", self.store.display()))?;
+        if sampler.skipped_episodes() > 0 {
+            eprintln!(
+                "warning: {} of {} episodes are shorter than one window ({} steps, pads {} before / {} after) and were skipped",
+                sampler.skipped_episodes(),
+                sampler.episodes().len(),
+                spec.sequence_length(),
+                spec.pad_before_clamped(),
+                spec.pad_after_clamped()
+            );
+        }
+        let n = if self.all {
+            sampler.len()
+        } else {
+            self.show.min(sampler.len())
+        };
+        let mut shown = Vec::with_capacity(n);
+        let mut batch = Batch::default();
+        for i in 0..n {
+            let (obs, actions) = if self.contents {
+                sampler.fill_batch(&[i], &mut batch);
+                (Some(batch.obs.clone()), Some(batch.actions.clone()))
+            } else {
+                (None, None)
+            };
+            shown.push(Shown {
+                info: sampler.window_info(i),
+                obs,
+                actions,
+            });
+        }
+        let report = Report {
+            spec: &spec,
+            sequence_length: spec.sequence_length(),
+            obs_keys: &obs_keys,
+            action_key: &action_key,
+            episodes: sampler.episodes().len(),
+            skipped_episodes: sampler.skipped_episodes(),
+            windows: sampler.len(),
+            shown,
+        };
+        if self.json {
+            print_json(&report)?;
+            return Ok(0);
+        }
+        use std::io::Write;
+        let mut o = std::io::stdout().lock();
+        writeln!(
+            o,
+            "{} windows over {} episodes (sequence_length {}, obs at positions {:?}, actions at {:?})",
+            report.windows,
+            report.episodes,
+            report.sequence_length,
+            spec.obs_positions(),
+            spec.action_positions()
+        )?;
+        writeln!(o, "obs: {}   action: {}", obs_keys.join(", "), action_key)?;
+        for (i, s) in report.shown.iter().enumerate() {
+            let w = &s.info;
+            writeln!(
+                o,
+                "window {i}: episode {} t={} start={} dp_index={:?}",
+                w.episode_index, w.t, w.start, w.dp_index
+            )?;
+            writeln!(
+                o,
+                "  obs rows     {}   obs_is_pad    {}",
+                ranges(&w.obs_rows),
+                mask(&w.obs_is_pad)
+            )?;
+            writeln!(
+                o,
+                "  action rows  {}   action_is_pad {}",
+                ranges(&w.action_rows),
+                mask(&w.action_is_pad)
+            )?;
+        }
+        Ok(0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn row_ranges_are_compact() {
+        assert_eq!(super::ranges(&[0, 0, 0, 1, 2, 3, 7, 7]), "0x3 1..=3 7x2");
+        assert_eq!(super::ranges(&[4, 6]), "4 6");
+    }
+}

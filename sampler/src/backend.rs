@@ -1,0 +1,124 @@
+//! Where per-frame vectors come from: the [`Frames`] trait and its in-memory implementation.
+//!
+//! The sampler only ever asks "copy the `f32` rows with these global row numbers of column `c`
+//! into this buffer". Low-dim store features answer it from memory ([`InMemoryFrames`]); the
+//! embedding cache answers it from its own (memory-mapped) shards; a streaming backend answers it
+//! from the episodes currently in its shuffle buffer. None of them needs changes here.
+
+use ptpdata_schemas::{Store, Values};
+
+use crate::{Error, Result};
+
+/// Per-frame `f32` vectors addressed by global row (the store's row numbering).
+pub trait Frames: Send + Sync {
+    /// Number of columns.
+    fn columns(&self) -> usize;
+
+    /// Width of column `c`.
+    fn dim(&self, c: usize) -> usize;
+
+    /// Copies the rows `rows` of column `c` into `out` (`rows.len() * dim(c)` values, row-major).
+    fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]);
+}
+
+/// Columns of a store held in memory as contiguous `[frames, dim]` `f32` arrays.
+pub struct InMemoryFrames {
+    names: Vec<String>,
+    dims: Vec<usize>,
+    data: Vec<Vec<f32>>,
+}
+
+fn to_f32(v: &Values, out: &mut Vec<f32>) {
+    match v {
+        Values::Bool(x) => out.extend(x.iter().map(|&b| b as u8 as f32)),
+        Values::Float32(x) => out.extend_from_slice(x),
+        Values::Float64(x) => out.extend(x.iter().map(|&y| y as f32)),
+        other => out.extend((0..other.len()).map(|i| other.get_f64(i) as f32)),
+    }
+}
+
+impl InMemoryFrames {
+    /// Loads the named features of `store` (low-dim, numeric) as `f32`.
+    pub fn load(store: &Store, names: &[String]) -> Result<Self> {
+        let mut idx = Vec::with_capacity(names.len());
+        for n in names {
+            let (i, f) = store.feature(n).ok_or_else(|| Error::UnknownFeature {
+                name: n.clone(),
+                available: store
+                    .manifest()
+                    .features
+                    .iter()
+                    .map(|f| f.name.clone())
+                    .collect(),
+            })?;
+            if f.is_image() {
+                return Err(Error::NotLowDim {
+                    name: n.clone(),
+                    why: format!(
+                        "it is a {:?} {} image; encode it into the embedding cache first",
+                        f.shape, f.dtype
+                    ),
+                });
+            }
+            idx.push(i);
+        }
+        let frames = store.manifest().num_frames as usize;
+        let feats = &store.manifest().features;
+        let dims: Vec<usize> = idx.iter().map(|&i| feats[i].elements().max(1)).collect();
+        let mut data: Vec<Vec<f32>> = dims
+            .iter()
+            .map(|d| Vec::with_capacity(frames * d))
+            .collect();
+        let mut unique = idx.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        store.for_each_column_values(&unique, |fi, v| {
+            for (slot, &i) in idx.iter().enumerate() {
+                if i == fi {
+                    to_f32(v, &mut data[slot]);
+                }
+            }
+        })?;
+        for (slot, d) in data.iter().enumerate() {
+            if d.len() != frames * dims[slot] {
+                return Err(Error::Store(ptpdata_schemas::Error::Corrupt {
+                    file: "frames".into(),
+                    what: format!(
+                        "feature {:?} has {} values for {frames} frames",
+                        names[slot],
+                        d.len()
+                    ),
+                }));
+            }
+        }
+        Ok(InMemoryFrames {
+            names: names.to_vec(),
+            dims,
+            data,
+        })
+    }
+
+    /// Column names, in column order.
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+}
+
+impl Frames for InMemoryFrames {
+    fn columns(&self) -> usize {
+        self.dims.len()
+    }
+
+    fn dim(&self, c: usize) -> usize {
+        self.dims[c]
+    }
+
+    fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]) {
+        let d = self.dims[c];
+        let src = &self.data[c];
+        for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {
+            let r = r as usize * d;
+            dst.copy_from_slice(&src[r..r + d]);
+        }
+    }
+}
