@@ -11,12 +11,15 @@
 //! trainer wraps as tensors without copying) and [`Order`] (deterministic shuffle per epoch,
 //! sharding, drop-last, endless iteration).
 //!
-//! Not here yet: the streaming backend (parquet shards with a bounded shuffle buffer) and
-//! prefetch threads; both plug in behind [`Frames`] and [`Order`] without changing the window
-//! logic.
+//! [`Prefetch`] fills batches on worker threads ahead of the consumer, in the same order as a
+//! single thread would.
+//!
+//! Not here yet: the streaming backend (parquet shards with a bounded shuffle buffer), which
+//! plugs in behind [`Frames`] without changing the window logic.
 #![warn(missing_docs)]
 
 pub mod backend;
+pub mod prefetch;
 pub mod spec;
 
 use std::sync::Arc;
@@ -25,6 +28,7 @@ use ptpdata_schemas::Store;
 use serde::Serialize;
 
 pub use backend::{Frames, InMemoryFrames};
+pub use prefetch::Prefetch;
 pub use spec::{dp_index, frame_at, Window, WindowSpec};
 
 /// Errors of the sampler.
@@ -559,6 +563,26 @@ mod tests {
         let s = sampler(spec, &[3, 12]).unwrap();
         assert_eq!(s.skipped_episodes(), 1);
         assert_eq!(s.len(), 3);
+    }
+
+    #[test]
+    fn prefetch_gives_the_single_threaded_stream_in_order() {
+        let spec = WindowSpec { n_obs: 2, horizon: 4, subsample: 1, pad_before: 1, pad_after: 2 };
+        let s = Arc::new(sampler(spec, &[9, 4, 13, 6]).unwrap());
+        let order = Order { batch_size: 5, seed: Some(3), rank: 0, world_size: 1, drop_last: false };
+        let want: Vec<(u64, Vec<usize>)> = order.endless(s.len()).take(20).collect();
+        let got: Vec<(u64, Batch)> = Prefetch::start(s.clone(), order, Some(2), 3, 2).collect();
+        assert_eq!(got.len(), want.iter().filter(|(e, _)| *e < 2).count());
+        for ((e, b), (we, ids)) in got.iter().zip(&want) {
+            let mut expect = Batch::default();
+            s.fill_batch(ids, &mut expect);
+            assert_eq!(e, we);
+            assert_eq!((&b.actions, &b.obs, &b.anchors), (&expect.actions, &expect.obs, &expect.anchors));
+        }
+        // an endless prefetch stops cleanly when dropped
+        let mut endless = Prefetch::start(s, order, None, 2, 2);
+        assert!(endless.next().is_some());
+        drop(endless);
     }
 
     #[test]

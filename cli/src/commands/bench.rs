@@ -13,18 +13,25 @@ use crate::util::{human_bytes, print_json};
 
 /// The Python reference, embedded so that the bench works from any directory.
 const INGEST_REFERENCE_PY: &str = include_str!("../../../bench/ingest_reference.py");
+/// The Python references of the sampler bench.
+const SAMPLER_REFERENCE_PY: &str = include_str!("../../../bench/sampler_reference.py");
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
     /// Ingest of a ~1 GiB robomimic image file (two 84x84 cameras, gzip chunks): ptpdata (all
     /// cores and one core) vs h5py → pyarrow parquet zstd, frames/s, ratio and peak RSS.
     Ingest(IngestBench),
+    /// Window sampling at n_obs 16 / horizon 32 (137-d f32 embeddings, 7-d actions, batch 64,
+    /// random order, 64k frames): ptpdata on one thread and all cores vs the numpy Diffusion
+    /// Policy sampler port, a vectorized numpy gather, and memcpy of the same bytes.
+    Sampler(super::bench_sampler::SamplerBench),
 }
 
 impl BenchCommand {
     pub fn run(self) -> anyhow::Result<i32> {
         match self {
             BenchCommand::Ingest(b) => b.run(),
+            BenchCommand::Sampler(b) => b.run(SAMPLER_REFERENCE_PY),
         }
     }
 }
@@ -50,13 +57,13 @@ pub struct IngestBench {
 
 /// One timed child process.
 #[derive(Clone, Copy, Serialize)]
-struct Run {
-    seconds: f64,
-    peak_rss_bytes: u64,
+pub(crate) struct Run {
+    pub(crate) seconds: f64,
+    pub(crate) peak_rss_bytes: u64,
 }
 
 /// Runs `cmd` to completion and returns wall time and the child's peak RSS (from `wait4`).
-fn timed(cmd: &mut Command) -> anyhow::Result<(Run, String)> {
+pub(crate) fn timed(cmd: &mut Command) -> anyhow::Result<(Run, String)> {
     let t0 = Instant::now();
     let child = cmd
         .stdout(std::process::Stdio::piped())

@@ -1,6 +1,7 @@
 //! One module per subcommand; each has an `Args` struct with `run(&self) -> anyhow::Result<i32>`.
 
 mod bench;
+mod bench_sampler;
 mod demo;
 mod info;
 mod ingest;
