@@ -14,13 +14,14 @@
 //! [`Prefetch`] fills batches on worker threads ahead of the consumer, in the same order as a
 //! single thread would.
 //!
-//! Not here yet: the streaming backend (parquet shards with a bounded shuffle buffer), which
-//! plugs in behind [`Frames`] without changing the window logic.
+//! [`StreamingSampler`] serves data larger than RAM: it reads whole episodes from the Parquet
+//! parts into a shuffle buffer of bounded size and draws windows from it.
 #![warn(missing_docs)]
 
 pub mod backend;
 pub mod prefetch;
 pub mod spec;
+pub mod stream;
 
 use std::sync::Arc;
 
@@ -30,6 +31,7 @@ use serde::Serialize;
 pub use backend::{Frames, InMemoryFrames};
 pub use prefetch::Prefetch;
 pub use spec::{dp_index, frame_at, Window, WindowSpec};
+pub use stream::{StreamStats, StreamingSampler};
 
 /// Errors of the sampler.
 #[derive(Debug, thiserror::Error)]
@@ -103,7 +105,7 @@ pub enum Selection {
 }
 
 /// splitmix64.
-struct Rng(u64);
+pub(crate) struct Rng(pub(crate) u64);
 impl Rng {
     fn next(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -112,12 +114,12 @@ impl Rng {
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
         z ^ (z >> 31)
     }
-    fn below(&mut self, n: usize) -> usize {
+    pub(crate) fn below(&mut self, n: usize) -> usize {
         (self.next() % n as u64) as usize
     }
 }
 
-fn shuffle<T>(v: &mut [T], rng: &mut Rng) {
+pub(crate) fn shuffle<T>(v: &mut [T], rng: &mut Rng) {
     for i in (1..v.len()).rev() {
         v.swap(i, rng.below(i + 1));
     }
@@ -372,46 +374,121 @@ impl Sampler {
     /// Fills `batch` with windows `ids` (reusing its buffers).
     pub fn fill_batch(&self, ids: &[usize], batch: &mut Batch) {
         let (obs_dims, a_dim) = self.dims();
-        let (n_obs, h) = (self.spec.n_obs, self.spec.horizon);
-        let b = ids.len();
-        batch.size = b;
-        batch.obs.resize_with(self.obs_cols.len(), Vec::new);
-        for (buf, d) in batch.obs.iter_mut().zip(&obs_dims) {
-            buf.resize(b * n_obs * d, 0.0);
-        }
-        batch.actions.resize(b * h * a_dim, 0.0);
-        batch.obs_is_pad.resize(b * n_obs, 0);
-        batch.action_is_pad.resize(b * h, 0);
-        batch.anchors.clear();
-        let mut obs_rows = vec![0u64; n_obs];
-        let mut act_rows = vec![0u64; h];
+        batch.shape_for(&self.spec, ids.len(), &obs_dims, a_dim);
+        let mut slot = self.slot();
         for (k, &i) in ids.iter().enumerate() {
             let w = self.windows[i];
-            let e = self.episodes[w.episode as usize];
-            for (j, &p) in self.obs_pos.iter().enumerate() {
-                let (f, pad) = frame_at(w.start, p, e.len);
-                obs_rows[j] = e.from_row + f as u64;
-                batch.obs_is_pad[k * n_obs + j] = pad as u8;
-            }
-            for (j, &p) in self.act_pos.iter().enumerate() {
-                let (f, pad) = frame_at(w.start, p, e.len);
-                act_rows[j] = e.from_row + f as u64;
-                batch.action_is_pad[k * h + j] = pad as u8;
-            }
-            for ((buf, &c), &d) in batch.obs.iter_mut().zip(&self.obs_cols).zip(&obs_dims) {
-                self.frames
-                    .gather(c, &obs_rows, &mut buf[k * n_obs * d..(k + 1) * n_obs * d]);
-            }
-            self.frames.gather(
-                self.action_col,
-                &act_rows,
-                &mut batch.actions[k * h * a_dim..(k + 1) * h * a_dim],
+            slot.fill(
+                batch,
+                k,
+                &*self.frames,
+                self.episodes[w.episode as usize],
+                w.start,
             );
-            batch.anchors.push((
-                e.episode_index,
-                w.start + self.spec.current_position() as i64,
-            ));
         }
+    }
+
+    fn slot(&self) -> Slot<'_> {
+        Slot::new(
+            &self.spec,
+            &self.obs_pos,
+            &self.act_pos,
+            &self.obs_cols,
+            self.action_col,
+        )
+    }
+}
+
+impl Batch {
+    /// Sizes the buffers for `size` windows (keeping allocations).
+    pub(crate) fn shape_for(
+        &mut self,
+        spec: &WindowSpec,
+        size: usize,
+        obs_dims: &[usize],
+        a_dim: usize,
+    ) {
+        let (n_obs, h) = (spec.n_obs, spec.horizon);
+        self.size = size;
+        self.obs.resize_with(obs_dims.len(), Vec::new);
+        for (buf, d) in self.obs.iter_mut().zip(obs_dims) {
+            buf.resize(size * n_obs * d, 0.0);
+        }
+        self.actions.resize(size * h * a_dim, 0.0);
+        self.obs_is_pad.resize(size * n_obs, 0);
+        self.action_is_pad.resize(size * h, 0);
+        self.anchors.clear();
+    }
+}
+
+/// How to write one window into a batch slot; shared by the in-memory and streaming samplers.
+pub(crate) struct Slot<'a> {
+    spec: &'a WindowSpec,
+    obs_pos: &'a [usize],
+    act_pos: &'a [usize],
+    obs_cols: &'a [usize],
+    action_col: usize,
+    obs_rows: Vec<u64>,
+    act_rows: Vec<u64>,
+}
+
+impl<'a> Slot<'a> {
+    pub(crate) fn new(
+        spec: &'a WindowSpec,
+        obs_pos: &'a [usize],
+        act_pos: &'a [usize],
+        obs_cols: &'a [usize],
+        action_col: usize,
+    ) -> Self {
+        Slot {
+            spec,
+            obs_pos,
+            act_pos,
+            obs_cols,
+            action_col,
+            obs_rows: vec![0; spec.n_obs],
+            act_rows: vec![0; spec.horizon],
+        }
+    }
+
+    /// Writes the window of episode `e` starting at `start` into slot `k` of `batch`, reading
+    /// rows `e.from_row + local` of `frames`.
+    pub(crate) fn fill(
+        &mut self,
+        batch: &mut Batch,
+        k: usize,
+        frames: &dyn Frames,
+        e: EpisodeRef,
+        start: i64,
+    ) {
+        let (n_obs, h) = (self.spec.n_obs, self.spec.horizon);
+        for (j, &p) in self.obs_pos.iter().enumerate() {
+            let (f, pad) = frame_at(start, p, e.len);
+            self.obs_rows[j] = e.from_row + f as u64;
+            batch.obs_is_pad[k * n_obs + j] = pad as u8;
+        }
+        for (j, &p) in self.act_pos.iter().enumerate() {
+            let (f, pad) = frame_at(start, p, e.len);
+            self.act_rows[j] = e.from_row + f as u64;
+            batch.action_is_pad[k * h + j] = pad as u8;
+        }
+        for (buf, &c) in batch.obs.iter_mut().zip(self.obs_cols) {
+            let d = frames.dim(c);
+            frames.gather(
+                c,
+                &self.obs_rows,
+                &mut buf[k * n_obs * d..(k + 1) * n_obs * d],
+            );
+        }
+        let a = frames.dim(self.action_col);
+        frames.gather(
+            self.action_col,
+            &self.act_rows,
+            &mut batch.actions[k * h * a..(k + 1) * h * a],
+        );
+        batch
+            .anchors
+            .push((e.episode_index, start + self.spec.current_position() as i64));
     }
 }
 
@@ -567,9 +644,21 @@ mod tests {
 
     #[test]
     fn prefetch_gives_the_single_threaded_stream_in_order() {
-        let spec = WindowSpec { n_obs: 2, horizon: 4, subsample: 1, pad_before: 1, pad_after: 2 };
+        let spec = WindowSpec {
+            n_obs: 2,
+            horizon: 4,
+            subsample: 1,
+            pad_before: 1,
+            pad_after: 2,
+        };
         let s = Arc::new(sampler(spec, &[9, 4, 13, 6]).unwrap());
-        let order = Order { batch_size: 5, seed: Some(3), rank: 0, world_size: 1, drop_last: false };
+        let order = Order {
+            batch_size: 5,
+            seed: Some(3),
+            rank: 0,
+            world_size: 1,
+            drop_last: false,
+        };
         let want: Vec<(u64, Vec<usize>)> = order.endless(s.len()).take(20).collect();
         let got: Vec<(u64, Batch)> = Prefetch::start(s.clone(), order, Some(2), 3, 2).collect();
         assert_eq!(got.len(), want.iter().filter(|(e, _)| *e < 2).count());
@@ -577,7 +666,10 @@ mod tests {
             let mut expect = Batch::default();
             s.fill_batch(ids, &mut expect);
             assert_eq!(e, we);
-            assert_eq!((&b.actions, &b.obs, &b.anchors), (&expect.actions, &expect.obs, &expect.anchors));
+            assert_eq!(
+                (&b.actions, &b.obs, &b.anchors),
+                (&expect.actions, &expect.obs, &expect.anchors)
+            );
         }
         // an endless prefetch stops cleanly when dropped
         let mut endless = Prefetch::start(s, order, None, 2, 2);

@@ -30,7 +30,13 @@ pub struct Prefetch {
 impl Prefetch {
     /// Starts `workers` threads (at least one) over `order`, for `epochs` epochs (`None`: endless),
     /// each keeping up to `depth` batches ready.
-    pub fn start(sampler: Arc<Sampler>, order: Order, epochs: Option<u64>, workers: usize, depth: usize) -> Prefetch {
+    pub fn start(
+        sampler: Arc<Sampler>,
+        order: Order,
+        epochs: Option<u64>,
+        workers: usize,
+        depth: usize,
+    ) -> Prefetch {
         let w_count = workers.max(1) as u64;
         let n_windows = sampler.len();
         let bs = order.batch_size.max(1);
@@ -61,9 +67,17 @@ impl Prefetch {
                     }
                 }
             }));
-            ends.push(Worker { results: res_rx, free: free_tx });
+            ends.push(Worker {
+                results: res_rx,
+                free: free_tx,
+            });
         }
-        Prefetch { workers: ends, next: 0, remaining, threads: handles }
+        Prefetch {
+            workers: ends,
+            next: 0,
+            remaining,
+            threads: handles,
+        }
     }
 
     /// Hands a consumed batch back so that a worker refills its buffers instead of allocating.

@@ -127,6 +127,31 @@ impl Store {
     /// Reads all frames of episode `index` (columns `episode_index, frame_index, timestamp`,
     /// then the features). Touches one row group of one part.
     pub fn read_episode(&self, index: usize) -> Result<RecordBatch> {
+        self.read_episode_projected(index, None)
+    }
+
+    /// Reads the given features (positions in the manifest's feature list) of episode `index`
+    /// as flat [`Values`], one per feature. Touches those columns of one row group only.
+    pub fn read_episode_values(&self, index: usize, features: &[usize]) -> Result<Vec<Values>> {
+        let b = self.read_episode_projected(index, Some(features))?;
+        features
+            .iter()
+            .map(|&i| {
+                let f = &self.manifest.features[i];
+                let col = b.column_by_name(&f.name).ok_or_else(|| Error::Corrupt {
+                    file: part_path(self.episodes[index].part as usize),
+                    what: format!("no column {:?}", f.name),
+                })?;
+                values_from_arrow(f, col)
+            })
+            .collect()
+    }
+
+    fn read_episode_projected(
+        &self,
+        index: usize,
+        features: Option<&[usize]>,
+    ) -> Result<RecordBatch> {
         let e = self
             .episodes
             .get(index)
@@ -134,9 +159,28 @@ impl Store {
         let rel = part_path(e.part as usize);
         let path = self.root.join(&rel);
         let file = File::open(&path).map_err(|err| Error::io(&path, err))?;
-        let reader = ParquetRecordBatchReaderBuilder::try_new(file)?
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file)?;
+        let rows = builder
+            .metadata()
+            .row_groups()
+            .get(e.row_group as usize)
+            .map(|g| g.num_rows() as usize)
+            .ok_or_else(|| Error::Corrupt {
+                file: rel.clone(),
+                what: format!("no row group {}", e.row_group),
+            })?;
+        let builder = match features {
+            // By root position, as in for_each_column_values.
+            Some(f) => {
+                let mask =
+                    ProjectionMask::roots(builder.parquet_schema(), f.iter().map(|&i| 3 + i));
+                builder.with_projection(mask)
+            }
+            None => builder,
+        };
+        let reader = builder
             .with_row_groups(vec![e.row_group as usize])
-            .with_batch_size(usize::MAX >> 1)
+            .with_batch_size(rows.max(1))
             .build()?;
         let batches: Vec<RecordBatch> = reader.collect::<std::result::Result<_, _>>()?;
         let schema = batches

@@ -7,7 +7,10 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use ptpdata_sampler::{Batch, Order, Prefetch, Sampler, Selection, WindowSpec};
-use ptpdata_schemas::{DType, DatasetMeta, EpisodeData, EpisodeInfo, Feature, FeatureKind, StatsBuilder, Store, StoreWriter, Values, WriteMode, WriterOptions};
+use ptpdata_schemas::{
+    DType, DatasetMeta, EpisodeData, EpisodeInfo, Feature, FeatureKind, StatsBuilder, Store,
+    StoreWriter, Values, WriteMode, WriterOptions,
+};
 use serde::Serialize;
 
 use crate::util::print_json;
@@ -47,10 +50,25 @@ fn noise(state: &mut u64) -> f32 {
 
 fn make_store(path: &std::path::Path) -> anyhow::Result<()> {
     let features = vec![
-        Feature { name: "obs.embedding".into(), dtype: DType::Float32, shape: vec![EMB], kind: FeatureKind::State },
-        Feature { name: "actions".into(), dtype: DType::Float32, shape: vec![ACT], kind: FeatureKind::Action },
+        Feature {
+            name: "obs.embedding".into(),
+            dtype: DType::Float32,
+            shape: vec![EMB],
+            kind: FeatureKind::State,
+        },
+        Feature {
+            name: "actions".into(),
+            dtype: DType::Float32,
+            shape: vec![ACT],
+            kind: FeatureKind::Action,
+        },
     ];
-    let w = StoreWriter::create(path, features.clone(), WriteMode::Overwrite, WriterOptions::default())?;
+    let w = StoreWriter::create(
+        path,
+        features.clone(),
+        WriteMode::Overwrite,
+        WriterOptions::default(),
+    )?;
     let mut pw = w.part_writer(0)?;
     let mut stats = StatsBuilder::new(&features);
     let mut st = 7u64;
@@ -64,9 +82,23 @@ fn make_store(path: &std::path::Path) -> anyhow::Result<()> {
             timestamps: None,
         };
         stats.add_episode(e as u64, &data);
-        pw.write_episode(EpisodeInfo { episode_index: e as u64, source_name: format!("episode_{e}"), splits: vec![], metadata: "{}".into() }, data)?;
+        pw.write_episode(
+            EpisodeInfo {
+                episode_index: e as u64,
+                source_name: format!("episode_{e}"),
+                splits: vec![],
+                metadata: "{}".into(),
+            },
+            data,
+        )?;
     }
-    w.commit(vec![pw.finish(stats)?], DatasetMeta { dataset_name: "bench-sampler".into(), ..DatasetMeta::default() })?;
+    w.commit(
+        vec![pw.finish(stats)?],
+        DatasetMeta {
+            dataset_name: "bench-sampler".into(),
+            ..DatasetMeta::default()
+        },
+    )?;
     Ok(())
 }
 
@@ -95,7 +127,10 @@ struct SamplerResult {
 }
 
 fn rate(windows: f64, secs: f64, bytes: usize) -> Rate {
-    Rate { windows_per_second: windows / secs, gb_per_second: windows * bytes as f64 / secs / 1e9 }
+    Rate {
+        windows_per_second: windows / secs,
+        gb_per_second: windows * bytes as f64 / secs / 1e9,
+    }
 }
 
 /// memcpy of `batch` random `block`-byte runs from a table larger than the caches.
@@ -114,7 +149,8 @@ fn memcpy_rate(threads: usize, seconds: f64, block: usize) -> Rate {
                     while t0.elapsed().as_secs_f64() < seconds {
                         for k in 0..64 {
                             let b = ((noise(&mut st) + 0.5) * n_blocks as f32) as usize % n_blocks;
-                            dst[k * block..(k + 1) * block].copy_from_slice(&table[b * block..(b + 1) * block]);
+                            dst[k * block..(k + 1) * block]
+                                .copy_from_slice(&table[b * block..(b + 1) * block]);
                         }
                         std::hint::black_box(&dst);
                         n += 64;
@@ -131,20 +167,38 @@ fn memcpy_rate(threads: usize, seconds: f64, block: usize) -> Rate {
 impl SamplerBench {
     pub fn run(&self, script_text: &str) -> anyhow::Result<i32> {
         if !self.python.exists() {
-            bail!("{} not found: run scripts/setup.sh (it makes the project venv) or pass --python", self.python.display());
+            bail!(
+                "{} not found: run scripts/setup.sh (it makes the project venv) or pass --python",
+                self.python.display()
+            );
         }
         std::fs::create_dir_all(&self.dir)?;
         let store_dir = self.dir.join("sampler-store");
-        if Store::open(&store_dir).map(|s| s.manifest().num_frames as usize != EPISODES * LEN).unwrap_or(true) {
+        if Store::open(&store_dir)
+            .map(|s| s.manifest().num_frames as usize != EPISODES * LEN)
+            .unwrap_or(true)
+        {
             eprintln!("generating {} ({EPISODES} episodes x {LEN} frames, {EMB}-d f32 embeddings, {ACT}-d actions) …", store_dir.display());
             make_store(&store_dir)?;
         }
         let store = Store::open(&store_dir)?;
         let spec = WindowSpec::PTP_LONG;
-        let sampler = Arc::new(Sampler::from_store(&store, spec, &["obs.embedding".into()], "actions", &Selection::All)?);
+        let sampler = Arc::new(Sampler::from_store(
+            &store,
+            spec,
+            &["obs.embedding".into()],
+            "actions",
+            &Selection::All,
+        )?);
         let bytes = (spec.n_obs * EMB + spec.horizon * ACT) * 4;
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let order = Order { batch_size: 64, seed: Some(1), rank: 0, world_size: 1, drop_last: true };
+        let order = Order {
+            batch_size: 64,
+            seed: Some(1),
+            rank: 0,
+            world_size: 1,
+            drop_last: true,
+        };
 
         eprintln!("ptpdata, one thread …");
         let mut batch = Batch::default();
@@ -161,7 +215,10 @@ impl SamplerBench {
         }
         let one = rate(n as f64, t0.elapsed().as_secs_f64(), bytes);
 
-        eprintln!("ptpdata, {} prefetch workers …", self.workers.unwrap_or(cores));
+        eprintln!(
+            "ptpdata, {} prefetch workers …",
+            self.workers.unwrap_or(cores)
+        );
         let workers = self.workers.unwrap_or(cores);
         let mut pf = Prefetch::start(sampler.clone(), order, None, workers, 2 * cores);
         let _ = pf.next();
@@ -184,18 +241,35 @@ impl SamplerBench {
         let script = self.dir.join("sampler_reference.py");
         std::fs::write(&script, script_text)?;
         let mut cmd = Command::new(&self.python);
-        cmd.arg(&script).arg(&store_dir).args(["obs.embedding", "actions"]).args([
-            spec.n_obs.to_string(),
-            spec.horizon.to_string(),
-            spec.pad_before.to_string(),
-            spec.pad_after.to_string(),
-            self.seconds.to_string(),
-        ]);
+        cmd.arg(&script)
+            .arg(&store_dir)
+            .args(["obs.embedding", "actions"])
+            .args([
+                spec.n_obs.to_string(),
+                spec.horizon.to_string(),
+                spec.pad_before.to_string(),
+                spec.pad_after.to_string(),
+                self.seconds.to_string(),
+            ]);
         let (_, out) = super::bench::timed(&mut cmd)?;
-        let v: serde_json::Value = serde_json::from_str(out.trim()).with_context(|| format!("reference printed {out:?}"))?;
-        anyhow::ensure!(v["windows"].as_u64() == Some(sampler.len() as u64), "reference made {} windows, ptpdata {}", v["windows"], sampler.len());
-        let dp = rate(v["dp_port_windows_per_second"].as_f64().unwrap_or(0.0), 1.0, bytes);
-        let np = rate(v["numpy_gather_windows_per_second"].as_f64().unwrap_or(0.0), 1.0, bytes);
+        let v: serde_json::Value = serde_json::from_str(out.trim())
+            .with_context(|| format!("reference printed {out:?}"))?;
+        anyhow::ensure!(
+            v["windows"].as_u64() == Some(sampler.len() as u64),
+            "reference made {} windows, ptpdata {}",
+            v["windows"],
+            sampler.len()
+        );
+        let dp = rate(
+            v["dp_port_windows_per_second"].as_f64().unwrap_or(0.0),
+            1.0,
+            bytes,
+        );
+        let np = rate(
+            v["numpy_gather_windows_per_second"].as_f64().unwrap_or(0.0),
+            1.0,
+            bytes,
+        );
 
         let res = SamplerResult {
             frames: EPISODES * LEN,
@@ -224,13 +298,22 @@ impl SamplerBench {
         println!("  {:34} {:>14} {:>10}", "", "windows/s", "GB/s");
         for (name, r) in [
             ("ptpdata (1 thread)".to_string(), &one),
-            (format!("ptpdata ({} workers, prefetch)", self.workers.unwrap_or(cores)), &all),
+            (
+                format!(
+                    "ptpdata ({} workers, prefetch)",
+                    self.workers.unwrap_or(cores)
+                ),
+                &all,
+            ),
             ("python DP SequenceSampler port".to_string(), &dp),
             ("python vectorized numpy gather".to_string(), &np),
             ("memcpy (1 thread)".to_string(), &m1),
             (format!("memcpy ({cores} threads)"), &mn),
         ] {
-            println!("  {name:34} {:>14.0} {:>10.2}", r.windows_per_second, r.gb_per_second);
+            println!(
+                "  {name:34} {:>14.0} {:>10.2}",
+                r.windows_per_second, r.gb_per_second
+            );
         }
         println!(
             "  ratios: 1 thread vs numpy gather {:.2}x (target >= 1), vs DP port {:.1}x; {cores} workers scale {:.2}x and reach {:.0} % of memcpy",

@@ -1,0 +1,236 @@
+//! Streaming: windows from data larger than RAM, through a bounded shuffle buffer of episodes.
+//!
+//! An epoch visits the selected episodes in a seeded random order, reading each whole episode
+//! (only the sampled columns of its one row group) into a buffer that never holds more than
+//! `buffer_bytes` of decoded `f32` data — or one episode, if a single episode is larger. Windows
+//! are drawn at random from the buffered episodes; an episode leaves the buffer once all its
+//! windows are drawn, and the next one is read. Every window of the selection is produced exactly
+//! once per epoch, with the same contents as the in-memory [`crate::Sampler`]; only the order
+//! differs (it is as random as the buffer is large, the usual shuffle-buffer trade-off).
+
+use ptpdata_schemas::{Store, Values};
+
+use crate::backend::Frames;
+use crate::{
+    select_episodes, shuffle, Batch, EpisodeRef, Error, Result, Rng, Selection, Slot, WindowSpec,
+};
+
+/// What an epoch of streaming did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct StreamStats {
+    /// Windows produced.
+    pub windows: u64,
+    /// Episodes read.
+    pub episodes_read: u64,
+    /// Largest amount of decoded data the buffer held, in bytes.
+    pub max_buffered_bytes: usize,
+}
+
+/// One episode held in the buffer: its columns as `f32`, local rows.
+struct Held {
+    episode: EpisodeRef,
+    dims: Vec<usize>,
+    data: Vec<Vec<f32>>,
+    starts: Vec<i64>,
+    bytes: usize,
+}
+
+impl Frames for Held {
+    fn columns(&self) -> usize {
+        self.dims.len()
+    }
+    fn dim(&self, c: usize) -> usize {
+        self.dims[c]
+    }
+    fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]) {
+        let d = self.dims[c];
+        for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {
+            let r = r as usize * d;
+            dst.copy_from_slice(&self.data[c][r..r + d]);
+        }
+    }
+}
+
+/// Windows streamed from a store's Parquet parts.
+pub struct StreamingSampler<'s> {
+    store: &'s Store,
+    spec: WindowSpec,
+    features: Vec<usize>,
+    dims: Vec<usize>,
+    episodes: Vec<EpisodeRef>,
+    buffer_bytes: usize,
+    seed: u64,
+}
+
+impl<'s> StreamingSampler<'s> {
+    /// A streaming sampler over `store`: observations `obs_keys`, actions `action_key`, at most
+    /// `buffer_bytes` of decoded data buffered.
+    pub fn new(
+        store: &'s Store,
+        spec: WindowSpec,
+        obs_keys: &[String],
+        action_key: &str,
+        selection: &Selection,
+        buffer_bytes: usize,
+        seed: u64,
+    ) -> Result<Self> {
+        spec.validate()?;
+        let mut features = Vec::new();
+        let mut dims = Vec::new();
+        for n in obs_keys
+            .iter()
+            .map(String::as_str)
+            .chain(std::iter::once(action_key))
+        {
+            let (i, f) = store.feature(n).ok_or_else(|| Error::UnknownFeature {
+                name: n.to_string(),
+                available: store
+                    .manifest()
+                    .features
+                    .iter()
+                    .map(|f| f.name.clone())
+                    .collect(),
+            })?;
+            if f.is_image() {
+                return Err(Error::NotLowDim {
+                    name: n.to_string(),
+                    why: "it is an image; encode it into the embedding cache first".into(),
+                });
+            }
+            features.push(i);
+            dims.push(f.elements().max(1));
+        }
+        let episodes = select_episodes(store, selection)?;
+        if episodes.iter().all(|e| spec.starts(e.len).is_empty()) {
+            return Err(Error::NoWindows {
+                needed: (spec.sequence_length() - spec.pad_after_clamped())
+                    .saturating_sub(spec.pad_before_clamped())
+                    .max(1),
+                longest: episodes.iter().map(|e| e.len as u64).max().unwrap_or(0),
+            });
+        }
+        Ok(StreamingSampler {
+            store,
+            spec,
+            features,
+            dims,
+            episodes,
+            buffer_bytes,
+            seed,
+        })
+    }
+
+    fn bytes_of(&self, e: &EpisodeRef) -> usize {
+        e.len * self.dims.iter().sum::<usize>() * 4
+    }
+
+    fn read(&self, e: EpisodeRef, rng: &mut Rng) -> Result<Held> {
+        let values = self
+            .store
+            .read_episode_values(e.episode_index as usize, &self.features)?;
+        let data: Vec<Vec<f32>> = values.iter().map(to_f32).collect();
+        let mut starts: Vec<i64> = self.spec.starts(e.len).collect();
+        shuffle(&mut starts, rng);
+        Ok(Held {
+            episode: EpisodeRef { from_row: 0, ..e },
+            dims: self.dims.clone(),
+            data,
+            starts,
+            bytes: self.bytes_of(&e),
+        })
+    }
+
+    /// Streams one epoch in batches of `batch_size` (the last may be smaller), calling `f` on
+    /// each; the batch's anchors carry the store's episode indices.
+    pub fn epoch(
+        &self,
+        epoch: u64,
+        batch_size: usize,
+        mut f: impl FnMut(&Batch),
+    ) -> Result<StreamStats> {
+        let mut rng = Rng(self.seed.wrapping_mul(0x2545_F491_4F6C_DD1D)
+            ^ epoch.wrapping_add(1).wrapping_mul(0x9E37_79B9));
+        let mut order = self.episodes.clone();
+        shuffle(&mut order, &mut rng);
+        let n_obs_cols = self.features.len() - 1;
+        let obs_cols: Vec<usize> = (0..n_obs_cols).collect();
+        let (obs_pos, act_pos) = (self.spec.obs_positions(), self.spec.action_positions());
+        let mut slot = Slot::new(&self.spec, &obs_pos, &act_pos, &obs_cols, n_obs_cols);
+        let bs = batch_size.max(1);
+        let mut batch = Batch::default();
+        batch.shape_for(
+            &self.spec,
+            bs,
+            &self.dims[..n_obs_cols],
+            self.dims[n_obs_cols],
+        );
+        let mut stats = StreamStats::default();
+        let (mut held, mut buffered, mut next, mut k) =
+            (Vec::<Held>::new(), 0usize, 0usize, 0usize);
+        loop {
+            while next < order.len()
+                && (held.is_empty() || buffered + self.bytes_of(&order[next]) <= self.buffer_bytes)
+            {
+                let e = order[next];
+                next += 1;
+                if self.spec.starts(e.len).is_empty() {
+                    continue;
+                }
+                let h = self.read(e, &mut rng)?;
+                buffered += h.bytes;
+                stats.episodes_read += 1;
+                held.push(h);
+            }
+            stats.max_buffered_bytes = stats.max_buffered_bytes.max(buffered);
+            if held.is_empty() {
+                break;
+            }
+            let r = rng.below(held.len());
+            let start = held[r]
+                .starts
+                .pop()
+                .expect("held episodes have windows left");
+            slot.fill(&mut batch, k, &held[r], held[r].episode, start);
+            k += 1;
+            stats.windows += 1;
+            if held[r].starts.is_empty() {
+                buffered -= held.swap_remove(r).bytes;
+            }
+            if k == bs {
+                f(&batch);
+                batch.shape_for(
+                    &self.spec,
+                    bs,
+                    &self.dims[..n_obs_cols],
+                    self.dims[n_obs_cols],
+                );
+                k = 0;
+            }
+        }
+        if k > 0 {
+            truncate(&mut batch, &self.spec, k, &self.dims);
+            f(&batch);
+        }
+        Ok(stats)
+    }
+}
+
+fn to_f32(v: &Values) -> Vec<f32> {
+    match v {
+        Values::Float32(x) => x.clone(),
+        Values::Float64(x) => x.iter().map(|&y| y as f32).collect(),
+        other => (0..other.len()).map(|i| other.get_f64(i) as f32).collect(),
+    }
+}
+
+/// Shrinks a batch to its first `k` windows.
+fn truncate(batch: &mut Batch, spec: &WindowSpec, k: usize, dims: &[usize]) {
+    let n = dims.len() - 1;
+    batch.size = k;
+    for (buf, d) in batch.obs.iter_mut().zip(&dims[..n]) {
+        buf.truncate(k * spec.n_obs * d);
+    }
+    batch.actions.truncate(k * spec.horizon * dims[n]);
+    batch.obs_is_pad.truncate(k * spec.n_obs);
+    batch.action_is_pad.truncate(k * spec.horizon);
+}
