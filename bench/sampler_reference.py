@@ -7,7 +7,8 @@ horizon 32 in random order, batches of 64:
        then np.stack into a batch as a DataLoader's collate does;
   (ii) numpy_gather: whole batches by fancy indexing with clamped indices and pad masks, the
        fastest thing a Python user can write.
-Prints one JSON line with windows/s for each.
+  (iii) pyarrow_read: reading the store's zstd parquet shards (the two columns) into numpy.
+Prints one JSON line with windows/s for (i) and (ii) and the seconds of (iii).
 
 Usage: python sampler_reference.py STORE OBS_KEY ACTION_KEY N_OBS HORIZON PAD_BEFORE PAD_AFTER SECONDS
 """
@@ -118,8 +119,20 @@ def main(store, obs_key, action_key, n_obs, horizon, pad_before, pad_after, seco
         assert o.shape == (batch, n_obs, obs.shape[1]) and obs_is_pad.shape == (batch, n_obs)
         return batch
 
+    # (iii) pyarrow reading the same zstd parquet shards into numpy (what a streaming loader pays
+    # before it can cut a single window)
+    t0 = time.perf_counter()
+    reps = 0
+    while reps < 3 or time.perf_counter() - t0 < seconds:
+        for p in sorted(glob.glob(os.path.join(store, "frames", "*.parquet"))):
+            t = pq.read_table(p, columns=[obs_key, action_key])
+            column(t, obs_key), column(t, action_key)
+        reps += 1
+    read_seconds = (time.perf_counter() - t0) / reps
+
     print(json.dumps({"windows": int(len(indices)), "dp_port_windows_per_second": timed(dp_batch, seconds),
-                      "numpy_gather_windows_per_second": timed(gather_batch, seconds)}))
+                      "numpy_gather_windows_per_second": timed(gather_batch, seconds),
+                      "pyarrow_read_seconds": read_seconds}))
 
 
 if __name__ == "__main__":

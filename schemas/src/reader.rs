@@ -5,8 +5,12 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use arrow_array::{Array, ArrayRef, FixedSizeBinaryArray, FixedSizeListArray, RecordBatch};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::arrow_reader::{
+    ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder, RowSelection,
+    RowSelector,
+};
 use parquet::arrow::ProjectionMask;
+use parquet::file::metadata::PageIndexPolicy;
 
 use crate::episodes::{read_episodes, EpisodeRecord};
 use crate::feature::{DType, Feature};
@@ -23,6 +27,9 @@ pub struct Store {
     episodes: Vec<EpisodeRecord>,
     /// Row offset of each episode inside its row group.
     offset_in_group: Vec<usize>,
+    /// Parsed footers (with page index) of the frame parts, by part number.
+    part_meta:
+        std::sync::Arc<std::sync::Mutex<std::collections::HashMap<u32, ArrowReaderMetadata>>>,
 }
 
 impl Store {
@@ -79,6 +86,7 @@ impl Store {
             manifest,
             episodes,
             offset_in_group,
+            part_meta: Default::default(),
         })
     }
 
@@ -159,16 +167,8 @@ impl Store {
         let rel = part_path(e.part as usize);
         let path = self.root.join(&rel);
         let file = File::open(&path).map_err(|err| Error::io(&path, err))?;
-        let builder = ParquetRecordBatchReaderBuilder::try_new(file)?;
-        let rows = builder
-            .metadata()
-            .row_groups()
-            .get(e.row_group as usize)
-            .map(|g| g.num_rows() as usize)
-            .ok_or_else(|| Error::Corrupt {
-                file: rel.clone(),
-                what: format!("no row group {}", e.row_group),
-            })?;
+        let meta = self.part_metadata(e.part, &file)?;
+        let builder = ParquetRecordBatchReaderBuilder::new_with_metadata(file, meta);
         let builder = match features {
             // By root position, as in for_each_column_values.
             Some(f) => {
@@ -178,9 +178,15 @@ impl Store {
             }
             None => builder,
         };
+        // Only the episode's rows of its row group: with the offset index, pages outside the
+        // selection are not even decompressed.
+        let off = self.offset_in_group[index];
+        let len = e.length as usize;
+        let selection = RowSelection::from(vec![RowSelector::skip(off), RowSelector::select(len)]);
         let reader = builder
             .with_row_groups(vec![e.row_group as usize])
-            .with_batch_size(rows.max(1))
+            .with_row_selection(selection)
+            .with_batch_size(len.max(1))
             .build()?;
         let batches: Vec<RecordBatch> = reader.collect::<std::result::Result<_, _>>()?;
         let schema = batches
@@ -188,17 +194,38 @@ impl Store {
             .map(|b| b.schema())
             .ok_or_else(|| Error::Corrupt {
                 file: rel.clone(),
-                what: format!("row group {} is empty", e.row_group),
+                what: format!("row group {} has no rows for episode {index}", e.row_group),
             })?;
         let all = arrow_select_concat(&schema, &batches)?;
-        let off = self.offset_in_group[index];
-        if off + e.length as usize > all.num_rows() {
+        if all.num_rows() != len {
             return Err(Error::Corrupt {
                 file: rel,
-                what: format!("row group {} is shorter than episode {index}", e.row_group),
+                what: format!(
+                    "row group {} holds {} rows of episode {index}, expected {len}",
+                    e.row_group,
+                    all.num_rows()
+                ),
             });
         }
-        Ok(all.slice(off, e.length as usize))
+        Ok(all)
+    }
+
+    /// The footer and page index of a part, read once and cached.
+    fn part_metadata(&self, part: u32, file: &File) -> Result<ArrowReaderMetadata> {
+        if let Some(m) = self
+            .part_meta
+            .lock()
+            .ok()
+            .and_then(|c| c.get(&part).cloned())
+        {
+            return Ok(m);
+        }
+        let opts = ArrowReaderOptions::new().with_page_index_policy(PageIndexPolicy::Optional);
+        let m = ArrowReaderMetadata::load(file, opts)?;
+        if let Ok(mut c) = self.part_meta.lock() {
+            c.insert(part, m.clone());
+        }
+        Ok(m)
     }
 
     /// Calls `f(feature_position, values)` for every batch of the selected features over the

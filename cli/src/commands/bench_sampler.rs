@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use ptpdata_sampler::{Batch, Order, Prefetch, Sampler, Selection, WindowSpec};
+use ptpdata_sampler::{Batch, Order, Prefetch, Sampler, Selection, StreamingSampler, WindowSpec};
 use ptpdata_schemas::{
     DType, DatasetMeta, EpisodeData, EpisodeInfo, Feature, FeatureKind, StatsBuilder, Store,
     StoreWriter, Values, WriteMode, WriterOptions,
@@ -118,12 +118,15 @@ struct SamplerResult {
     ptpdata_all_cores: Rate,
     dp_port_python: Rate,
     numpy_gather_python: Rate,
+    ptpdata_streaming_one_thread: Rate,
+    pyarrow_read_same_shards: Rate,
     memcpy_one_thread: Rate,
     memcpy_all_cores: Rate,
     ratio_one_thread_vs_numpy_gather: f64,
     ratio_one_thread_vs_dp_port: f64,
     scaling_all_cores: f64,
     fraction_of_memcpy_all_cores: f64,
+    ratio_streaming_vs_pyarrow_read: f64,
 }
 
 fn rate(windows: f64, secs: f64, bytes: usize) -> Rate {
@@ -233,6 +236,27 @@ impl SamplerBench {
         let all = rate(n as f64, t0.elapsed().as_secs_f64(), bytes);
         drop(pf);
 
+        eprintln!("ptpdata streaming from the parquet parts (64 MiB shuffle buffer) …");
+        let streaming = StreamingSampler::new(
+            &store,
+            spec,
+            &["obs.embedding".into()],
+            "actions",
+            &Selection::All,
+            64 << 20,
+            1,
+        )?;
+        let (t0, mut n, mut epochs) = (Instant::now(), 0u64, 0u64);
+        while epochs < 2 || t0.elapsed().as_secs_f64() < self.seconds {
+            n += streaming
+                .epoch(epochs, 64, |b| {
+                    std::hint::black_box(b);
+                })?
+                .windows;
+            epochs += 1;
+        }
+        let stream = rate(n as f64, t0.elapsed().as_secs_f64(), bytes);
+
         eprintln!("memcpy …");
         let m1 = memcpy_rate(1, self.seconds.min(2.0), bytes);
         let mn = memcpy_rate(cores, self.seconds.min(2.0), bytes);
@@ -270,6 +294,11 @@ impl SamplerBench {
             1.0,
             bytes,
         );
+        let pa_read = rate(
+            sampler.len() as f64,
+            v["pyarrow_read_seconds"].as_f64().unwrap_or(f64::INFINITY),
+            bytes,
+        );
 
         let res = SamplerResult {
             frames: EPISODES * LEN,
@@ -280,12 +309,15 @@ impl SamplerBench {
             ptpdata_all_cores: all,
             dp_port_python: dp,
             numpy_gather_python: np,
+            ptpdata_streaming_one_thread: stream,
+            pyarrow_read_same_shards: pa_read,
             memcpy_one_thread: m1,
             memcpy_all_cores: mn,
             ratio_one_thread_vs_numpy_gather: one.windows_per_second / np.windows_per_second,
             ratio_one_thread_vs_dp_port: one.windows_per_second / dp.windows_per_second,
             scaling_all_cores: all.windows_per_second / one.windows_per_second,
             fraction_of_memcpy_all_cores: all.gb_per_second / mn.gb_per_second,
+            ratio_streaming_vs_pyarrow_read: stream.windows_per_second / pa_read.windows_per_second,
         };
         if self.json {
             print_json(&res)?;
@@ -307,6 +339,8 @@ impl SamplerBench {
             ),
             ("python DP SequenceSampler port".to_string(), &dp),
             ("python vectorized numpy gather".to_string(), &np),
+            ("ptpdata streaming (1 thread)".to_string(), &stream),
+            ("pyarrow read of the same shards".to_string(), &pa_read),
             ("memcpy (1 thread)".to_string(), &m1),
             (format!("memcpy ({cores} threads)"), &mn),
         ] {
@@ -321,6 +355,10 @@ impl SamplerBench {
             res.ratio_one_thread_vs_dp_port,
             res.scaling_all_cores,
             100.0 * res.fraction_of_memcpy_all_cores
+        );
+        println!(
+            "  streaming from zstd parquet: {:.2}x a pyarrow read of the same shards (pyarrow's figure is windows per second of reading alone)",
+            res.ratio_streaming_vs_pyarrow_read
         );
         Ok(0)
     }
