@@ -21,14 +21,40 @@ pub trait Frames: Send + Sync {
     fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]);
 }
 
+/// Contiguous `[rows, dim]` `f32` columns: the storage of [`InMemoryFrames`] and of each episode
+/// in the streaming buffer.
+pub(crate) struct Columns {
+    pub(crate) dims: Vec<usize>,
+    pub(crate) data: Vec<Vec<f32>>,
+}
+
+impl Frames for Columns {
+    fn columns(&self) -> usize {
+        self.dims.len()
+    }
+
+    fn dim(&self, c: usize) -> usize {
+        self.dims[c]
+    }
+
+    fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]) {
+        let d = self.dims[c];
+        let src = &self.data[c];
+        for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {
+            let r = r as usize * d;
+            dst.copy_from_slice(&src[r..r + d]);
+        }
+    }
+}
+
 /// Columns of a store held in memory as contiguous `[frames, dim]` `f32` arrays.
 pub struct InMemoryFrames {
     names: Vec<String>,
-    dims: Vec<usize>,
-    data: Vec<Vec<f32>>,
+    cols: Columns,
 }
 
-fn to_f32(v: &Values, out: &mut Vec<f32>) {
+/// Appends `v` converted to `f32`.
+pub(crate) fn to_f32(v: &Values, out: &mut Vec<f32>) {
     match v {
         Values::Bool(x) => out.extend(x.iter().map(|&b| b as u8 as f32)),
         Values::Float32(x) => out.extend_from_slice(x),
@@ -93,8 +119,7 @@ impl InMemoryFrames {
         }
         Ok(InMemoryFrames {
             names: names.to_vec(),
-            dims,
-            data,
+            cols: Columns { dims, data },
         })
     }
 
@@ -106,19 +131,14 @@ impl InMemoryFrames {
 
 impl Frames for InMemoryFrames {
     fn columns(&self) -> usize {
-        self.dims.len()
+        self.cols.columns()
     }
 
     fn dim(&self, c: usize) -> usize {
-        self.dims[c]
+        self.cols.dim(c)
     }
 
     fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]) {
-        let d = self.dims[c];
-        let src = &self.data[c];
-        for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {
-            let r = r as usize * d;
-            dst.copy_from_slice(&src[r..r + d]);
-        }
+        self.cols.gather(c, rows, out)
     }
 }

@@ -8,9 +8,9 @@
 //! once per epoch, with the same contents as the in-memory [`crate::Sampler`]; only the order
 //! differs (it is as random as the buffer is large, the usual shuffle-buffer trade-off).
 
-use ptpdata_schemas::{Store, Values};
+use ptpdata_schemas::Store;
 
-use crate::backend::Frames;
+use crate::backend::{to_f32, Columns};
 use crate::{
     select_episodes, shuffle, Batch, EpisodeRef, Error, Result, Rng, Selection, Slot, WindowSpec,
 };
@@ -29,26 +29,9 @@ pub struct StreamStats {
 /// One episode held in the buffer: its columns as `f32`, local rows.
 struct Held {
     episode: EpisodeRef,
-    dims: Vec<usize>,
-    data: Vec<Vec<f32>>,
+    cols: Columns,
     starts: Vec<i64>,
     bytes: usize,
-}
-
-impl Frames for Held {
-    fn columns(&self) -> usize {
-        self.dims.len()
-    }
-    fn dim(&self, c: usize) -> usize {
-        self.dims[c]
-    }
-    fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]) {
-        let d = self.dims[c];
-        for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {
-            let r = r as usize * d;
-            dst.copy_from_slice(&self.data[c][r..r + d]);
-        }
-    }
 }
 
 /// Windows streamed from a store's Parquet parts.
@@ -128,13 +111,22 @@ impl<'s> StreamingSampler<'s> {
         let values = self
             .store
             .read_episode_values(e.episode_index as usize, &self.features)?;
-        let data: Vec<Vec<f32>> = values.iter().map(to_f32).collect();
+        let data: Vec<Vec<f32>> = values
+            .iter()
+            .map(|v| {
+                let mut out = Vec::with_capacity(v.len());
+                to_f32(v, &mut out);
+                out
+            })
+            .collect();
         let mut starts: Vec<i64> = self.spec.starts(e.len).collect();
         shuffle(&mut starts, rng);
         Ok(Held {
             episode: EpisodeRef { from_row: 0, ..e },
-            dims: self.dims.clone(),
-            data,
+            cols: Columns {
+                dims: self.dims.clone(),
+                data,
+            },
             starts,
             bytes: self.bytes_of(&e),
         })
@@ -190,7 +182,7 @@ impl<'s> StreamingSampler<'s> {
                 .starts
                 .pop()
                 .expect("held episodes have windows left");
-            slot.fill(&mut batch, k, &held[r], held[r].episode, start);
+            slot.fill(&mut batch, k, &held[r].cols, held[r].episode, start);
             k += 1;
             stats.windows += 1;
             if held[r].starts.is_empty() {
@@ -212,14 +204,6 @@ impl<'s> StreamingSampler<'s> {
             f(&batch);
         }
         Ok(stats)
-    }
-}
-
-fn to_f32(v: &Values) -> Vec<f32> {
-    match v {
-        Values::Float32(x) => x.clone(),
-        Values::Float64(x) => x.iter().map(|&y| y as f32).collect(),
-        other => (0..other.len()).map(|i| other.get_f64(i) as f32).collect(),
     }
 }
 
