@@ -47,10 +47,29 @@ impl Frames for Columns {
     }
 }
 
-/// Columns of a store held in memory as contiguous `[frames, dim]` `f32` arrays.
+/// How [`InMemoryFrames`] holds its values.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Precision {
+    /// 32-bit floats, exact for `f32` sources.
+    #[default]
+    F32,
+    /// 16-bit floats: half the memory and bandwidth, about 3 significant digits.
+    F16,
+}
+
+/// One in-memory column.
+enum ColumnData {
+    F32(Vec<f32>),
+    /// Widened to `f32` as rows are gathered: half the bytes to hold and to read.
+    F16(Vec<half::f16>),
+}
+
+/// Columns of a store held in memory as contiguous `[frames, dim]` arrays, each `f32` or `f16`
+/// (batches are always `f32`).
 pub struct InMemoryFrames {
     names: Vec<String>,
-    cols: Columns,
+    dims: Vec<usize>,
+    data: Vec<ColumnData>,
 }
 
 /// Appends `v` converted to `f32`.
@@ -66,6 +85,11 @@ pub(crate) fn to_f32(v: &Values, out: &mut Vec<f32>) {
 impl InMemoryFrames {
     /// Loads the named features of `store` (low-dim, numeric) as `f32`.
     pub fn load(store: &Store, names: &[String]) -> Result<Self> {
+        Self::load_as(store, names, &vec![Precision::F32; names.len()])
+    }
+
+    /// Loads the named features of `store` (low-dim, numeric), column `i` at `precisions[i]`.
+    pub fn load_as(store: &Store, names: &[String], precisions: &[Precision]) -> Result<Self> {
         let mut idx = Vec::with_capacity(names.len());
         for n in names {
             let (i, f) = store.feature(n).ok_or_else(|| Error::UnknownFeature {
@@ -117,9 +141,18 @@ impl InMemoryFrames {
                 }));
             }
         }
+        let data = data
+            .into_iter()
+            .zip(precisions.iter().chain(std::iter::repeat(&Precision::F32)))
+            .map(|(v, p)| match p {
+                Precision::F32 => ColumnData::F32(v),
+                Precision::F16 => ColumnData::F16(v.into_iter().map(half::f16::from_f32).collect()),
+            })
+            .collect();
         Ok(InMemoryFrames {
             names: names.to_vec(),
-            cols: Columns { dims, data },
+            dims,
+            data,
         })
     }
 
@@ -131,14 +164,29 @@ impl InMemoryFrames {
 
 impl Frames for InMemoryFrames {
     fn columns(&self) -> usize {
-        self.cols.columns()
+        self.dims.len()
     }
 
     fn dim(&self, c: usize) -> usize {
-        self.cols.dim(c)
+        self.dims[c]
     }
 
     fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]) {
-        self.cols.gather(c, rows, out)
+        let d = self.dims[c];
+        match &self.data[c] {
+            ColumnData::F32(src) => {
+                for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {
+                    let r = r as usize * d;
+                    dst.copy_from_slice(&src[r..r + d]);
+                }
+            }
+            ColumnData::F16(src) => {
+                use half::slice::HalfFloatSliceExt;
+                for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {
+                    let r = r as usize * d;
+                    src[r..r + d].convert_to_f32_slice(dst);
+                }
+            }
+        }
     }
 }

@@ -28,7 +28,7 @@ use std::sync::Arc;
 use ptpdata_schemas::Store;
 use serde::Serialize;
 
-pub use backend::{Frames, InMemoryFrames};
+pub use backend::{Frames, InMemoryFrames, Precision};
 pub use prefetch::Prefetch;
 pub use spec::{dp_index, frame_at, Window, WindowSpec};
 pub use stream::{StreamStats, StreamingSampler};
@@ -294,9 +294,24 @@ impl Sampler {
         action_key: &str,
         selection: &Selection,
     ) -> Result<Self> {
+        Self::from_store_as(store, spec, obs_keys, action_key, selection, Precision::F32)
+    }
+
+    /// [`Sampler::from_store`] holding the observation columns at `precision` (actions stay
+    /// `f32`: they are small and the loss is computed on them; batches are always `f32`).
+    pub fn from_store_as(
+        store: &Store,
+        spec: WindowSpec,
+        obs_keys: &[String],
+        action_key: &str,
+        selection: &Selection,
+        precision: Precision,
+    ) -> Result<Self> {
         let mut names: Vec<String> = obs_keys.to_vec();
         names.push(action_key.to_string());
-        let frames = Arc::new(InMemoryFrames::load(store, &names)?);
+        let mut precisions = vec![precision; obs_keys.len()];
+        precisions.push(Precision::F32);
+        let frames = Arc::new(InMemoryFrames::load_as(store, &names, &precisions)?);
         let episodes = select_episodes(store, selection)?;
         Sampler::new(
             spec,

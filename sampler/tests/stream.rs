@@ -163,3 +163,40 @@ fn a_buffer_smaller_than_an_episode_still_streams_one_at_a_time() {
     assert_eq!(stats.max_buffered_bytes, 15 * 20, "one episode at a time");
     assert_eq!(stats.windows, (12 - 3) + (15 - 3) + (13 - 3));
 }
+
+#[test]
+fn f16_observations_are_within_half_precision_and_actions_exact() {
+    let d = tempfile::tempdir().unwrap();
+    let s = store(&d.path().join("s"), &[12, 15, 13]);
+    let spec = WindowSpec {
+        n_obs: 2,
+        horizon: 4,
+        subsample: 1,
+        pad_before: 1,
+        pad_after: 1,
+    };
+    let keys = vec!["obs.x".to_string()];
+    let full = Sampler::from_store(&s, spec, &keys, "actions", &Selection::All).unwrap();
+    let half = Sampler::from_store_as(
+        &s,
+        spec,
+        &keys,
+        "actions",
+        &Selection::All,
+        ptpdata_sampler::Precision::F16,
+    )
+    .unwrap();
+    let ids: Vec<usize> = (0..full.len()).collect();
+    let (mut a, mut b) = (Batch::default(), Batch::default());
+    full.fill_batch(&ids, &mut a);
+    half.fill_batch(&ids, &mut b);
+    assert_eq!(a.actions, b.actions, "actions stay f32");
+    assert_eq!(a.obs_is_pad, b.obs_is_pad);
+    for (x, y) in a.obs[0].iter().zip(&b.obs[0]) {
+        assert!((x - y).abs() <= x.abs() * 1e-3 + 1e-3, "{x} vs {y}");
+    }
+    assert_ne!(
+        a.obs[0], b.obs[0],
+        "f16 rounding is visible on these values"
+    );
+}

@@ -103,6 +103,9 @@ pub(crate) fn writer_properties(features: &[Feature], zstd_level: i32) -> Writer
         .set_max_row_group_bytes(None)
         // Images are ~20-40 KB a value: check the page size often so pages stay near 1 MiB.
         .set_write_batch_size(64)
+        // Small pages for low-dim columns, so that reading one episode out of a row group
+        // decompresses little more than that episode (images reach the 1 MiB byte limit first).
+        .set_data_page_row_count_limit(128)
         .set_dictionary_enabled(false)
         .set_column_dictionary_enabled(ColumnPath::from("episode_index"), true);
     for f in features {

@@ -6,7 +6,9 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use ptpdata_sampler::{Batch, Order, Prefetch, Sampler, Selection, StreamingSampler, WindowSpec};
+use ptpdata_sampler::{
+    Batch, Order, Precision, Prefetch, Sampler, Selection, StreamingSampler, WindowSpec,
+};
 use ptpdata_schemas::{
     DType, DatasetMeta, EpisodeData, EpisodeInfo, Feature, FeatureKind, StatsBuilder, Store,
     StoreWriter, Values, WriteMode, WriterOptions,
@@ -116,6 +118,7 @@ struct SamplerResult {
     cores: usize,
     ptpdata_one_thread: Rate,
     ptpdata_all_cores: Rate,
+    ptpdata_one_thread_f16: Rate,
     dp_port_python: Rate,
     numpy_gather_python: Rate,
     ptpdata_streaming_one_thread: Rate,
@@ -218,6 +221,33 @@ impl SamplerBench {
         }
         let one = rate(n as f64, t0.elapsed().as_secs_f64(), bytes);
 
+        eprintln!("ptpdata, one thread, f16 columns …");
+        let half = Sampler::from_store_as(
+            &store,
+            spec,
+            &["obs.embedding".into()],
+            "actions",
+            &Selection::All,
+            Precision::F16,
+        )?;
+        let (t0, mut n) = (Instant::now(), 0usize);
+        'outer16: for epoch in 0.. {
+            for ids in order.epoch(half.len(), epoch).chunks(64) {
+                half.fill_batch(ids, &mut batch);
+                std::hint::black_box(&batch);
+                n += ids.len();
+                if t0.elapsed().as_secs_f64() > self.seconds {
+                    break 'outer16;
+                }
+            }
+        }
+        // the observation rows are read as f16: half their bytes
+        let one_f16 = rate(
+            n as f64,
+            t0.elapsed().as_secs_f64(),
+            bytes - spec.n_obs * EMB * 2,
+        );
+
         eprintln!(
             "ptpdata, {} prefetch workers …",
             self.workers.unwrap_or(cores)
@@ -307,6 +337,7 @@ impl SamplerBench {
             cores,
             ptpdata_one_thread: one,
             ptpdata_all_cores: all,
+            ptpdata_one_thread_f16: one_f16,
             dp_port_python: dp,
             numpy_gather_python: np,
             ptpdata_streaming_one_thread: stream,
@@ -337,6 +368,7 @@ impl SamplerBench {
                 ),
                 &all,
             ),
+            ("ptpdata (1 thread, f16 obs table)".to_string(), &one_f16),
             ("python DP SequenceSampler port".to_string(), &dp),
             ("python vectorized numpy gather".to_string(), &np),
             ("ptpdata streaming (1 thread)".to_string(), &stream),
