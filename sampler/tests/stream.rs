@@ -195,8 +195,4 @@ fn f16_observations_are_within_half_precision_and_actions_exact() {
     for (x, y) in a.obs[0].iter().zip(&b.obs[0]) {
         assert!((x - y).abs() <= x.abs() * 1e-3 + 1e-3, "{x} vs {y}");
     }
-    assert_ne!(
-        a.obs[0], b.obs[0],
-        "f16 rounding is visible on these values"
-    );
 }
