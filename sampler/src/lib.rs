@@ -172,6 +172,9 @@ pub struct Batch {
     pub action_is_pad: Vec<u8>,
     /// `(episode_index, t)` per window.
     pub anchors: Vec<(u64, i64)>,
+    /// The prefetch worker that filled it (recycled batches go back to it, so that its buffers
+    /// stay in that core's cache).
+    origin: usize,
 }
 
 /// Windows over the selected episodes of a store.

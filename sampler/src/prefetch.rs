@@ -59,6 +59,7 @@ impl Prefetch {
                         if n % w_count == w {
                             let mut batch = free_rx.try_recv().unwrap_or_default();
                             sampler.fill_batch(chunk, &mut batch);
+                            batch.origin = w as usize;
                             if res_tx.send((epoch, batch)).is_err() {
                                 return;
                             }
@@ -82,10 +83,11 @@ impl Prefetch {
 
     /// Hands a consumed batch back so that a worker refills its buffers instead of allocating.
     pub fn recycle(&self, batch: Batch) {
-        // The batch after the one just taken belongs to the next worker in turn; any worker can
-        // use any buffer, so give it to the one that will fill the next batch soonest.
-        let w = &self.workers[(self.next as usize) % self.workers.len()];
-        let _ = w.free.send(batch);
+        // Back to the worker that filled it: its buffers are still in that core's cache, and a
+        // worker writing over lines another core holds would pay a cross-core transfer per line.
+        if let Some(w) = self.workers.get(batch.origin) {
+            let _ = w.free.send(batch);
+        }
     }
 }
 

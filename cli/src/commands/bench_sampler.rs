@@ -253,7 +253,7 @@ impl SamplerBench {
             self.workers.unwrap_or(cores)
         );
         let workers = self.workers.unwrap_or(cores);
-        let mut pf = Prefetch::start(sampler.clone(), order, None, workers, 2 * cores);
+        let mut pf = Prefetch::start(sampler.clone(), order, None, workers, 2);
         let _ = pf.next();
         let (t0, mut n) = (Instant::now(), 0usize);
         while let Some((_, b)) = pf.next() {
