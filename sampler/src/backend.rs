@@ -21,6 +21,40 @@ pub trait Frames: Send + Sync {
     fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]);
 }
 
+/// The feature `name` of `store` with its position, if it can be sampled as a vector.
+pub(crate) fn lowdim_feature<'a>(
+    store: &'a Store,
+    name: &str,
+) -> Result<(usize, &'a ptpdata_schemas::Feature)> {
+    let (i, f) = store.feature(name).ok_or_else(|| Error::UnknownFeature {
+        name: name.to_string(),
+        available: store
+            .manifest()
+            .features
+            .iter()
+            .map(|f| f.name.clone())
+            .collect(),
+    })?;
+    if f.is_image() {
+        return Err(Error::NotLowDim {
+            name: name.to_string(),
+            why: format!(
+                "it is a {:?} {} image; encode it into the embedding cache first",
+                f.shape, f.dtype
+            ),
+        });
+    }
+    Ok((i, f))
+}
+
+/// Copies rows `rows` of a row-major `[_, d]` array into `out`.
+fn copy_rows(src: &[f32], d: usize, rows: &[u64], out: &mut [f32]) {
+    for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {
+        let r = r as usize * d;
+        dst.copy_from_slice(&src[r..r + d]);
+    }
+}
+
 /// Contiguous `[rows, dim]` `f32` columns: the storage of [`InMemoryFrames`] and of each episode
 /// in the streaming buffer.
 pub(crate) struct Columns {
@@ -38,12 +72,7 @@ impl Frames for Columns {
     }
 
     fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]) {
-        let d = self.dims[c];
-        let src = &self.data[c];
-        for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {
-            let r = r as usize * d;
-            dst.copy_from_slice(&src[r..r + d]);
-        }
+        copy_rows(&self.data[c], self.dims[c], rows, out)
     }
 }
 
@@ -92,24 +121,7 @@ impl InMemoryFrames {
     pub fn load_as(store: &Store, names: &[String], precisions: &[Precision]) -> Result<Self> {
         let mut idx = Vec::with_capacity(names.len());
         for n in names {
-            let (i, f) = store.feature(n).ok_or_else(|| Error::UnknownFeature {
-                name: n.clone(),
-                available: store
-                    .manifest()
-                    .features
-                    .iter()
-                    .map(|f| f.name.clone())
-                    .collect(),
-            })?;
-            if f.is_image() {
-                return Err(Error::NotLowDim {
-                    name: n.clone(),
-                    why: format!(
-                        "it is a {:?} {} image; encode it into the embedding cache first",
-                        f.shape, f.dtype
-                    ),
-                });
-            }
+            let (i, _) = lowdim_feature(store, n)?;
             idx.push(i);
         }
         let frames = store.manifest().num_frames as usize;
@@ -174,12 +186,7 @@ impl Frames for InMemoryFrames {
     fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]) {
         let d = self.dims[c];
         match &self.data[c] {
-            ColumnData::F32(src) => {
-                for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {
-                    let r = r as usize * d;
-                    dst.copy_from_slice(&src[r..r + d]);
-                }
-            }
+            ColumnData::F32(src) => copy_rows(src, d, rows, out),
             ColumnData::F16(src) => {
                 use half::slice::HalfFloatSliceExt;
                 for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {

@@ -10,7 +10,7 @@
 
 use ptpdata_schemas::Store;
 
-use crate::backend::{to_f32, Columns};
+use crate::backend::{lowdim_feature, to_f32, Columns};
 use crate::{
     select_episodes, shuffle, Batch, EpisodeRef, Error, Result, Rng, Selection, Slot, WindowSpec,
 };
@@ -65,21 +65,7 @@ impl<'s> StreamingSampler<'s> {
             .map(String::as_str)
             .chain(std::iter::once(action_key))
         {
-            let (i, f) = store.feature(n).ok_or_else(|| Error::UnknownFeature {
-                name: n.to_string(),
-                available: store
-                    .manifest()
-                    .features
-                    .iter()
-                    .map(|f| f.name.clone())
-                    .collect(),
-            })?;
-            if f.is_image() {
-                return Err(Error::NotLowDim {
-                    name: n.to_string(),
-                    why: "it is an image; encode it into the embedding cache first".into(),
-                });
-            }
+            let (i, f) = lowdim_feature(store, n)?;
             features.push(i);
             dims.push(f.elements().max(1));
         }

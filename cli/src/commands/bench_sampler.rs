@@ -170,6 +170,26 @@ fn memcpy_rate(threads: usize, seconds: f64, block: usize) -> Rate {
     rate(total as f64, seconds, block)
 }
 
+/// Fills batches of `order` on this thread for `seconds`: (windows, elapsed seconds).
+fn one_thread(sampler: &Sampler, order: Order, seconds: f64) -> (usize, f64) {
+    let mut batch = Batch::default();
+    let (t0, mut n) = (Instant::now(), 0usize);
+    for epoch in 0.. {
+        for ids in order
+            .epoch(sampler.len(), epoch)
+            .chunks(order.batch_size.max(1))
+        {
+            sampler.fill_batch(ids, &mut batch);
+            std::hint::black_box(&batch);
+            n += ids.len();
+            if t0.elapsed().as_secs_f64() > seconds {
+                return (n, t0.elapsed().as_secs_f64());
+            }
+        }
+    }
+    unreachable!("the epoch loop only ends by returning")
+}
+
 impl SamplerBench {
     pub fn run(&self, script_text: &str) -> anyhow::Result<i32> {
         if !self.python.exists() {
@@ -207,19 +227,8 @@ impl SamplerBench {
         };
 
         eprintln!("ptpdata, one thread …");
-        let mut batch = Batch::default();
-        let (t0, mut n) = (Instant::now(), 0usize);
-        'outer: for epoch in 0.. {
-            for ids in order.epoch(sampler.len(), epoch).chunks(64) {
-                sampler.fill_batch(ids, &mut batch);
-                std::hint::black_box(&batch);
-                n += ids.len();
-                if t0.elapsed().as_secs_f64() > self.seconds {
-                    break 'outer;
-                }
-            }
-        }
-        let one = rate(n as f64, t0.elapsed().as_secs_f64(), bytes);
+        let (n, secs) = one_thread(&sampler, order, self.seconds);
+        let one = rate(n as f64, secs, bytes);
 
         eprintln!("ptpdata, one thread, f16 columns …");
         let half = Sampler::from_store_as(
@@ -230,23 +239,9 @@ impl SamplerBench {
             &Selection::All,
             Precision::F16,
         )?;
-        let (t0, mut n) = (Instant::now(), 0usize);
-        'outer16: for epoch in 0.. {
-            for ids in order.epoch(half.len(), epoch).chunks(64) {
-                half.fill_batch(ids, &mut batch);
-                std::hint::black_box(&batch);
-                n += ids.len();
-                if t0.elapsed().as_secs_f64() > self.seconds {
-                    break 'outer16;
-                }
-            }
-        }
+        let (n, secs) = one_thread(&half, order, self.seconds);
         // the observation rows are read as f16: half their bytes
-        let one_f16 = rate(
-            n as f64,
-            t0.elapsed().as_secs_f64(),
-            bytes - spec.n_obs * EMB * 2,
-        );
+        let one_f16 = rate(n as f64, secs, bytes - spec.n_obs * EMB * 2);
 
         eprintln!(
             "ptpdata, {} prefetch workers …",
