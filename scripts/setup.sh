@@ -3,6 +3,8 @@
 # first and does nothing when it is already done.
 #   - apt: libhdf5-dev (robomimic HDF5 through the system libhdf5), pkg-config, a C compiler
 #   - .venv/: the project-local Python with h5py, numpy and pyarrow (test oracles, bench reference)
+#   - .cache/libtorch/: the CPU part of libtorch 2.11.0 (what tch 0.24 links against), unzipped from
+#     the PyPI torch wheel (headers + CPU libraries only, ~0.5 GB; no 4.7 GB Python install)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -36,5 +38,61 @@ if [ ! -f "$stamp" ]; then
   [ -x .venv/bin/python ] || python3 -m venv .venv
   .venv/bin/python -m pip install -q --disable-pip-version-check "${PY_PACKAGES[@]}" >&2
   rm -f .venv/.ptpdata-*; touch "$stamp"
+fi
+
+# libtorch: torch-sys checks the version in build-version and links against $LIBTORCH/lib; the
+# binaries carry an rpath to it (see trainer/build.rs), so nothing needs LD_LIBRARY_PATH.
+LIBTORCH_DIR=".cache/libtorch"
+if [ ! -f "$LIBTORCH_DIR/build-version" ]; then
+  echo "setup: fetching libtorch 2.11.0 (CPU libraries from the PyPI wheels, ~520 MiB download)" >&2
+  dl=".cache/wheels"; mkdir -p "$dl"
+  for spec in "torch==2.11.0" "nvidia-cuda-runtime==13.0.96" "nvidia-cuda-cupti==13.0.85"; do
+    .venv/bin/python -m pip download -q --disable-pip-version-check --no-deps --only-binary=:all: \
+      --python-version 3.11 --implementation cp --abi cp311 \
+      --platform manylinux_2_28_x86_64 --platform manylinux_2_25_x86_64 \
+      --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
+      -d "$dl" "$spec" >&2
+  done
+  sha() { sha256sum "$1" | cut -d' ' -f1; }
+  check() { # file expected-sha256
+    [ "$(sha "$1")" = "$2" ] || { echo "setup: checksum mismatch for $1" >&2; exit 2; }
+  }
+  torch_whl=$(ls "$dl"/torch-2.11.0-*.whl); rt_whl=$(ls "$dl"/nvidia_cuda_runtime-13.0.96-*.whl)
+  cupti_whl=$(ls "$dl"/nvidia_cuda_cupti-13.0.85-*.whl)
+  check "$torch_whl" 7aa2f9bbc6d4595ba72138026b2074be1233186150e9292865e04b7a63b8c67a
+  check "$rt_whl" 7f82250d7782aa23b6cfe765ecc7db554bd3c2870c43f3d1821f1d18aebf0548
+  check "$cupti_whl" 4eb01c08e859bf924d222250d2e8f8b8ff6d3db4721288cf35d14252a4d933c8
+  tmp="$LIBTORCH_DIR.tmp.$$"; rm -rf "$tmp"; mkdir -p "$tmp/unz" "$tmp/lib"
+  .venv/bin/python - "$torch_whl" "$rt_whl" "$cupti_whl" "$tmp" <<'PY' >&2
+import os, shutil, sys, zipfile
+torch_whl, rt_whl, cupti_whl, out = sys.argv[1:]
+want_libs = {"libtorch_cpu.so", "libc10.so", "libtorch.so", "libgomp.so.1"}
+def extract(whl, pick):
+    with zipfile.ZipFile(whl) as z:
+        for info in z.infolist():
+            dest = pick(info.filename)
+            if dest is None or info.is_dir():
+                continue
+            dest = os.path.join(out, dest)
+            os.makedirs(os.path.dirname(dest), exist_ok=True)
+            with z.open(info) as src, open(dest, "wb") as dst:
+                shutil.copyfileobj(src, dst, 1 << 20)
+def torch_pick(name):
+    if name.startswith("torch/include/"):
+        return name[len("torch/"):]
+    if name.startswith("torch/lib/") and name[len("torch/lib/"):] in want_libs:
+        return "lib/" + name[len("torch/lib/"):]
+    return None
+extract(torch_whl, torch_pick)
+for whl, lib in ((rt_whl, "libcudart.so.13"), (cupti_whl, "libcupti.so.13")):
+    extract(whl, lambda n, lib=lib: "lib/" + lib if n.endswith("/lib/" + lib) else None)
+for lib in list(want_libs) + ["libcudart.so.13", "libcupti.so.13"]:
+    if not os.path.exists(os.path.join(out, "lib", lib)):
+        sys.exit(f"setup: {lib} not found in the wheels")
+PY
+  rmdir "$tmp/unz" 2>/dev/null || true
+  echo "2.11.0" > "$tmp/build-version"
+  rm -rf "$LIBTORCH_DIR"; mv "$tmp" "$LIBTORCH_DIR"
+  rm -rf "$dl"
 fi
 echo "setup: ok" >&2

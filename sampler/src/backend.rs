@@ -5,7 +5,7 @@
 //! embedding cache answers it from its own (memory-mapped) shards; a streaming backend answers it
 //! from the episodes currently in its shuffle buffer. None of them needs changes here.
 
-use ptpdata_schemas::{Store, Values};
+use ptpdata_schemas::Store;
 
 use crate::{Error, Result};
 
@@ -101,16 +101,6 @@ pub struct InMemoryFrames {
     data: Vec<ColumnData>,
 }
 
-/// Appends `v` converted to `f32`.
-pub(crate) fn to_f32(v: &Values, out: &mut Vec<f32>) {
-    match v {
-        Values::Bool(x) => out.extend(x.iter().map(|&b| b as u8 as f32)),
-        Values::Float32(x) => out.extend_from_slice(x),
-        Values::Float64(x) => out.extend(x.iter().map(|&y| y as f32)),
-        other => out.extend((0..other.len()).map(|i| other.get_f64(i) as f32)),
-    }
-}
-
 impl InMemoryFrames {
     /// Loads the named features of `store` (low-dim, numeric) as `f32`.
     pub fn load(store: &Store, names: &[String]) -> Result<Self> {
@@ -137,7 +127,7 @@ impl InMemoryFrames {
         store.for_each_column_values(&unique, |fi, v| {
             for (slot, &i) in idx.iter().enumerate() {
                 if i == fi {
-                    to_f32(v, &mut data[slot]);
+                    v.extend_f32(&mut data[slot]);
                 }
             }
         })?;
@@ -195,5 +185,42 @@ impl Frames for InMemoryFrames {
                 }
             }
         }
+    }
+}
+
+/// Several backends side by side: column `c` of the stack is the `c`-th column counting through
+/// the parts in order. This is how cached embeddings (one column) and the store's actions (from
+/// [`InMemoryFrames`]) feed one [`crate::Sampler`].
+pub struct StackedFrames {
+    parts: Vec<std::sync::Arc<dyn Frames>>,
+    /// `(part, column in part)` per stacked column.
+    map: Vec<(usize, usize)>,
+}
+
+impl StackedFrames {
+    /// Stacks `parts`.
+    pub fn new(parts: Vec<std::sync::Arc<dyn Frames>>) -> Self {
+        let map = parts
+            .iter()
+            .enumerate()
+            .flat_map(|(p, f)| (0..f.columns()).map(move |c| (p, c)))
+            .collect();
+        StackedFrames { parts, map }
+    }
+}
+
+impl Frames for StackedFrames {
+    fn columns(&self) -> usize {
+        self.map.len()
+    }
+
+    fn dim(&self, c: usize) -> usize {
+        let (p, k) = self.map[c];
+        self.parts[p].dim(k)
+    }
+
+    fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]) {
+        let (p, k) = self.map[c];
+        self.parts[p].gather(k, rows, out)
     }
 }

@@ -28,10 +28,10 @@ use std::sync::Arc;
 use ptpdata_schemas::Store;
 use serde::Serialize;
 
-pub use backend::{Frames, InMemoryFrames, Precision};
+pub use backend::{Frames, InMemoryFrames, Precision, StackedFrames};
 pub use prefetch::Prefetch;
 pub use spec::{dp_index, frame_at, Window, WindowSpec};
-pub use stream::{StreamStats, StreamingSampler};
+pub use stream::{EpisodeColumns, StreamStats, StreamingSampler};
 
 /// Errors of the sampler.
 #[derive(Debug, thiserror::Error)]
@@ -75,6 +75,9 @@ pub enum Error {
     /// Store error.
     #[error(transparent)]
     Store(#[from] ptpdata_schemas::Error),
+    /// An error of a backend outside this crate (the embedding cache, say).
+    #[error(transparent)]
+    Backend(Box<dyn std::error::Error + Send + Sync>),
 }
 
 /// Result with this crate's [`Error`].

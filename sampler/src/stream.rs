@@ -10,7 +10,7 @@
 
 use ptpdata_schemas::Store;
 
-use crate::backend::{lowdim_feature, to_f32, Columns};
+use crate::backend::{lowdim_feature, Columns};
 use crate::{
     select_episodes, shuffle, Batch, EpisodeRef, Error, Result, Rng, Selection, Slot, WindowSpec,
 };
@@ -34,11 +34,49 @@ struct Held {
     bytes: usize,
 }
 
-/// Windows streamed from a store's Parquet parts.
-pub struct StreamingSampler<'s> {
+/// Where a streaming sampler reads whole episodes from: the store's Parquet parts
+/// ([`StreamingSampler::new`]) or anything else that can produce an episode's columns as `f32`
+/// — the embedding cache's shards, for one.
+pub trait EpisodeColumns: Send + Sync {
+    /// Widths of the columns: the observation columns, then the action column last.
+    fn dims(&self) -> &[usize];
+
+    /// Reads episode `e` (its store episode index and length): one `[e.len, dims[c]]` row-major
+    /// vector per column.
+    fn read(&self, e: &EpisodeRef) -> Result<Vec<Vec<f32>>>;
+}
+
+/// Low-dim features of a store, read one row group at a time.
+struct StoreColumns<'s> {
     store: &'s Store,
-    spec: WindowSpec,
     features: Vec<usize>,
+    dims: Vec<usize>,
+}
+
+impl EpisodeColumns for StoreColumns<'_> {
+    fn dims(&self) -> &[usize] {
+        &self.dims
+    }
+
+    fn read(&self, e: &EpisodeRef) -> Result<Vec<Vec<f32>>> {
+        let values = self
+            .store
+            .read_episode_values(e.episode_index as usize, &self.features)?;
+        Ok(values
+            .iter()
+            .map(|v| {
+                let mut out = Vec::with_capacity(v.len());
+                v.extend_f32(&mut out);
+                out
+            })
+            .collect())
+    }
+}
+
+/// Windows streamed from a store's Parquet parts (or another [`EpisodeColumns`]).
+pub struct StreamingSampler<'s> {
+    columns: Box<dyn EpisodeColumns + 's>,
+    spec: WindowSpec,
     dims: Vec<usize>,
     episodes: Vec<EpisodeRef>,
     buffer_bytes: usize,
@@ -57,7 +95,6 @@ impl<'s> StreamingSampler<'s> {
         buffer_bytes: usize,
         seed: u64,
     ) -> Result<Self> {
-        spec.validate()?;
         let mut features = Vec::new();
         let mut dims = Vec::new();
         for n in obs_keys
@@ -70,6 +107,24 @@ impl<'s> StreamingSampler<'s> {
             dims.push(f.elements().max(1));
         }
         let episodes = select_episodes(store, selection)?;
+        let columns = StoreColumns {
+            store,
+            features,
+            dims,
+        };
+        Self::with_columns(Box::new(columns), spec, episodes, buffer_bytes, seed)
+    }
+
+    /// A streaming sampler over `episodes`, reading them through `columns` (observation columns
+    /// first, the action column last).
+    pub fn with_columns(
+        columns: Box<dyn EpisodeColumns + 's>,
+        spec: WindowSpec,
+        episodes: Vec<EpisodeRef>,
+        buffer_bytes: usize,
+        seed: u64,
+    ) -> Result<Self> {
+        spec.validate()?;
         if episodes.iter().all(|e| spec.starts(e.len).is_empty()) {
             return Err(Error::NoWindows {
                 needed: (spec.sequence_length() - spec.pad_after_clamped())
@@ -78,11 +133,16 @@ impl<'s> StreamingSampler<'s> {
                 longest: episodes.iter().map(|e| e.len as u64).max().unwrap_or(0),
             });
         }
+        if columns.dims().len() < 2 {
+            return Err(Error::Spec(
+                "a streaming sampler needs at least one observation column and the action column"
+                    .into(),
+            ));
+        }
         Ok(StreamingSampler {
-            store,
+            dims: columns.dims().to_vec(),
+            columns,
             spec,
-            features,
-            dims,
             episodes,
             buffer_bytes,
             seed,
@@ -94,17 +154,21 @@ impl<'s> StreamingSampler<'s> {
     }
 
     fn read(&self, e: EpisodeRef, rng: &mut Rng) -> Result<Held> {
-        let values = self
-            .store
-            .read_episode_values(e.episode_index as usize, &self.features)?;
-        let data: Vec<Vec<f32>> = values
-            .iter()
-            .map(|v| {
-                let mut out = Vec::with_capacity(v.len());
-                to_f32(v, &mut out);
-                out
-            })
-            .collect();
+        let data = self.columns.read(&e)?;
+        if data.len() != self.dims.len()
+            || data
+                .iter()
+                .zip(&self.dims)
+                .any(|(v, d)| v.len() != e.len * d)
+        {
+            return Err(Error::Spec(format!(
+                "episode {}: the backend returned columns of {:?} values for {} frames of widths {:?}",
+                e.episode_index,
+                data.iter().map(Vec::len).collect::<Vec<_>>(),
+                e.len,
+                self.dims
+            )));
+        }
         let mut starts: Vec<i64> = self.spec.starts(e.len).collect();
         shuffle(&mut starts, rng);
         Ok(Held {
@@ -130,7 +194,7 @@ impl<'s> StreamingSampler<'s> {
             ^ epoch.wrapping_add(1).wrapping_mul(0x9E37_79B9));
         let mut order = self.episodes.clone();
         shuffle(&mut order, &mut rng);
-        let n_obs_cols = self.features.len() - 1;
+        let n_obs_cols = self.dims.len() - 1;
         let obs_cols: Vec<usize> = (0..n_obs_cols).collect();
         let (obs_pos, act_pos) = (self.spec.obs_positions(), self.spec.action_positions());
         let mut slot = Slot::new(&self.spec, &obs_pos, &act_pos, &obs_cols, n_obs_cols);

@@ -145,6 +145,22 @@ fn process_alive(pid: i32) -> bool {
     unsafe { libc::kill(pid, 0) == 0 || *libc::__errno_location() == libc::EPERM }
 }
 
+/// Recreates the tree `src` at `dst` with hard links to its files (copies where linking fails,
+/// e.g. across file systems). Used to carry a store's embedding caches into its replacement.
+pub fn link_tree(src: &Path, dst: &Path) -> io::Result<()> {
+    fs::create_dir_all(dst)?;
+    for e in fs::read_dir(src)? {
+        let e = e?;
+        let (from, to) = (e.path(), dst.join(e.file_name()));
+        if e.file_type()?.is_dir() {
+            link_tree(&from, &to)?;
+        } else if fs::hard_link(&from, &to).is_err() {
+            fs::copy(&from, &to)?;
+        }
+    }
+    Ok(())
+}
+
 /// The parent directory of `p` (`.` for a bare name).
 pub fn parent_of(p: &Path) -> PathBuf {
     match p.parent() {

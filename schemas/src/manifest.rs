@@ -24,6 +24,9 @@ pub const STATS_FILE: &str = "stats.json";
 /// Directory of the frame tables.
 pub const FRAMES_DIR: &str = "frames";
 
+/// Folder of the embedding caches (`ptpdata-cache-store`); not part of the store's file list.
+pub const CACHE_DIR: &str = "cache";
+
 /// Name of frame part `i` relative to the store root.
 pub fn part_path(i: usize) -> String {
     format!("{FRAMES_DIR}/part-{i:05}.parquet")

@@ -97,6 +97,17 @@ impl Values {
         }
     }
 
+    /// Appends every element converted to `f32` (bools as 0/1): how numeric columns become model
+    /// inputs (sampler batches, encoder low-dim inputs).
+    pub fn extend_f32(&self, out: &mut Vec<f32>) {
+        match self {
+            Values::Bool(x) => out.extend(x.iter().map(|&b| b as u8 as f32)),
+            Values::Float32(x) => out.extend_from_slice(x),
+            Values::Float64(x) => out.extend(x.iter().map(|&y| y as f32)),
+            other => out.extend((0..other.len()).map(|i| other.get_f64(i) as f32)),
+        }
+    }
+
     /// Index of the first NaN or infinite element, if any (always `None` for integers).
     pub fn first_nonfinite(&self) -> Option<usize> {
         match self {

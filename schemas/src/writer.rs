@@ -184,6 +184,9 @@ impl StoreWriter {
         }
         let tmp = TempDir::beside(target).map_err(|e| Error::io(target, e))?;
         fs::create_dir(tmp.path().join(FRAMES_DIR)).map_err(|e| Error::io(tmp.path(), e))?;
+        if exists {
+            carry_caches(target, tmp.path())?;
+        }
         let mut base = None;
         if mode == WriteMode::Append && exists {
             let old = Store::open(target)?;
@@ -351,6 +354,28 @@ impl StoreWriter {
         }
         Ok(manifest)
     }
+}
+
+/// Hard-links the complete embedding-cache entries of the store being replaced into the new one.
+///
+/// The caches are keyed by the store's content hash, so after `--append` they are stale — but
+/// their shards are what the next `ptpdata cache` reuses to encode only the new episodes, and
+/// `ptpdata cache gc` removes them when they are no longer wanted. Staging directories and locks
+/// of builds in progress are not carried.
+fn carry_caches(target: &Path, tmp: &Path) -> Result<()> {
+    let src = target.join(CACHE_DIR);
+    let Ok(rd) = fs::read_dir(&src) else {
+        return Ok(());
+    };
+    for e in rd.flatten() {
+        let name = e.file_name();
+        if name.to_string_lossy().starts_with('.') || !e.path().join(MANIFEST_FILE).is_file() {
+            continue;
+        }
+        let dst = tmp.join(CACHE_DIR).join(&name);
+        crate::fsutil::link_tree(&e.path(), &dst).map_err(|err| Error::io(&e.path(), err))?;
+    }
+    Ok(())
 }
 
 fn describe(f: &[Feature]) -> String {
