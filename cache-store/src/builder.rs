@@ -651,35 +651,87 @@ fn read_batches(
     batch: usize,
     tx: SyncSender<Result<PreparedBatch>>,
 ) -> Result<()> {
+    let episodes = todo
+        .iter()
+        .flat_map(|g| g.first_episode as usize..(g.first_episode + g.episodes) as usize);
+    let r = batches(store, plan, pool, episodes, batch, &mut |b| {
+        tx.send(Ok(b)).is_ok()
+    });
+    if let Err(e) = r {
+        let _ = tx.send(Err(e));
+    }
+    Ok(())
+}
+
+/// Fills batches of `batch` frames (the last may be smaller) from `episodes`, in order, handing
+/// each to `sink`, which returns false to stop.
+fn batches(
+    store: &Store,
+    plan: &Plan,
+    pool: &rayon::ThreadPool,
+    episodes: impl Iterator<Item = usize>,
+    batch: usize,
+    sink: &mut dyn FnMut(PreparedBatch) -> bool,
+) -> Result<()> {
     let mut cur = plan.empty_batch(batch);
-    for g in todo {
-        for e in g.first_episode..g.first_episode + g.episodes {
-            let (vals, flat) = match plan.read(store, e as usize) {
-                Ok(v) => v,
-                Err(err) => {
-                    let _ = tx.send(Err(err));
+    for e in episodes {
+        let (vals, flat) = plan.read(store, e)?;
+        let len = store.episodes()[e].length as usize;
+        let mut t = 0;
+        while t < len {
+            let n = (batch - cur.rows).min(len - t);
+            plan.fill(&mut cur, &vals, &flat, t, n, pool);
+            t += n;
+            if cur.rows == batch {
+                let full = std::mem::replace(&mut cur, plan.empty_batch(batch));
+                if !sink(full) {
                     return Ok(());
-                }
-            };
-            let len = store.episodes()[e as usize].length as usize;
-            let mut t = 0;
-            while t < len {
-                let n = (batch - cur.rows).min(len - t);
-                plan.fill(&mut cur, &vals, &flat, t, n, pool);
-                t += n;
-                if cur.rows == batch {
-                    let full = std::mem::replace(&mut cur, plan.empty_batch(batch));
-                    if tx.send(Ok(full)).is_err() {
-                        return Ok(());
-                    }
                 }
             }
         }
     }
     if cur.rows > 0 {
-        let _ = tx.send(Ok(cur));
+        sink(cur);
     }
     Ok(())
+}
+
+/// Calls `f` on the batches a build of `spec` over `store` would encode — the same reads, the
+/// same preprocessing, the same batch boundaries — without encoding them, up to about
+/// `max_frames` frames. This is what `ptpdata bench cache` times the bare forward pass on.
+pub fn for_each_batch(
+    store: &Store,
+    spec: &crate::spec::EncoderSpec,
+    batch: usize,
+    threads: usize,
+    max_frames: u64,
+    f: &mut dyn FnMut(&PreparedBatch) -> Result<()>,
+) -> Result<()> {
+    spec.check(store, None)?;
+    let plan = Plan::new(store, spec);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .build()
+        .map_err(|e| Error::Forward(format!("cannot start the preprocessing threads: {e}")))?;
+    let (mut done, mut err) = (0u64, None);
+    batches(
+        store,
+        &plan,
+        &pool,
+        0..store.episodes().len(),
+        batch.max(1),
+        &mut |b| {
+            done += b.rows as u64;
+            match f(&b) {
+                Ok(()) => done < max_frames,
+                Err(e) => {
+                    err = Some(e);
+                    false
+                }
+            }
+        },
+    )?;
+    err.map_or(Ok(()), Err)
 }
 
 /// Writer thread: finished shards → `staging/shards/…` (temp file, fsync, rename).

@@ -576,7 +576,11 @@ pub fn gc(store: &Store, keep: &[String], dry_run: bool) -> Result<GcReport> {
         r.removed_staging.push(key);
     }
     // directories a killed gc had renamed aside but not yet deleted
-    for e in fs::read_dir(cache_dir(store.root())).into_iter().flatten().flatten() {
+    for e in fs::read_dir(cache_dir(store.root()))
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
         if e.file_name().to_string_lossy().starts_with(".removing-") {
             r.bytes_freed += dir_bytes(&e.path());
             if !dry_run {

@@ -39,7 +39,7 @@ pub mod spec;
 
 use std::path::{Path, PathBuf};
 
-pub use builder::{build, BuildOptions, BuildOutcome, BuildReport, Progress};
+pub use builder::{build, for_each_batch, BuildOptions, BuildOutcome, BuildReport, Progress};
 pub use encoder::{
     open_encoder, Encoder, EncoderInfo, EncoderLoader, IdentityEncoder, PreparedBatch,
     TorchScriptEncoder, TorchScriptLoader,

@@ -4,6 +4,7 @@
 //! The Python side runs in the project venv made by `scripts/setup.sh` (`PTPDATA_PYTHON`).
 
 mod bad_input;
+mod cache;
 mod robomimic;
 mod sampler;
 mod store_ops;

@@ -25,6 +25,10 @@ pub enum BenchCommand {
     /// random order, 64k frames): ptpdata on one thread and all cores vs the numpy Diffusion
     /// Policy sampler port, a vectorized numpy gather, and memcpy of the same bytes.
     Sampler(super::bench_sampler::SamplerBench),
+    /// Embedding-cache build (ResNet-18 x 2 cameras, 76x76 crops, 137-d): full build vs the bare
+    /// encoder forward on the same batches, the ratio, bytes on disk, and sampler reads of the
+    /// cache (mmap vs decoded shards).
+    Cache(super::bench_cache::CacheBench),
 }
 
 impl BenchCommand {
@@ -32,6 +36,7 @@ impl BenchCommand {
         match self {
             BenchCommand::Ingest(b) => b.run(),
             BenchCommand::Sampler(b) => b.run(SAMPLER_REFERENCE_PY),
+            BenchCommand::Cache(b) => b.run(),
         }
     }
 }

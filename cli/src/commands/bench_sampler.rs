@@ -36,8 +36,8 @@ pub struct SamplerBench {
     pub json: bool,
 }
 
-const EPISODES: usize = 320;
-const LEN: usize = 200;
+pub(crate) const EPISODES: usize = 320;
+pub(crate) const LEN: usize = 200;
 const EMB: usize = 137;
 const ACT: usize = 7;
 
@@ -50,7 +50,7 @@ fn noise(state: &mut u64) -> f32 {
     ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 - 0.5
 }
 
-fn make_store(path: &std::path::Path) -> anyhow::Result<()> {
+pub(crate) fn make_store(path: &std::path::Path) -> anyhow::Result<()> {
     let features = vec![
         Feature {
             name: "obs.embedding".into(),
@@ -171,7 +171,7 @@ fn memcpy_rate(threads: usize, seconds: f64, block: usize) -> Rate {
 }
 
 /// Fills batches of `order` on this thread for `seconds`: (windows, elapsed seconds).
-fn one_thread(sampler: &Sampler, order: Order, seconds: f64) -> (usize, f64) {
+pub(crate) fn one_thread(sampler: &Sampler, order: Order, seconds: f64) -> (usize, f64) {
     let mut batch = Batch::default();
     let (t0, mut n) = (Instant::now(), 0usize);
     for epoch in 0.. {

@@ -1,7 +1,9 @@
 //! One module per subcommand; each has an `Args` struct with `run(&self) -> anyhow::Result<i32>`.
 
 mod bench;
+mod bench_cache;
 mod bench_sampler;
+mod cache;
 mod demo;
 mod info;
 mod ingest;
@@ -22,6 +24,7 @@ Examples:
   ptpdata ingest lift_image.hdf5 --out stores/lift
   ptpdata info stores/lift --json
   ptpdata validate stores/lift
+  ptpdata cache --encoder enc.pt stores/lift
   ptpdata bench ingest")]
 pub struct Cli {
     #[command(subcommand)]
@@ -54,6 +57,10 @@ enum Command {
     ///
     /// Example: ptpdata demo --out ptpdata-demo
     Demo(demo::Args),
+    /// Build, list, verify and garbage-collect frame-embedding caches keyed by encoder checkpoint.
+    ///
+    /// Example: ptpdata cache --encoder enc.pt stores/square
+    Cache(cache::Args),
     /// Benchmarks that print ptpdata's numbers next to a reference, with the ratio.
     ///
     /// Example: ptpdata bench ingest
@@ -71,6 +78,7 @@ impl Cli {
             Command::Stats(a) => a.run(),
             Command::Sample(a) => a.run(),
             Command::Demo(a) => a.run(),
+            Command::Cache(a) => a.run(&[]),
             Command::Bench(b) => b.run(),
         }
     }

@@ -32,6 +32,10 @@ pub struct Args {
     /// Observation features (default: every low-dim state feature).
     #[arg(long, num_args = 1.., value_delimiter = ',')]
     pub obs: Option<Vec<String>>,
+    /// Observations from this embedding-cache entry (key or prefix, see `ptpdata cache list`)
+    /// instead of store features.
+    #[arg(long, conflicts_with = "obs")]
+    pub cache: Option<String>,
     /// Action feature (default: the store's first action feature).
     #[arg(long)]
     pub action: Option<String>,
@@ -115,9 +119,10 @@ impl Args {
         let store = Store::open(&self.store)
             .with_context(|| format!("cannot open store {}", self.store.display()))?;
         let feats = &store.manifest().features;
-        let obs_keys: Vec<String> = match &self.obs {
-            Some(k) => k.clone(),
-            None => feats
+        let obs_keys: Vec<String> = match (&self.obs, &self.cache) {
+            (Some(k), _) => k.clone(),
+            (None, Some(key)) => vec![format!("cache:{key}")],
+            (None, None) => feats
                 .iter()
                 .filter(|f| f.kind == FeatureKind::State && !f.is_image())
                 .map(|f| f.name.clone())
@@ -154,8 +159,20 @@ impl Args {
             },
             (None, None) => Selection::All,
         };
-        let sampler = Sampler::from_store(&store, spec, &obs_keys, &action_key, &selection)
-            .with_context(|| format!("cannot sample {}", self.store.display()))?;
+        let sampler = match &self.cache {
+            Some(key) => ptpdata_cache_store::CacheEntry::open(&store, key).and_then(|entry| {
+                ptpdata_cache_store::cached_sampler(
+                    &store,
+                    &entry,
+                    spec,
+                    &action_key,
+                    &selection,
+                    ptpdata_cache_store::Access::Mmap,
+                )
+            })?,
+            None => Sampler::from_store(&store, spec, &obs_keys, &action_key, &selection)
+                .with_context(|| format!("cannot sample {}", self.store.display()))?,
+        };
         if sampler.skipped_episodes() > 0 {
             eprintln!(
                 "warning: {} of {} episodes are shorter than one window ({} steps, pads {} before / {} after) and were skipped",
