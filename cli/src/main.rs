@@ -19,6 +19,12 @@ fn main() {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
     }
+    // MKL inside libtorch chooses GEMM kernels by buffer alignment unless asked for conditional
+    // numerical reproducibility; exact training resume needs bit-identical results, which STRICT
+    // gives at a small cost. It must be set before libtorch first runs.
+    if std::env::var_os("MKL_CBWR").is_none() {
+        std::env::set_var("MKL_CBWR", "AUTO,STRICT");
+    }
     let cli = commands::Cli::parse();
     let code = match cli.run() {
         Ok(code) => code,

@@ -1,0 +1,462 @@
+//! Stage 2: the PTP decoder trained on cached embeddings.
+//!
+//! Everything that makes a step is a function of `(seed, step)`: the windows come from the
+//! seeded epoch order (step `s` is batch `s mod batches_per_epoch` of epoch
+//! `s / batches_per_epoch`), and libtorch's generator is re-seeded from `(seed, step)` before the
+//! step draws its noise, time steps and dropout masks. So a checkpoint needs only the weights,
+//! the optimiser moments, the EMA weights and the step number to resume exactly — provided the
+//! CPU kernels are deterministic: MKL inside libtorch picks GEMM code paths by buffer alignment
+//! unless `MKL_CBWR=AUTO,STRICT` is in the environment before libtorch starts (the `ptpdata`
+//! binary and `.cargo/config.toml` set it).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use ptpdata_sampler::{Batch, Order, Sampler};
+use serde::{Deserialize, Serialize};
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::diffusion::Schedule;
+use crate::optim::{cosine_lr, AdamW, Ema, Group};
+use crate::policy::{Normalizer, PolicyConfig, CONFIG, WEIGHTS};
+use crate::ptp::Ptp;
+use crate::transformer::{Decoder, DecoderConfig};
+use crate::{Error, Result};
+
+/// Hyper-parameters (defaults: REFERENCE §2).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainOptions {
+    /// Loss tokens.
+    pub ptp: Ptp,
+    /// Windows per step.
+    pub batch: usize,
+    /// Optimisation steps.
+    pub steps: u64,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Linear warm-up steps.
+    pub warmup: u64,
+    /// AdamW weight decay.
+    pub weight_decay: f64,
+    /// AdamW betas.
+    pub betas: (f64, f64),
+    /// Global gradient-norm clip.
+    pub grad_clip: f64,
+    /// EMA power.
+    pub ema_power: f64,
+    /// EMA maximum decay.
+    pub ema_max: f64,
+    /// Diffusion training steps.
+    pub diffusion_steps: usize,
+    /// Validation every N steps (0: never).
+    pub val_every: u64,
+    /// Batches per validation.
+    pub val_batches: usize,
+    /// Checkpoint every N steps (and at the end).
+    pub ckpt_every: u64,
+    /// Seed of everything.
+    pub seed: u64,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        TrainOptions {
+            ptp: Ptp::Full,
+            batch: 64,
+            steps: 1000,
+            lr: 1e-4,
+            warmup: 1000,
+            weight_decay: 1e-3,
+            betas: (0.9, 0.95),
+            grad_clip: 1.0,
+            ema_power: 0.75,
+            ema_max: 0.9999,
+            diffusion_steps: 100,
+            val_every: 100,
+            val_batches: 4,
+            ckpt_every: 500,
+            seed: 42,
+        }
+    }
+}
+
+/// One logged step.
+#[derive(Clone, Debug, Serialize)]
+pub struct StepLog {
+    /// Step (1-based, after the update).
+    pub step: u64,
+    /// Total steps.
+    pub total: u64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Training loss.
+    pub loss: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Validation loss, when computed at this step.
+    pub val_loss: Option<f64>,
+    /// Steps per second so far in this run.
+    pub steps_per_s: f64,
+}
+
+/// What a run did.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainReport {
+    /// Step reached.
+    pub step: u64,
+    /// Step the run started from (non-zero after a resume).
+    pub resumed_from: u64,
+    /// Last training loss.
+    pub last_loss: f64,
+    /// Last validation loss.
+    pub last_val_loss: Option<f64>,
+    /// Wall seconds.
+    pub seconds: f64,
+    /// The checkpoint directory.
+    pub out: PathBuf,
+}
+
+/// The data of a stage-2 run.
+pub struct DecoderData<'a> {
+    /// Training windows (observation column 0 is the embedding).
+    pub train: &'a Sampler,
+    /// Held-out windows.
+    pub val: Option<&'a Sampler>,
+    /// Action normaliser (from the store's statistics).
+    pub normalizer: Normalizer,
+    /// Recorded in the checkpoint.
+    pub action_key: String,
+    /// Recorded in the checkpoint.
+    pub cache_key: Option<String>,
+    /// Recorded in the checkpoint.
+    pub store_content_hash: String,
+}
+
+/// A decoder with its optimiser state, as trained.
+pub struct DecoderTrainer {
+    /// Weights.
+    pub vs: nn::VarStore,
+    /// The model.
+    pub decoder: Decoder,
+    opt: AdamW,
+    ema: Ema,
+    schedule: Schedule,
+    opts: TrainOptions,
+    first_token: usize,
+    /// Steps done.
+    pub step: u64,
+    device: Device,
+}
+
+fn tensor(v: &[f32], shape: &[i64], device: Device) -> Tensor {
+    Tensor::from_slice(v).view(shape).to_device(device)
+}
+
+impl DecoderTrainer {
+    /// A fresh decoder of `cfg` (initialised from `opts.seed`).
+    pub fn new(cfg: DecoderConfig, opts: TrainOptions, device: Device) -> Result<Self> {
+        let first_token = opts.ptp.first_token(cfg.n_obs).map_err(Error::Input)?;
+        tch::manual_seed(opts.seed as i64);
+        let vs = nn::VarStore::new(device);
+        let decoder = Decoder::new(&(vs.root() / "decoder"), cfg);
+        let mut params: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        let opt = AdamW::new(
+            vec![Group {
+                params,
+                weight_decay: opts.weight_decay,
+            }],
+            opts.betas,
+        );
+        let ema = Ema::new(&vs, opts.ema_power, opts.ema_max);
+        Ok(DecoderTrainer {
+            schedule: Schedule::squaredcos_cap_v2(opts.diffusion_steps),
+            vs,
+            decoder,
+            opt,
+            ema,
+            opts,
+            first_token,
+            step: 0,
+            device,
+        })
+    }
+
+    /// The PTP loss of one batch (normalised actions), in training or evaluation mode.
+    pub fn loss(&self, batch: &Batch, normalizer: &Normalizer, train: bool) -> Tensor {
+        let c = self.decoder.config();
+        let (b, h, to) = (batch.size as i64, c.horizon as i64, c.n_obs as i64);
+        let mut acts = batch.actions.clone();
+        normalizer.normalize(&mut acts);
+        let x0 = tensor(&acts, &[b, h, c.action_dim as i64], self.device);
+        let obs = tensor(&batch.obs[0], &[b, to, c.obs_dim as i64], self.device);
+        let noise = Tensor::randn(x0.size(), (Kind::Float, self.device));
+        let t = Tensor::randint(
+            self.opts.diffusion_steps as i64,
+            [b],
+            (Kind::Int64, self.device),
+        );
+        let noisy = self.schedule.add_noise(&x0, &noise, &t);
+        let pred = self.decoder.forward(&noisy, &t, &obs, train);
+        let n = h - self.first_token as i64;
+        (pred.narrow(1, self.first_token as i64, n) - noise.narrow(1, self.first_token as i64, n))
+            .square()
+            .mean(Kind::Float)
+    }
+
+    /// One optimisation step on `batch`; returns (loss, grad norm, lr).
+    pub fn train_step(&mut self, batch: &Batch, normalizer: &Normalizer) -> (f64, f64, f64) {
+        tch::manual_seed(step_seed(self.opts.seed, self.step));
+        let lr = cosine_lr(self.opts.lr, self.step, self.opts.warmup, self.opts.steps);
+        self.opt.zero_grad();
+        let loss = self.loss(batch, normalizer, true);
+        loss.backward();
+        let norm = self.opt.clip_grad_norm(self.opts.grad_clip);
+        let l = f64::try_from(&loss).unwrap_or(f64::NAN);
+        if l.is_finite() {
+            self.opt.step(lr);
+            self.step += 1;
+            self.ema.update(&self.vs, self.step);
+        }
+        (l, norm, lr)
+    }
+
+    /// Mean loss over the first `n` batches of `val` (fixed seed, evaluation mode).
+    pub fn val_loss(&self, val: &Sampler, normalizer: &Normalizer, n: usize) -> f64 {
+        let ids: Vec<usize> = (0..val.len()).collect();
+        let mut batch = Batch::default();
+        let mut sum = 0.0;
+        let mut k = 0;
+        tch::no_grad(|| {
+            for (i, chunk) in ids
+                .chunks(self.opts.batch.max(1))
+                .take(n.max(1))
+                .enumerate()
+            {
+                tch::manual_seed(step_seed(self.opts.seed ^ 0xA11, i as u64));
+                val.fill_batch(chunk, &mut batch);
+                sum += f64::try_from(self.loss(&batch, normalizer, false)).unwrap_or(f64::NAN);
+                k += 1;
+            }
+        });
+        sum / k.max(1) as f64
+    }
+
+    fn config(&self, data: &DecoderData) -> PolicyConfig {
+        PolicyConfig {
+            format: "ptpdata-policy".into(),
+            format_version: 1,
+            decoder: self.decoder.config().clone(),
+            normalizer: data.normalizer.clone(),
+            diffusion_steps: self.opts.diffusion_steps,
+            ptp: self.opts.ptp,
+            action_key: data.action_key.clone(),
+            cache_key: data.cache_key.clone(),
+            store_content_hash: data.store_content_hash.clone(),
+            step: self.step,
+        }
+    }
+
+    /// Writes the checkpoint to `dir` atomically (a temp directory beside it, then a rename):
+    /// `config.json`, `weights.safetensors` (EMA), and for resuming `train.safetensors` (live
+    /// weights), `optimizer.safetensors` (moments) and `train.json` (options, step).
+    pub fn save(&self, dir: &Path, data: &DecoderData) -> Result<()> {
+        let tmp = ptpdata_schemas::fsutil::TempDir::beside(dir).map_err(|e| Error::io(dir, e))?;
+        let t = tmp.path();
+        let ser = |e: tch::TchError| Error::Checkpoint {
+            path: dir.to_path_buf(),
+            why: e.to_string(),
+        };
+        self.vs.save(t.join("train.safetensors")).map_err(ser)?;
+        let ema: Vec<(String, Tensor)> = self
+            .ema
+            .shadow
+            .iter()
+            .map(|(n, s)| (n.clone(), s.shallow_clone()))
+            .collect();
+        Tensor::write_safetensors(&ema, t.join(WEIGHTS)).map_err(ser)?;
+        let mut st = self.opt.state();
+        st.push(("step".into(), Tensor::from_slice(&[self.opt.step as i64])));
+        Tensor::write_safetensors(&st, t.join("optimizer.safetensors")).map_err(ser)?;
+        let cfg = self.config(data);
+        write_json(&t.join(CONFIG), &cfg)?;
+        write_json(
+            &t.join("train.json"),
+            &serde_json::json!({"options": self.opts, "step": self.step}),
+        )?;
+        for f in ["train.safetensors", WEIGHTS, "optimizer.safetensors"] {
+            std::fs::File::open(t.join(f))
+                .and_then(|f| f.sync_all())
+                .map_err(|e| Error::io(&t.join(f), e))?;
+        }
+        let kept = tmp.keep();
+        ptpdata_schemas::fsutil::swap_into_place(&kept, dir).map_err(|e| Error::io(dir, e))
+    }
+
+    /// Restores weights, moments, EMA and step from a checkpoint written by [`Self::save`].
+    pub fn resume(&mut self, dir: &Path) -> Result<()> {
+        let bad = |p: PathBuf, why: String| Error::Checkpoint { path: p, why };
+        let tp = dir.join("train.safetensors");
+        self.vs
+            .load(&tp)
+            .map_err(|e| bad(tp.clone(), e.to_string()))?;
+        let op = dir.join("optimizer.safetensors");
+        let st: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&op)
+            .map_err(|e| bad(op.clone(), e.to_string()))?
+            .into_iter()
+            .collect();
+        self.opt.load_state(&st).map_err(|e| bad(op.clone(), e))?;
+        self.opt.step = st
+            .get("step")
+            .and_then(|t| i64::try_from(t.get(0)).ok())
+            .ok_or_else(|| bad(op.clone(), "no step".into()))? as u64;
+        let wp = dir.join(WEIGHTS);
+        let ema: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&wp)
+            .map_err(|e| bad(wp.clone(), e.to_string()))?
+            .into_iter()
+            .collect();
+        for (n, s) in &mut self.ema.shadow {
+            let src = ema
+                .get(n)
+                .ok_or_else(|| bad(wp.clone(), format!("no tensor {n}")))?;
+            tch::no_grad(|| s.copy_(src));
+        }
+        self.step = self.opt.step;
+        Ok(())
+    }
+}
+
+fn step_seed(seed: u64, step: u64) -> i64 {
+    (seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step.wrapping_mul(0xBF58_476D_1CE4_E5B9)) as i64
+        & i64::MAX
+}
+
+fn write_json<T: Serialize>(p: &Path, v: &T) -> Result<()> {
+    let b = serde_json::to_vec_pretty(v).map_err(|e| Error::Input(e.to_string()))?;
+    ptpdata_schemas::fsutil::write_synced(p, &b).map_err(|e| Error::io(p, e))
+}
+
+/// The checkpoint inside a run directory (replaced atomically at every save).
+pub const CHECKPOINT_DIR: &str = "checkpoint";
+
+/// Metrics of a run (in the run directory), one row per step: `step,lr,loss,grad_norm,val_loss,steps_per_s`.
+pub const METRICS: &str = "metrics.csv";
+
+/// Trains (or resumes, if `out` holds a checkpoint and `resume`) a decoder on `data`; calls
+/// `log` after every step. Stops with [`Error::NonFinite`] on a NaN/Inf loss, keeping the last
+/// checkpoint.
+pub fn train_decoder(
+    data: &DecoderData,
+    cfg: DecoderConfig,
+    opts: TrainOptions,
+    device: Device,
+    out: &Path,
+    resume: bool,
+    log: &mut dyn FnMut(&StepLog),
+) -> Result<TrainReport> {
+    let started = Instant::now();
+    let mut tr = DecoderTrainer::new(cfg, opts.clone(), device)?;
+    let ckpt = out.join(CHECKPOINT_DIR);
+    if resume && ckpt.join("train.json").exists() {
+        tr.resume(&ckpt)?;
+    }
+    let resumed_from = tr.step;
+    let order = Order {
+        batch_size: opts.batch,
+        seed: Some(opts.seed),
+        rank: 0,
+        world_size: 1,
+        drop_last: true,
+    };
+    let n = data.train.len();
+    let per_epoch = (n / opts.batch.max(1)).max(1) as u64;
+    let (mut epoch, mut ids) = (u64::MAX, Vec::new());
+    let mut batch = Batch::default();
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(out.join(METRICS))
+        .map_err(|e| Error::io(&out.join(METRICS), e))?;
+    if resumed_from == 0 {
+        metrics.set_len(0).ok();
+        writeln!(metrics, "step,lr,loss,grad_norm,val_loss,steps_per_s").ok();
+    }
+    let (mut last_loss, mut last_val) = (f64::NAN, None);
+    while tr.step < opts.steps {
+        let e = tr.step / per_epoch;
+        if e != epoch {
+            epoch = e;
+            ids = order.epoch(n, e);
+            if ids.len() < opts.batch {
+                ids = (0..opts.batch).map(|i| ids[i % ids.len().max(1)]).collect();
+            }
+        }
+        let k = (tr.step % per_epoch) as usize * opts.batch;
+        let chunk = &ids[k.min(ids.len() - opts.batch)..][..opts.batch];
+        data.train.fill_batch(chunk, &mut batch);
+        let (loss, grad_norm, lr) = tr.train_step(&batch, &data.normalizer);
+        if !loss.is_finite() {
+            return Err(Error::NonFinite {
+                step: tr.step + 1,
+                loss,
+                checkpoint: ckpt.clone(),
+            });
+        }
+        last_loss = loss;
+        let val_loss = match data.val {
+            Some(v)
+                if opts.val_every > 0
+                    && (tr.step % opts.val_every == 0 || tr.step == opts.steps) =>
+            {
+                Some(tr.val_loss(v, &data.normalizer, opts.val_batches))
+            }
+            _ => None,
+        };
+        if val_loss.is_some() {
+            last_val = val_loss;
+        }
+        let sl = StepLog {
+            step: tr.step,
+            total: opts.steps,
+            lr,
+            loss,
+            grad_norm,
+            val_loss,
+            steps_per_s: (tr.step - resumed_from) as f64 / started.elapsed().as_secs_f64(),
+        };
+        writeln!(
+            metrics,
+            "{},{:.6e},{:.6},{:.4},{},{:.3}",
+            sl.step,
+            sl.lr,
+            sl.loss,
+            sl.grad_norm,
+            sl.val_loss.map(|v| format!("{v:.6}")).unwrap_or_default(),
+            sl.steps_per_s
+        )
+        .ok();
+        log(&sl);
+        if tr.step % opts.ckpt_every.max(1) == 0 || tr.step == opts.steps {
+            metrics.flush().ok();
+            tr.save(&ckpt, data)?;
+        }
+    }
+    Ok(TrainReport {
+        step: tr.step,
+        resumed_from,
+        last_loss,
+        last_val_loss: last_val,
+        seconds: started.elapsed().as_secs_f64(),
+        out: out.to_path_buf(),
+    })
+}
+
+/// A [`crate::policy::Policy`] from a trainer's EMA weights (what a checkpoint would load).
+pub fn policy_of(tr: &DecoderTrainer, data: &DecoderData) -> crate::policy::Policy {
+    let vs = nn::VarStore::new(tr.device);
+    let decoder = Decoder::new(&(vs.root() / "decoder"), tr.decoder.config().clone());
+    tr.ema.copy_to(&vs);
+    crate::policy::Policy::from_parts(tr.config(data), vs, decoder)
+}

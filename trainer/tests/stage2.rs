@@ -1,0 +1,317 @@
+//! Stage 2 on a real store and a real cache: the loss falls, checkpoints load back to identical
+//! predictions, resume is exact, bad settings and NaN losses stop with a message.
+
+use std::path::Path;
+
+use ptpdata_cache_store::{
+    build, cached_sampler, open_encoder, Access, BuildOptions, CacheEntry, EncoderSpec,
+};
+use ptpdata_sampler::{Sampler, Selection, WindowSpec};
+use ptpdata_schemas::*;
+use ptpdata_trainer::diffusion::SamplerKind;
+use ptpdata_trainer::policy::{Normalizer, Policy, SampleOptions};
+use ptpdata_trainer::ptp::Ptp;
+use ptpdata_trainer::tch::{self, Device};
+use ptpdata_trainer::train::{policy_of, train_decoder, DecoderData, DecoderTrainer, TrainOptions};
+use ptpdata_trainer::transformer::DecoderConfig;
+use ptpdata_trainer::Error;
+
+/// Episodes whose 2-d action is a smooth function of a 3-d state (learnable), 40 frames each.
+fn store(dir: &Path) -> Store {
+    let f = vec![
+        Feature {
+            name: "obs.state".into(),
+            dtype: DType::Float32,
+            shape: vec![3],
+            kind: FeatureKind::State,
+        },
+        Feature {
+            name: "actions".into(),
+            dtype: DType::Float32,
+            shape: vec![2],
+            kind: FeatureKind::Action,
+        },
+    ];
+    let w = StoreWriter::create(
+        dir,
+        f.clone(),
+        WriteMode::CreateNew,
+        WriterOptions::default(),
+    )
+    .unwrap();
+    let mut pw = w.part_writer(0).unwrap();
+    let mut stats = StatsBuilder::new(&f);
+    for e in 0..12usize {
+        let len = 40;
+        let phase = e as f32 * 0.7;
+        let mut s = Vec::new();
+        let mut a = Vec::new();
+        for t in 0..len {
+            let x = t as f32 / len as f32;
+            s.extend([x, (phase + x * 3.0).sin(), phase.cos()]);
+            a.extend([(phase + x * 3.0).cos(), x * 2.0 - 1.0]);
+        }
+        let data = EpisodeData {
+            len,
+            columns: vec![Values::Float32(s), Values::Float32(a)],
+            timestamps: None,
+        };
+        stats.add_episode(e as u64, &data);
+        pw.write_episode(
+            EpisodeInfo {
+                episode_index: e as u64,
+                source_name: format!("demo_{e}"),
+                splits: vec![],
+                metadata: "{}".into(),
+            },
+            data,
+        )
+        .unwrap();
+    }
+    w.commit(vec![pw.finish(stats).unwrap()], DatasetMeta::default())
+        .unwrap();
+    Store::open(dir).unwrap()
+}
+
+/// libtorch's random generator is process-global: tests that seed it must not interleave.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+struct Fixture {
+    _lock: std::sync::MutexGuard<'static, ()>,
+    _tmp: tempfile::TempDir,
+    store: Store,
+    entry: CacheEntry,
+}
+
+fn fixture() -> Fixture {
+    let lock = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let store = store(&tmp.path().join("store"));
+    let spec = EncoderSpec {
+        append: vec!["obs.state".into()],
+        ..EncoderSpec::default()
+    };
+    let mut id = open_encoder("identity", Some(spec), Device::Cpu, &[]).unwrap();
+    let r = build(&store, id.as_mut(), &BuildOptions::default(), &mut |_| {}).unwrap();
+    let entry = CacheEntry::open(&store, &r.key).unwrap();
+    Fixture {
+        _lock: lock,
+        _tmp: tmp,
+        store,
+        entry,
+    }
+}
+
+const SPEC: WindowSpec = WindowSpec {
+    n_obs: 4,
+    horizon: 8,
+    subsample: 1,
+    pad_before: 3,
+    pad_after: 4,
+};
+
+fn sampler(f: &Fixture, sel: Selection) -> Sampler {
+    cached_sampler(&f.store, &f.entry, SPEC, "actions", &sel, Access::Mmap).unwrap()
+}
+
+fn normalizer(store: &Store) -> Normalizer {
+    let st = store.stats().unwrap();
+    let a = &st.features["actions"];
+    Normalizer::from_min_max(&a.min, &a.max)
+}
+
+fn cfg() -> DecoderConfig {
+    DecoderConfig {
+        layers: 2,
+        heads: 2,
+        width: 32,
+        dropout: 0.0,
+        ..DecoderConfig::paper(2, 3, SPEC.n_obs, SPEC.horizon)
+    }
+}
+
+fn opts(steps: u64) -> TrainOptions {
+    TrainOptions {
+        batch: 16,
+        steps,
+        lr: 3e-3,
+        warmup: 5,
+        val_every: 10,
+        val_batches: 2,
+        ckpt_every: 10,
+        ..TrainOptions::default()
+    }
+}
+
+fn data<'a>(f: &Fixture, train: &'a Sampler, val: Option<&'a Sampler>) -> DecoderData<'a> {
+    DecoderData {
+        train,
+        val,
+        normalizer: normalizer(&f.store),
+        action_key: "actions".into(),
+        cache_key: Some(f.entry.manifest.key.clone()),
+        store_content_hash: f.store.manifest().content_hash.clone(),
+    }
+}
+
+#[test]
+fn loss_falls_and_checkpoint_reloads_to_identical_predictions() {
+    let f = fixture();
+    let train = sampler(
+        &f,
+        Selection::Train {
+            val_ratio: 0.2,
+            seed: 1,
+        },
+    );
+    let val = sampler(
+        &f,
+        Selection::Val {
+            val_ratio: 0.2,
+            seed: 1,
+        },
+    );
+    let d = data(&f, &train, Some(&val));
+    let out = f.store.root().join("run");
+    let mut losses = Vec::new();
+    let r = train_decoder(&d, cfg(), opts(120), Device::Cpu, &out, false, &mut |s| {
+        losses.push(s.loss)
+    })
+    .unwrap();
+    assert_eq!(r.step, 120);
+    let first: f64 = losses[..10].iter().sum::<f64>() / 10.0;
+    let last: f64 = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    assert!(last < 0.6 * first, "loss {first} -> {last}");
+    assert!(r.last_val_loss.is_some_and(|v| v.is_finite()));
+    let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 121, "header + one row per step");
+
+    // the saved checkpoint predicts exactly what the in-memory EMA weights predict
+    let mut tr = DecoderTrainer::new(cfg(), opts(120), Device::Cpu).unwrap();
+    tr.resume(&out.join("checkpoint")).unwrap();
+    let live = policy_of(&tr, &d);
+    let loaded = Policy::load(&out, Device::Cpu).unwrap();
+    let obs: Vec<f32> = (0..SPEC.n_obs * 3)
+        .map(|i| (i as f32 * 0.1).sin())
+        .collect();
+    let a = live.sample(&obs, 3, 10, SamplerKind::Ddim, 5).unwrap();
+    let b = loaded.sample(&obs, 3, 10, SamplerKind::Ddim, 5).unwrap();
+    assert_eq!(a, b);
+    let so = SampleOptions {
+        samples: 4,
+        action_steps: 2,
+        steps: 10,
+        kind: SamplerKind::Ddpm,
+        seed: 9,
+    };
+    let p1 = loaded.predict(&obs, &[0.1, -0.2, 0.0, 0.3], &so).unwrap();
+    let p2 = loaded.predict(&obs, &[0.1, -0.2, 0.0, 0.3], &so).unwrap();
+    assert_eq!(p1.actions, p2.actions);
+    assert_eq!(p1.actions.len(), 2);
+    assert_eq!(p1.scores.len(), 4);
+    assert_eq!(
+        p1.scores[p1.chosen],
+        p1.scores.iter().cloned().fold(f32::MAX, f32::min)
+    );
+    let first = loaded.predict(&obs, &[], &so).unwrap();
+    assert_eq!(first.samples, 1, "no executed past yet: one sample");
+}
+
+#[test]
+fn resume_matches_an_uninterrupted_run() {
+    let f = fixture();
+    let train = sampler(&f, Selection::All);
+    let d = data(&f, &train, None);
+    let root = f.store.root().to_path_buf();
+    let straight = root.join("straight");
+    train_decoder(
+        &d,
+        cfg(),
+        opts(30),
+        Device::Cpu,
+        &straight,
+        false,
+        &mut |_| {},
+    )
+    .unwrap();
+    let split = root.join("split");
+    let crashed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        train_decoder(&d, cfg(), opts(30), Device::Cpu, &split, false, &mut |s| {
+            if s.step == 25 {
+                panic!("interrupted") // as a crash would, 5 steps after the step-20 checkpoint
+            }
+        })
+    }));
+    assert!(crashed.is_err());
+    let r = train_decoder(&d, cfg(), opts(30), Device::Cpu, &split, true, &mut |_| {}).unwrap();
+    assert_eq!(r.resumed_from, 20);
+    let load = |p: &Path, f: &str| -> Vec<(String, Vec<f32>)> {
+        let mut v: Vec<(String, Vec<f32>)> =
+            tch::Tensor::read_safetensors(p.join("checkpoint").join(f))
+                .unwrap()
+                .into_iter()
+                .map(|(n, t)| (n, Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()))
+                .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    for file in ["train.safetensors", "weights.safetensors"] {
+        assert_eq!(
+            load(&straight, file),
+            load(&split, file),
+            "{file} differs after resume"
+        );
+    }
+}
+
+#[test]
+fn bad_ptp_and_nan_loss_stop_with_a_message() {
+    let e = DecoderTrainer::new(
+        cfg(),
+        TrainOptions {
+            ptp: Ptp::Past(3),
+            ..opts(1)
+        },
+        Device::Cpu,
+    )
+    .err()
+    .unwrap();
+    assert!(e.to_string().contains("--ptp 3"), "{e}");
+
+    let f = fixture();
+    let train = sampler(&f, Selection::All);
+    let d = data(&f, &train, None);
+    let out = f.store.root().join("run");
+    train_decoder(&d, cfg(), opts(10), Device::Cpu, &out, false, &mut |_| {}).unwrap();
+    // continue with an absurd learning rate until the loss overflows
+    let e = train_decoder(
+        &d,
+        cfg(),
+        TrainOptions {
+            lr: 1e30,
+            warmup: 0,
+            grad_clip: 1e30,
+            ..opts(40)
+        },
+        Device::Cpu,
+        &out,
+        true,
+        &mut |_| {},
+    )
+    .unwrap_err();
+    match e {
+        Error::NonFinite { step, .. } => assert!(step > 10, "step {step}"),
+        other => panic!("{other}"),
+    }
+    assert!(e_message_names_step(&out));
+}
+
+/// The last good checkpoint is still the one from before the blow-up.
+fn e_message_names_step(out: &Path) -> bool {
+    let cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("checkpoint/config.json")).unwrap())
+            .unwrap();
+    let step = cfg["step"].as_u64().unwrap();
+    step >= 10 && Policy::load(out, Device::Cpu).is_ok()
+}
