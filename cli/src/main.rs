@@ -5,20 +5,12 @@
 //! Data goes to stdout (tables, or JSON with `--json`); progress and messages go to stderr.
 
 mod commands;
+mod plot;
 mod util;
 
 use clap::Parser;
 
 fn main() {
-    // Ingest allocates and frees episode-sized buffers (megabytes) in a loop. glibc would map
-    // and unmap each one, paying a page fault per 4 KiB every time; keeping freed memory in the
-    // heap makes the next episode reuse it. Peak memory is unchanged (it is bounded by the
-    // episodes in flight).
-    // SAFETY: mallopt only tunes the allocator; called before any other thread exists.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
-    }
     // MKL inside libtorch chooses GEMM kernels by buffer alignment unless asked for conditional
     // numerical reproducibility; exact training resume needs bit-identical results, which STRICT
     // gives at a small cost. It must be set before libtorch first runs.
@@ -26,6 +18,17 @@ fn main() {
         std::env::set_var("MKL_CBWR", "AUTO,STRICT");
     }
     let cli = commands::Cli::parse();
+    if cli.ingests() {
+        // Ingest allocates and frees episode-sized buffers (megabytes) in a loop. glibc would map
+        // and unmap each one, paying a page fault per 4 KiB every time; keeping freed memory in the
+        // heap makes the next episode reuse it. Peak memory is unchanged (it is bounded by the
+        // episodes in flight).
+        // SAFETY: mallopt only tunes the allocator; called before any other thread exists.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+        }
+    }
     let code = match cli.run() {
         Ok(code) => code,
         Err(e) => {

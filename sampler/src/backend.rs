@@ -224,3 +224,72 @@ impl Frames for StackedFrames {
         self.parts[p].gather(k, rows, out)
     }
 }
+
+/// Image features held in memory as `uint8` (a quarter of the bytes of `f32`), gathered as `f32`
+/// pixel values `0..=255` in the store's `[H, W, C]` layout. This is what an end-to-end policy
+/// (encoder in the loop) samples from — the baseline that the embedding cache replaces.
+pub struct ImageFrames {
+    dims: Vec<usize>,
+    data: Vec<Vec<u8>>,
+}
+
+impl ImageFrames {
+    /// Loads the named `uint8` image features of `store`.
+    pub fn load(store: &Store, names: &[String]) -> Result<Self> {
+        let mut idx = Vec::new();
+        let mut dims = Vec::new();
+        for n in names {
+            let (i, f) = store.feature(n).ok_or_else(|| Error::UnknownFeature {
+                name: n.clone(),
+                available: store
+                    .manifest()
+                    .features
+                    .iter()
+                    .map(|f| f.name.clone())
+                    .collect(),
+            })?;
+            if !f.is_image() || f.dtype != ptpdata_schemas::DType::Uint8 {
+                return Err(Error::NotLowDim {
+                    name: n.clone(),
+                    why: format!("{} {:?} is not a uint8 image", f.dtype, f.shape),
+                });
+            }
+            idx.push(i);
+            dims.push(f.elements());
+        }
+        let mut data: Vec<Vec<u8>> = vec![Vec::new(); names.len()];
+        let mut unique = idx.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        store.for_each_column_values(&unique, |fi, v| {
+            if let ptpdata_schemas::Values::Uint8(px) = v {
+                for (slot, &i) in idx.iter().enumerate() {
+                    if i == fi {
+                        data[slot].extend_from_slice(px);
+                    }
+                }
+            }
+        })?;
+        Ok(ImageFrames { dims, data })
+    }
+}
+
+impl Frames for ImageFrames {
+    fn columns(&self) -> usize {
+        self.dims.len()
+    }
+
+    fn dim(&self, c: usize) -> usize {
+        self.dims[c]
+    }
+
+    fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]) {
+        let d = self.dims[c];
+        for (dst, &r) in out.chunks_exact_mut(d).zip(rows) {
+            let r = r as usize * d;
+            for (o, &p) in dst.iter_mut().zip(&self.data[c][r..r + d]) {
+                *o = p as f32;
+            }
+        }
+    }
+}

@@ -28,7 +28,7 @@ use std::sync::Arc;
 use ptpdata_schemas::Store;
 use serde::Serialize;
 
-pub use backend::{Frames, InMemoryFrames, Precision, StackedFrames};
+pub use backend::{Frames, ImageFrames, InMemoryFrames, Precision, StackedFrames};
 pub use prefetch::Prefetch;
 pub use spec::{dp_index, frame_at, Window, WindowSpec};
 pub use stream::{EpisodeColumns, StreamStats, StreamingSampler};

@@ -44,6 +44,7 @@ fn demo_store(dir: &Path, episodes: usize) -> (PathBuf, PathBuf) {
         "--episodes".as_ref(),
         episodes.to_string().as_ref(),
         "--json".as_ref(),
+        "--no-train".as_ref(),
     ])
     .ok();
     let src = demo.join("demo.hdf5");

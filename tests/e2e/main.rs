@@ -8,4 +8,5 @@ mod cache;
 mod robomimic;
 mod sampler;
 mod store_ops;
+mod train;
 mod util;

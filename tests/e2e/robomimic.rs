@@ -109,6 +109,7 @@ fn many_parts_and_threads_give_the_same_store_contents() {
         demo_dir.as_os_str(),
         "--episodes".as_ref(),
         "6".as_ref(),
+        "--no-train".as_ref(),
     ])
     .ok();
     assert!(

@@ -205,6 +205,7 @@ fn kill_9_mid_ingest_leaves_no_store_and_a_rerun_completes() {
         "--episodes".as_ref(),
         "120".as_ref(),
         "--json".as_ref(),
+        "--no-train".as_ref(),
     ])
     .ok();
     let src = demo_dir.join("demo.hdf5");

@@ -78,6 +78,9 @@ pub struct PolicyConfig {
     pub store_content_hash: String,
     /// Optimisation steps done.
     pub step: u64,
+    /// The encoder of a policy trained with images in the loop (stage 1 / end-to-end).
+    #[serde(default)]
+    pub image: Option<crate::train::ImageModel>,
 }
 
 /// Weights (the EMA average) in a checkpoint directory.
@@ -154,6 +157,11 @@ impl Policy {
             })?;
         let mut vs = nn::VarStore::new(device);
         let decoder = Decoder::new(&(vs.root() / "decoder"), config.decoder.clone());
+        if let Some(im) = &config.image {
+            // present so that the weights file loads; inference from images goes through the
+            // exported encoder.pt and the cache
+            let _ = crate::models::ObsEncoder::new(&(vs.root() / "encoder"), im.encoder.clone());
+        }
         let wp = dir.join(WEIGHTS);
         vs.load(&wp).map_err(|e| Error::Checkpoint {
             path: wp,

@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::diffusion::Schedule;
+use crate::models::{EncoderConfig, ObsEncoder};
 use crate::optim::{cosine_lr, AdamW, Ema, Group};
 use crate::policy::{Normalizer, PolicyConfig, CONFIG, WEIGHTS};
 use crate::ptp::Ptp;
@@ -133,12 +134,51 @@ pub struct DecoderData<'a> {
     pub store_content_hash: String,
 }
 
-/// A decoder with its optimiser state, as trained.
+/// The image side of a model trained with its encoder in the loop (stage 1, or the end-to-end
+/// baseline): the sampler's observation columns are the cameras (`uint8` pixels as `f32`, the
+/// store's `[H, W, C]`) followed by the low-dim features.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ImageModel {
+    /// The encoder (its `image` is the crop `[C, h, w]`).
+    pub encoder: EncoderConfig,
+    /// `[H, W, C]` of the store's frames.
+    pub store_image: [usize; 3],
+    /// Camera features, in column order.
+    pub image_keys: Vec<String>,
+    /// Low-dim features, in column order after the cameras.
+    pub lowdim_keys: Vec<String>,
+    /// Their widths.
+    pub lowdim_dims: Vec<usize>,
+}
+
+/// Random crop at training time (one offset per frame, robomimic's `CropRandomizer`), centre
+/// crop at evaluation: `[N, C, H, W]` → `[N, C, h, w]`.
+fn crop(x: &Tensor, h: i64, w: i64, train: bool) -> Tensor {
+    let (n, _, hh, ww) = x.size4().expect("[N, C, H, W]");
+    if hh == h && ww == w {
+        return x.shallow_clone();
+    }
+    if !train {
+        return x.narrow(2, (hh - h) / 2, h).narrow(3, (ww - w) / 2, w);
+    }
+    let oy = Vec::<i64>::try_from(Tensor::randint(hh - h + 1, [n], (Kind::Int64, Device::Cpu)))
+        .unwrap_or_default();
+    let ox = Vec::<i64>::try_from(Tensor::randint(ww - w + 1, [n], (Kind::Int64, Device::Cpu)))
+        .unwrap_or_default();
+    let crops: Vec<Tensor> = (0..n as usize)
+        .map(|i| x.get(i as i64).narrow(1, oy[i], h).narrow(2, ox[i], w))
+        .collect();
+    Tensor::stack(&crops, 0)
+}
+
+/// A decoder (and, for image models, its encoder) with optimiser state, as trained.
 pub struct DecoderTrainer {
     /// Weights.
     pub vs: nn::VarStore,
     /// The model.
     pub decoder: Decoder,
+    /// The encoder of an image model.
+    pub encoder: Option<(ObsEncoder, ImageModel)>,
     opt: AdamW,
     ema: Ema,
     schedule: Schedule,
@@ -156,24 +196,59 @@ fn tensor(v: &[f32], shape: &[i64], device: Device) -> Tensor {
 impl DecoderTrainer {
     /// A fresh decoder of `cfg` (initialised from `opts.seed`).
     pub fn new(cfg: DecoderConfig, opts: TrainOptions, device: Device) -> Result<Self> {
+        Self::with_encoder(cfg, None, opts, device)
+    }
+
+    /// A fresh decoder, with an image encoder in the loop when `image` is given (the decoder's
+    /// `obs_dim` must then be the encoder's output width). The encoder's weight decay is 1e-6
+    /// (REFERENCE §2).
+    pub fn with_encoder(
+        cfg: DecoderConfig,
+        image: Option<ImageModel>,
+        opts: TrainOptions,
+        device: Device,
+    ) -> Result<Self> {
         let first_token = opts.ptp.first_token(cfg.n_obs).map_err(Error::Input)?;
+        if let Some(im) = &image {
+            if im.encoder.output_dim() != cfg.obs_dim {
+                return Err(Error::Input(format!(
+                    "the encoder makes {}-d embeddings, the decoder takes {}",
+                    im.encoder.output_dim(),
+                    cfg.obs_dim
+                )));
+            }
+        }
         tch::manual_seed(opts.seed as i64);
         let vs = nn::VarStore::new(device);
         let decoder = Decoder::new(&(vs.root() / "decoder"), cfg);
+        let encoder = image.map(|im| {
+            (
+                ObsEncoder::new(&(vs.root() / "encoder"), im.encoder.clone()),
+                im,
+            )
+        });
         let mut params: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
         params.sort_by(|a, b| a.0.cmp(&b.0));
-        let opt = AdamW::new(
-            vec![Group {
-                params,
-                weight_decay: opts.weight_decay,
-            }],
-            opts.betas,
-        );
+        let (enc, dec): (Vec<_>, Vec<_>) = params
+            .into_iter()
+            .partition(|(n, _)| n.starts_with("encoder."));
+        let mut groups = vec![Group {
+            params: dec,
+            weight_decay: opts.weight_decay,
+        }];
+        if !enc.is_empty() {
+            groups.push(Group {
+                params: enc,
+                weight_decay: 1e-6,
+            });
+        }
+        let opt = AdamW::new(groups, opts.betas);
         let ema = Ema::new(&vs, opts.ema_power, opts.ema_max);
         Ok(DecoderTrainer {
             schedule: Schedule::squaredcos_cap_v2(opts.diffusion_steps),
             vs,
             decoder,
+            encoder,
             opt,
             ema,
             opts,
@@ -183,14 +258,48 @@ impl DecoderTrainer {
         })
     }
 
+    /// The observation tokens `[B, n_obs, obs_dim]` of a batch: the cached embeddings, or the
+    /// encoder run on the cameras (cropped) and the low-dim features.
+    pub fn obs_tokens(&self, batch: &Batch, train: bool) -> Tensor {
+        let c = self.decoder.config();
+        let (b, to) = (batch.size as i64, c.n_obs as i64);
+        let Some((enc, im)) = &self.encoder else {
+            return tensor(&batch.obs[0], &[b, to, c.obs_dim as i64], self.device);
+        };
+        let [h, w, ch] = im.store_image.map(|v| v as i64);
+        let [_, ph, pw] = im.encoder.image.map(|v| v as i64);
+        let n = b * to;
+        let cams: Vec<Tensor> = (0..im.image_keys.len())
+            .map(|i| {
+                let x = tensor(&batch.obs[i], &[n, h, w, ch], self.device).permute([0, 3, 1, 2])
+                    / 255.0;
+                crop(&x, ph, pw, train)
+            })
+            .collect();
+        let low: Vec<Tensor> = im
+            .lowdim_dims
+            .iter()
+            .enumerate()
+            .map(|(j, &d)| {
+                tensor(
+                    &batch.obs[im.image_keys.len() + j],
+                    &[n, d as i64],
+                    self.device,
+                )
+            })
+            .collect();
+        let low = (!low.is_empty()).then(|| Tensor::cat(&low, 1));
+        enc.forward(&cams, low.as_ref()).view([b, to, -1])
+    }
+
     /// The PTP loss of one batch (normalised actions), in training or evaluation mode.
     pub fn loss(&self, batch: &Batch, normalizer: &Normalizer, train: bool) -> Tensor {
         let c = self.decoder.config();
-        let (b, h, to) = (batch.size as i64, c.horizon as i64, c.n_obs as i64);
+        let (b, h) = (batch.size as i64, c.horizon as i64);
         let mut acts = batch.actions.clone();
         normalizer.normalize(&mut acts);
         let x0 = tensor(&acts, &[b, h, c.action_dim as i64], self.device);
-        let obs = tensor(&batch.obs[0], &[b, to, c.obs_dim as i64], self.device);
+        let obs = self.obs_tokens(batch, train);
         let noise = Tensor::randn(x0.size(), (Kind::Float, self.device));
         let t = Tensor::randint(
             self.opts.diffusion_steps as i64,
@@ -255,7 +364,57 @@ impl DecoderTrainer {
             cache_key: data.cache_key.clone(),
             store_content_hash: data.store_content_hash.clone(),
             step: self.step,
+            image: self.encoder.as_ref().map(|(_, im)| im.clone()),
         }
+    }
+
+    /// Traces the EMA encoder of an image model into `dir/encoder.pt` with its input spec in
+    /// `dir/encoder.json`: what `ptpdata cache --encoder` reads.
+    fn export_encoder(&self, dir: &Path) -> Result<()> {
+        let Some((_, im)) = &self.encoder else {
+            return Ok(());
+        };
+        let evs = nn::VarStore::new(self.device);
+        let enc = ObsEncoder::new(&evs.root(), im.encoder.clone());
+        let shadow: std::collections::HashMap<&str, &Tensor> = self
+            .ema
+            .shadow
+            .iter()
+            .map(|(n, t)| (n.as_str(), t))
+            .collect();
+        tch::no_grad(|| {
+            for (name, mut v) in evs.variables() {
+                if let Some(src) = shadow.get(format!("encoder.{name}").as_str()) {
+                    v.copy_(src);
+                }
+            }
+        });
+        let ts = |e: tch::TchError| Error::Checkpoint {
+            path: dir.join("encoder.pt"),
+            why: e.to_string(),
+        };
+        enc.trace(&evs)
+            .map_err(ts)?
+            .save(dir.join("encoder.pt"))
+            .map_err(ts)?;
+        let [_, ch, cw] = im.encoder.image;
+        let spec = ptpdata_cache_store::EncoderSpec {
+            images: im
+                .image_keys
+                .iter()
+                .map(|k| ptpdata_cache_store::ImageInput {
+                    feature: k.clone(),
+                    resize: None,
+                    crop: Some([ch, cw]),
+                    mean: None,
+                    std: None,
+                })
+                .collect(),
+            lowdim: im.lowdim_keys.clone(),
+            append: vec![],
+            output_dim: Some(im.encoder.output_dim()),
+        };
+        write_json(&dir.join("encoder.json"), &spec)
     }
 
     /// Writes the checkpoint to `dir` atomically (a temp directory beside it, then a rename):
@@ -285,6 +444,7 @@ impl DecoderTrainer {
             &t.join("train.json"),
             &serde_json::json!({"options": self.opts, "step": self.step}),
         )?;
+        self.export_encoder(t)?;
         for f in ["train.safetensors", WEIGHTS, "optimizer.safetensors"] {
             std::fs::File::open(t.join(f))
                 .and_then(|f| f.sync_all())
@@ -355,8 +515,24 @@ pub fn train_decoder(
     resume: bool,
     log: &mut dyn FnMut(&StepLog),
 ) -> Result<TrainReport> {
+    train_model(data, cfg, None, opts, device, out, resume, log)
+}
+
+/// [`train_decoder`], with the image encoder in the loop when `image` is given (stage 1 and the
+/// end-to-end baseline; `data`'s sampler then serves cameras and low-dim columns).
+#[allow(clippy::too_many_arguments)]
+pub fn train_model(
+    data: &DecoderData,
+    cfg: DecoderConfig,
+    image: Option<ImageModel>,
+    opts: TrainOptions,
+    device: Device,
+    out: &Path,
+    resume: bool,
+    log: &mut dyn FnMut(&StepLog),
+) -> Result<TrainReport> {
     let started = Instant::now();
-    let mut tr = DecoderTrainer::new(cfg, opts.clone(), device)?;
+    let mut tr = DecoderTrainer::with_encoder(cfg, image, opts.clone(), device)?;
     let ckpt = out.join(CHECKPOINT_DIR);
     if resume && ckpt.join("train.json").exists() {
         tr.resume(&ckpt)?;

@@ -315,3 +315,141 @@ fn e_message_names_step(out: &Path) -> bool {
     let step = cfg["step"].as_u64().unwrap();
     step >= 10 && Policy::load(out, Device::Cpu).is_ok()
 }
+
+/// A store with one small camera whose brightness encodes the phase that the actions follow.
+fn image_store(dir: &Path) -> Store {
+    let (h, w) = (12usize, 12usize);
+    let f = vec![
+        Feature {
+            name: "obs.cam".into(),
+            dtype: DType::Uint8,
+            shape: vec![h, w, 3],
+            kind: FeatureKind::Image,
+        },
+        Feature {
+            name: "actions".into(),
+            dtype: DType::Float32,
+            shape: vec![2],
+            kind: FeatureKind::Action,
+        },
+    ];
+    let wr = StoreWriter::create(
+        dir,
+        f.clone(),
+        WriteMode::CreateNew,
+        WriterOptions::default(),
+    )
+    .unwrap();
+    let mut pw = wr.part_writer(0).unwrap();
+    let mut stats = StatsBuilder::new(&f);
+    for e in 0..8usize {
+        let len = 30;
+        let mut img = Vec::new();
+        let mut a = Vec::new();
+        for t in 0..len {
+            let x = t as f32 / len as f32;
+            let v = ((x + e as f32 * 0.1).fract() * 255.0) as u8;
+            img.extend(std::iter::repeat_n(v, h * w * 3));
+            a.extend([(x * 6.0 + e as f32).sin(), x]);
+        }
+        let data = EpisodeData {
+            len,
+            columns: vec![Values::Uint8(img), Values::Float32(a)],
+            timestamps: None,
+        };
+        stats.add_episode(e as u64, &data);
+        pw.write_episode(
+            EpisodeInfo {
+                episode_index: e as u64,
+                source_name: format!("demo_{e}"),
+                splits: vec![],
+                metadata: "{}".into(),
+            },
+            data,
+        )
+        .unwrap();
+    }
+    wr.commit(vec![pw.finish(stats).unwrap()], DatasetMeta::default())
+        .unwrap();
+    Store::open(dir).unwrap()
+}
+
+#[test]
+fn stage1_loss_falls_and_its_encoder_builds_a_cache() {
+    use ptpdata_sampler::{ImageFrames, InMemoryFrames, StackedFrames};
+    use ptpdata_trainer::models::{Backbone, EncoderConfig};
+    use ptpdata_trainer::train::{train_model, ImageModel};
+    let _lock = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let store = image_store(&tmp.path().join("store"));
+    let cams: std::sync::Arc<dyn ptpdata_sampler::Frames> =
+        std::sync::Arc::new(ImageFrames::load(&store, &["obs.cam".into()]).unwrap());
+    let act: std::sync::Arc<dyn ptpdata_sampler::Frames> =
+        std::sync::Arc::new(InMemoryFrames::load(&store, &["actions".into()]).unwrap());
+    let frames = std::sync::Arc::new(StackedFrames::new(vec![cams, act]));
+    let spec = WindowSpec {
+        n_obs: 2,
+        horizon: 8,
+        subsample: 1,
+        pad_before: 1,
+        pad_after: 6,
+    };
+    let eps = ptpdata_sampler::select_episodes(&store, &Selection::All).unwrap();
+    let train = Sampler::new(spec, eps, frames, vec![0], 1).unwrap();
+    let encoder = EncoderConfig {
+        backbone: Backbone::SmallCnn,
+        cameras: 1,
+        image: [3, 10, 10],
+        keypoints: 4,
+        feature_dim: 8,
+        lowdim_dim: 0,
+    };
+    let image = ImageModel {
+        encoder: encoder.clone(),
+        store_image: [12, 12, 3],
+        image_keys: vec!["obs.cam".into()],
+        lowdim_keys: vec![],
+        lowdim_dims: vec![],
+    };
+    let d = DecoderData {
+        train: &train,
+        val: None,
+        normalizer: normalizer(&store),
+        action_key: "actions".into(),
+        cache_key: None,
+        store_content_hash: store.manifest().content_hash.clone(),
+    };
+    let cfg = DecoderConfig {
+        layers: 1,
+        heads: 2,
+        width: 32,
+        dropout: 0.0,
+        ..DecoderConfig::paper(2, encoder.output_dim(), spec.n_obs, spec.horizon)
+    };
+    let out = tmp.path().join("stage1");
+    let mut losses = Vec::new();
+    train_model(
+        &d,
+        cfg,
+        Some(image),
+        TrainOptions {
+            ptp: Ptp::None,
+            ..opts(80)
+        },
+        Device::Cpu,
+        &out,
+        false,
+        &mut |s| losses.push(s.loss),
+    )
+    .unwrap();
+    let first: f64 = losses[..10].iter().sum::<f64>() / 10.0;
+    let last: f64 = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    assert!(last < 0.7 * first, "stage-1 loss {first} -> {last}");
+    // the exported encoder is a TorchScript module with its spec: the cache store runs it
+    let pt = out.join("checkpoint/encoder.pt");
+    let mut enc = open_encoder(pt.to_str().unwrap(), None, Device::Cpu, &[]).unwrap();
+    let r = build(&store, enc.as_mut(), &BuildOptions::default(), &mut |_| {}).unwrap();
+    assert_eq!(r.embedding_dim, 8);
+    assert_eq!(r.frames, store.manifest().num_frames);
+}

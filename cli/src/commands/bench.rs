@@ -29,6 +29,9 @@ pub enum BenchCommand {
     /// encoder forward on the same batches, the ratio, bytes on disk, and sampler reads of the
     /// cache (mmap vs decoded shards).
     Cache(super::bench_cache::CacheBench),
+    /// Training step at history 16: the PTP decoder on cached embeddings vs the same decoder
+    /// with the ResNet-18 encoder in the loop, same windows; step time, peak RSS, ratios.
+    Train(super::bench_train::TrainBench),
 }
 
 impl BenchCommand {
@@ -37,6 +40,7 @@ impl BenchCommand {
             BenchCommand::Ingest(b) => b.run(),
             BenchCommand::Sampler(b) => b.run(SAMPLER_REFERENCE_PY),
             BenchCommand::Cache(b) => b.run(),
+            BenchCommand::Train(b) => b.run(),
         }
     }
 }

@@ -95,6 +95,60 @@ fn drop_page_cache(entry: &CacheEntry) {
     }
 }
 
+/// The generated store of the cache and train benchmarks: `frames` frames of two 84x84 cameras
+/// and low-dim observations (robomimic layout, 100-frame demos), in `dir/store` (reused).
+pub(crate) fn bench_store(dir: &std::path::Path, frames: usize) -> anyhow::Result<Store> {
+    let store_dir = dir.join("store");
+    if let Ok(s) = Store::open(&store_dir) {
+        if s.manifest().num_frames as usize == frames {
+            return Ok(s);
+        }
+    }
+    std::fs::create_dir_all(dir)?;
+    let len = 100;
+    let episodes = frames.div_ceil(len);
+    let spec = SynthSpec {
+        episodes,
+        min_len: len,
+        max_len: len,
+        ..SynthSpec::default()
+    };
+    let src = dir.join("source.hdf5");
+    eprintln!(
+        "generating {} ({episodes} demos x {len} frames, two 84x84 cameras) …",
+        src.display()
+    );
+    write_robomimic(&src, &spec).with_context(|| format!("cannot write {}", src.display()))?;
+    let opts = IngestOptions {
+        mode: WriteMode::Overwrite,
+        ..IngestOptions::default()
+    };
+    ptpdata_ingest::ingest(&src, &store_dir, &opts, &ptpdata_ingest::NoProgress)?;
+    let _ = std::fs::remove_file(&src);
+    Ok(Store::open(&store_dir)?)
+}
+
+/// The paper's encoder inputs: both cameras centre-cropped to 76x76, and the 9 low-dim values
+/// either passed to the module (`lowdim_input`) or appended after its output.
+pub(crate) fn paper_spec(output_dim: Option<usize>, lowdim_input: bool) -> EncoderSpec {
+    let low: Vec<String> = LOWDIM.iter().map(|s| s.to_string()).collect();
+    EncoderSpec {
+        images: CAMS
+            .iter()
+            .map(|c| ImageInput {
+                feature: c.to_string(),
+                resize: None,
+                crop: Some([76, 76]),
+                mean: None,
+                std: None,
+            })
+            .collect(),
+        lowdim: if lowdim_input { low.clone() } else { vec![] },
+        append: if lowdim_input { vec![] } else { low },
+        output_dim,
+    }
+}
+
 impl CacheBench {
     fn sampler_reads(
         &self,
@@ -134,45 +188,13 @@ impl CacheBench {
         Ok(out)
     }
 
-    fn store(&self) -> anyhow::Result<Store> {
-        let dir = self.dir.join("store");
-        if let Ok(s) = Store::open(&dir) {
-            if s.manifest().num_frames as usize == self.frames {
-                return Ok(s);
-            }
-        }
-        std::fs::create_dir_all(&self.dir)?;
-        let len = 100;
-        let episodes = self.frames.div_ceil(len);
-        let mut spec = SynthSpec {
-            episodes,
-            min_len: len,
-            max_len: len,
-            ..SynthSpec::default()
-        };
-        spec.numbers = None;
-        let src = self.dir.join("source.hdf5");
-        eprintln!(
-            "generating {} ({episodes} demos x {len} frames, two 84x84 cameras) …",
-            src.display()
-        );
-        write_robomimic(&src, &spec).with_context(|| format!("cannot write {}", src.display()))?;
-        let opts = IngestOptions {
-            mode: WriteMode::Overwrite,
-            ..IngestOptions::default()
-        };
-        ptpdata_ingest::ingest(&src, &dir, &opts, &ptpdata_ingest::NoProgress)?;
-        let _ = std::fs::remove_file(&src);
-        Ok(Store::open(&dir)?)
-    }
-
     pub fn run(&self) -> anyhow::Result<i32> {
         let threads = self
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
         tch::set_num_threads(threads as i32);
         tch::set_num_interop_threads(1);
-        let store = self.store()?;
+        let store = bench_store(&self.dir, self.frames)?;
         let frames = store.manifest().num_frames;
 
         // the paper's encoder: per camera a ResNet-18 (GroupNorm, spatial softmax) on 76x76
@@ -188,21 +210,7 @@ impl CacheBench {
             .dir
             .join(format!("encoder-{:?}.pt", self.backbone).to_lowercase());
         enc.trace(&vs)?.save(&ckpt)?;
-        let spec = EncoderSpec {
-            images: CAMS
-                .iter()
-                .map(|c| ImageInput {
-                    feature: c.to_string(),
-                    resize: None,
-                    crop: Some([76, 76]),
-                    mean: None,
-                    std: None,
-                })
-                .collect(),
-            lowdim: vec![],
-            append: LOWDIM.iter().map(|s| s.to_string()).collect(),
-            output_dim: Some(128),
-        };
+        let spec = paper_spec(Some(128), false);
 
         // 1. the full build, from an empty cache
         let _ = std::fs::remove_dir_all(store.root().join("cache"));

@@ -3,12 +3,15 @@
 mod bench;
 mod bench_cache;
 mod bench_sampler;
+mod bench_train;
 mod cache;
 mod demo;
 mod info;
 mod ingest;
+mod predict;
 mod sample;
 mod stats;
+mod train;
 mod validate;
 
 use clap::{Parser, Subcommand};
@@ -61,6 +64,15 @@ enum Command {
     ///
     /// Example: ptpdata cache --encoder enc.pt stores/square
     Cache(cache::Args),
+    /// Train policies: stage 1 (encoder), stage 2 (PTP decoder on a cache), end-to-end baseline.
+    ///
+    /// Example: ptpdata train decoder stores/square --cache 3fa4 --out runs/ptp
+    #[command(subcommand)]
+    Train(train::TrainCommand),
+    /// Self-verified inference of a stage-2 policy at one step of a recorded episode.
+    ///
+    /// Example: ptpdata predict runs/ptp --store stores/square --episode 3 --t 40 --samples 8
+    Predict(predict::Args),
     /// Benchmarks that print ptpdata's numbers next to a reference, with the ratio.
     ///
     /// Example: ptpdata bench ingest
@@ -69,6 +81,15 @@ enum Command {
 }
 
 impl Cli {
+    /// Whether the command ingests (and benefits from a heap that keeps freed episode buffers;
+    /// training commands do not: libtorch's large tensors would then stay resident).
+    pub fn ingests(&self) -> bool {
+        matches!(
+            self.command,
+            Command::Ingest(_) | Command::Demo(_) | Command::Bench(bench::BenchCommand::Ingest(_))
+        )
+    }
+
     /// Runs the chosen subcommand and returns the exit code.
     pub fn run(self) -> anyhow::Result<i32> {
         match self.command {
@@ -79,6 +100,8 @@ impl Cli {
             Command::Sample(a) => a.run(),
             Command::Demo(a) => a.run(),
             Command::Cache(a) => a.run(&[]),
+            Command::Train(t) => t.run(),
+            Command::Predict(a) => a.run(),
             Command::Bench(b) => b.run(),
         }
     }

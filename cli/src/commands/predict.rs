@@ -1,0 +1,168 @@
+//! `ptpdata predict RUN --store STORE --episode E --t T`: self-verified inference at one step of a
+//! recorded episode — the observation history from the policy's cache, the executed past from
+//! the store's actions — next to the action that was really taken.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use ptpdata_cache_store::{cached_sampler, Access, CacheEntry};
+use ptpdata_sampler::{Batch, Selection, WindowSpec};
+use ptpdata_schemas::Store;
+use ptpdata_trainer::diffusion::SamplerKind;
+use ptpdata_trainer::policy::{Policy, Prediction, SampleOptions};
+use serde::Serialize;
+
+use crate::util::print_json;
+
+/// Arguments of `ptpdata predict`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Run directory (or its checkpoint/) of `ptpdata train decoder`.
+    pub run: PathBuf,
+    /// The store the policy's cache belongs to.
+    #[arg(long)]
+    pub store: PathBuf,
+    /// Episode index.
+    #[arg(long, default_value_t = 0)]
+    pub episode: u64,
+    /// Step inside the episode.
+    #[arg(long, default_value_t = 20)]
+    pub t: i64,
+    /// Samples drawn in one batch once the executed past is known.
+    #[arg(long, default_value_t = 8)]
+    pub samples: usize,
+    /// Actions returned.
+    #[arg(long, default_value_t = 1)]
+    pub action_steps: usize,
+    /// Denoising steps.
+    #[arg(long, default_value_t = 100)]
+    pub steps: usize,
+    /// ddpm or ddim.
+    #[arg(long, default_value = "ddpm")]
+    pub sampler: SamplerKind,
+    /// Seed of the noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Machine-readable output.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+struct Out {
+    episode: u64,
+    t: i64,
+    #[serde(flatten)]
+    prediction: Prediction,
+    /// What the demonstration did at those steps.
+    recorded: Vec<Vec<f32>>,
+}
+
+impl Args {
+    pub fn run(&self) -> anyhow::Result<i32> {
+        ptpdata_trainer::tch::set_num_threads(
+            std::thread::available_parallelism().map_or(1, |n| n.get()) as i32,
+        );
+        let policy = Policy::load(&self.run, ptpdata_trainer::tch::Device::Cpu)?;
+        let c = &policy.config;
+        let key = c.cache_key.as_deref().context(
+            "this policy was trained with its encoder in the loop; predict runs stage-2 policies (train decoder)",
+        )?;
+        let store = Store::open(&self.store)?;
+        let entry = CacheEntry::open(&store, key)?;
+        let d = &c.decoder;
+        let spec = WindowSpec {
+            n_obs: d.n_obs,
+            horizon: d.horizon,
+            subsample: 1,
+            pad_before: d.n_obs - 1,
+            pad_after: d.horizon.saturating_sub(d.n_obs),
+        };
+        let sampler = cached_sampler(
+            &store,
+            &entry,
+            spec,
+            &c.action_key,
+            &Selection::All,
+            Access::Mmap,
+        )?;
+        let w = (0..sampler.len())
+            .find(|&i| {
+                let info = sampler.window_info(i);
+                info.episode_index == self.episode && info.t == self.t
+            })
+            .with_context(|| {
+                format!(
+                    "no window at episode {} step {} (steps run from 0 to the episode length - {})",
+                    self.episode,
+                    self.t,
+                    spec.pad_after_clamped().min(d.horizon) + 1
+                )
+            })?;
+        let mut b = Batch::default();
+        sampler.fill_batch(&[w], &mut b);
+        let info = sampler.window_info(w);
+        let ad = d.action_dim;
+        // the executed past: the recorded actions before t that lie inside the episode
+        let past_tokens = (0..d.n_obs - 1).filter(|&i| !info.action_is_pad[i]).count();
+        let first = d.n_obs - 1 - past_tokens;
+        let past = &b.actions[first * ad..(d.n_obs - 1) * ad];
+        let prediction = policy.predict(
+            &b.obs[0],
+            past,
+            &SampleOptions {
+                samples: self.samples,
+                action_steps: self.action_steps,
+                steps: self.steps,
+                kind: self.sampler,
+                seed: self.seed,
+            },
+        )?;
+        let from = d.n_obs - 1;
+        let recorded: Vec<Vec<f32>> = (from..from + prediction.actions.len())
+            .map(|i| b.actions[i * ad..(i + 1) * ad].to_vec())
+            .collect();
+        let out = Out {
+            episode: self.episode,
+            t: self.t,
+            prediction,
+            recorded,
+        };
+        if self.json {
+            print_json(&out)?;
+        } else {
+            println!(
+                "episode {} t {}: {} samples, chose {} (verification MSE {:.4}; all: {})",
+                out.episode,
+                out.t,
+                out.prediction.samples,
+                out.prediction.chosen,
+                out.prediction
+                    .scores
+                    .get(out.prediction.chosen)
+                    .copied()
+                    .unwrap_or(0.0),
+                out.prediction
+                    .scores
+                    .iter()
+                    .map(|s| format!("{s:.4}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            );
+            for (k, (a, r)) in out.prediction.actions.iter().zip(&out.recorded).enumerate() {
+                let f = |v: &[f32]| {
+                    v.iter()
+                        .map(|x| format!("{x:+.3}"))
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                };
+                println!(
+                    "  t+{k}: predicted [{}]\n        recorded  [{}]",
+                    f(a),
+                    f(r)
+                );
+            }
+        }
+        Ok(0)
+    }
+}

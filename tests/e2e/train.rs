@@ -1,0 +1,211 @@
+//! The training pipeline from the command line: stage 1 → cache → stage 2 → predict (the
+//! demo), a kill -9 mid-training resumed to the same weights as an uninterrupted run, bad input.
+
+use std::path::{Path, PathBuf};
+
+use crate::util::*;
+
+fn os(s: &str) -> &std::ffi::OsStr {
+    s.as_ref()
+}
+
+/// A 6-episode demo store with a stage-1 encoder's cache; returns (store, cache key).
+fn store_with_cache(d: &Path) -> (PathBuf, String) {
+    let demo = d.join("demo");
+    let o = ptpdata(&[
+        os("demo"),
+        os("--out"),
+        demo.as_os_str(),
+        os("--episodes"),
+        os("6"),
+        os("--encoder-steps"),
+        os("12"),
+        os("--decoder-steps"),
+        os("12"),
+    ])
+    .ok();
+    // the whole pipeline ran: a prediction with its verification scores
+    assert!(o.stdout.contains("8 samples, chose"), "{}", o.stdout);
+    let store = demo.join("store");
+    assert!(demo.join("runs/stage1/checkpoint/encoder.pt").is_file());
+    assert!(demo.join("runs/ptp/loss.png").is_file());
+    let l: serde_json::Value = serde_json::from_str(
+        &ptpdata(&[os("cache"), os("list"), store.as_os_str(), os("--json")])
+            .ok()
+            .stdout,
+    )
+    .unwrap();
+    let e = &l.as_array().unwrap()[0];
+    assert_eq!(
+        e["embedding_dim"],
+        2 * 64 + 9,
+        "the paper's 137-d embedding"
+    );
+    (store, e["key"].as_str().unwrap().to_string())
+}
+
+fn train_args<'a>(
+    store: &'a Path,
+    key: &'a str,
+    out: &'a Path,
+    extra: &[&'a str],
+) -> Vec<&'a std::ffi::OsStr> {
+    let mut a: Vec<&std::ffi::OsStr> = vec![
+        os("train"),
+        os("decoder"),
+        store.as_os_str(),
+        os("--cache"),
+        os(key),
+        os("--out"),
+        out.as_os_str(),
+        os("--n-obs"),
+        os("8"),
+        os("--horizon"),
+        os("16"),
+        os("--layers"),
+        os("1"),
+        os("--width"),
+        os("32"),
+        os("--batch"),
+        os("8"),
+        os("--threads"),
+        os("1"),
+        os("-q"),
+    ];
+    a.extend(extra.iter().map(|s| os(s)));
+    a
+}
+
+#[test]
+fn pipeline_resume_after_kill_and_bad_input() {
+    let d = tmp();
+    let (store, key) = store_with_cache(d.path());
+
+    // uninterrupted
+    let straight = d.path().join("straight");
+    ptpdata(&train_args(
+        &store,
+        &key,
+        &straight,
+        &["--steps", "300", "--ckpt-every", "10"],
+    ))
+    .ok();
+
+    // killed after a checkpoint, then resumed
+    let split = d.path().join("split");
+    let args = train_args(
+        &store,
+        &key,
+        &split,
+        &["--steps", "300", "--ckpt-every", "10"],
+    );
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
+        .args(&args)
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    let mut killed_at = None;
+    while t0.elapsed() < std::time::Duration::from_secs(60) {
+        if let Ok(b) = std::fs::read(split.join("checkpoint/config.json")) {
+            let step = serde_json::from_slice::<serde_json::Value>(&b)
+                .ok()
+                .and_then(|v| v["step"].as_u64());
+            if step.is_some_and(|s| (20..300).contains(&s)) {
+                child.kill().unwrap();
+                killed_at = step;
+                break;
+            }
+        }
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    let _ = child.wait();
+    assert!(
+        killed_at.is_some(),
+        "training finished before it could be killed"
+    );
+    let mut resume = args.clone();
+    resume.push(os("--resume"));
+    resume.push(os("--json"));
+    let r: serde_json::Value = serde_json::from_str(&ptpdata(&resume).ok().stdout).unwrap();
+    assert!(r["resumed_from"].as_u64().unwrap() >= 20, "{r}");
+    assert_eq!(r["step"], 300);
+    for f in [
+        "weights.safetensors",
+        "train.safetensors",
+        "optimizer.safetensors",
+    ] {
+        assert!(
+            std::fs::read(straight.join("checkpoint").join(f)).unwrap()
+                == std::fs::read(split.join("checkpoint").join(f)).unwrap(),
+            "{f}: the resumed run differs from the uninterrupted one"
+        );
+    }
+
+    // predict with the trained policy: N samples scored against the executed past
+    let p: serde_json::Value = serde_json::from_str(
+        &ptpdata(&[
+            os("predict"),
+            split.as_os_str(),
+            os("--store"),
+            store.as_os_str(),
+            os("--episode"),
+            os("2"),
+            os("--t"),
+            os("10"),
+            os("--samples"),
+            os("5"),
+            os("--steps"),
+            os("10"),
+            os("--json"),
+        ])
+        .ok()
+        .stdout,
+    )
+    .unwrap();
+    assert_eq!(p["scores"].as_array().unwrap().len(), 5);
+    assert_eq!(p["actions"].as_array().unwrap().len(), 1);
+    assert_eq!(
+        p["recorded"].as_array().unwrap()[0]
+            .as_array()
+            .unwrap()
+            .len(),
+        7
+    );
+
+    // bad input
+    let bad = d.path().join("bad");
+    let o = ptpdata(&train_args(
+        &store,
+        &key,
+        &bad,
+        &["--steps", "2", "--ptp", "7"],
+    ));
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("--ptp 7"), "{}", o.stderr);
+    let o = ptpdata(&train_args(&store, "ffffffff", &bad, &["--steps", "2"]));
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("no cache entry \"ffffffff\""),
+        "{}",
+        o.stderr
+    );
+    let mut wider = train_args(&store, &key, &split, &["--steps", "310", "--resume"]);
+    let w = wider.iter().position(|a| *a == "--width").unwrap();
+    wider[w + 1] = os("48");
+    let o = ptpdata(&wider);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("checkpoint"), "{}", o.stderr);
+    // the store changes: its old cache is stale and refused
+    let src = store.parent().unwrap().join("demo.hdf5");
+    ingest(&src, &store, &["--append"]).ok();
+    let o = ptpdata(&train_args(&store, &key, &bad, &["--steps", "2"]));
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("was built for store content"),
+        "{}",
+        o.stderr
+    );
+}
