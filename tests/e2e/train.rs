@@ -197,7 +197,62 @@ fn pipeline_resume_after_kill_and_bad_input() {
     wider[w + 1] = os("48");
     let o = ptpdata(&wider);
     assert_eq!(o.code, 2);
-    assert!(o.stderr.contains("checkpoint"), "{}", o.stderr);
+    assert!(
+        o.stderr.contains("cannot resume")
+            && o.stderr.contains("width 32")
+            && o.stderr.contains("width 48"),
+        "{}",
+        o.stderr
+    );
+    assert!(
+        !o.stderr.contains("frame #"),
+        "no libtorch backtrace: {}",
+        o.stderr
+    );
+    // the end-to-end baseline (encoder in the loop at n_obs 8) and caching a stage-1 run by its
+    // directory
+    let e2e = d.path().join("e2e");
+    let o = ptpdata(&[
+        os("train"),
+        os("policy"),
+        store.as_os_str(),
+        os("--end-to-end"),
+        os("--out"),
+        e2e.as_os_str(),
+        os("--n-obs"),
+        os("8"),
+        os("--horizon"),
+        os("16"),
+        os("--backbone"),
+        os("small-cnn"),
+        os("--steps"),
+        os("3"),
+        os("--batch"),
+        os("2"),
+        os("--layers"),
+        os("1"),
+        os("--width"),
+        os("32"),
+        os("--json"),
+    ])
+    .ok();
+    let r: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    assert_eq!(r["step"], 3);
+    assert!(e2e.join("checkpoint/encoder.pt").is_file());
+    let stage1 = store.parent().unwrap().join("runs/stage1");
+    let o = ptpdata(&[
+        os("cache"),
+        os("--encoder"),
+        stage1.as_os_str(),
+        store.as_os_str(),
+    ])
+    .ok();
+    assert!(
+        o.stderr.contains("cache hit"),
+        "the run directory is the same encoder: {}",
+        o.stderr
+    );
+
     // the store changes: its old cache is stale and refused
     let src = store.parent().unwrap().join("demo.hdf5");
     ingest(&src, &store, &["--append"]).ok();

@@ -10,6 +10,7 @@
 //! - [`optim`]: AdamW, cosine schedule with warm-up, clipping, EMA — all state as named tensors.
 //! - [`train`]: stage 2 — the decoder on cached embeddings, checkpoints and exact resume.
 //! - [`policy`]: a trained policy: sampling and self-verified inference.
+//! - [`stage1`]: the cache store's hook for stage-1 run directories.
 #![warn(missing_docs)]
 
 pub mod diffusion;
@@ -17,6 +18,7 @@ pub mod models;
 pub mod optim;
 pub mod policy;
 pub mod ptp;
+pub mod stage1;
 pub mod train;
 pub mod transformer;
 

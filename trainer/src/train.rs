@@ -456,7 +456,10 @@ impl DecoderTrainer {
 
     /// Restores weights, moments, EMA and step from a checkpoint written by [`Self::save`].
     pub fn resume(&mut self, dir: &Path) -> Result<()> {
-        let bad = |p: PathBuf, why: String| Error::Checkpoint { path: p, why };
+        let bad = |p: PathBuf, why: String| Error::Checkpoint {
+            path: p,
+            why: why.lines().next().unwrap_or_default().to_string(),
+        };
         let tp = dir.join("train.safetensors");
         self.vs
             .load(&tp)
@@ -532,8 +535,42 @@ pub fn train_model(
     log: &mut dyn FnMut(&StepLog),
 ) -> Result<TrainReport> {
     let started = Instant::now();
-    let mut tr = DecoderTrainer::with_encoder(cfg, image, opts.clone(), device)?;
     let ckpt = out.join(CHECKPOINT_DIR);
+    if resume && ckpt.join(CONFIG).exists() {
+        let p = ckpt.join(CONFIG);
+        let bytes = std::fs::read(&p).map_err(|e| Error::io(&p, e))?;
+        let old: PolicyConfig = serde_json::from_slice(&bytes).map_err(|e| Error::Checkpoint {
+            path: p.clone(),
+            why: e.to_string(),
+        })?;
+        let describe = |c: &DecoderConfig| {
+            format!(
+                "n_obs {} horizon {} obs_dim {} action_dim {} layers {} heads {} width {} dropout {}",
+                c.n_obs, c.horizon, c.obs_dim, c.action_dim, c.layers, c.heads, c.width, c.dropout
+            )
+        };
+        if old.decoder != cfg || old.image != image {
+            return Err(Error::Input(format!(
+                "cannot resume {}: it was trained with [{}]{}, this run asks for [{}]{} — resume \
+                 with the same model options and the same cache (an obs_dim change means another \
+                 encoder's embeddings)",
+                out.display(),
+                describe(&old.decoder),
+                if old.image.is_some() {
+                    " with an image encoder"
+                } else {
+                    ""
+                },
+                describe(&cfg),
+                if image.is_some() {
+                    " with an image encoder"
+                } else {
+                    ""
+                },
+            )));
+        }
+    }
+    let mut tr = DecoderTrainer::with_encoder(cfg, image, opts.clone(), device)?;
     if resume && ckpt.join("train.json").exists() {
         tr.resume(&ckpt)?;
     }

@@ -99,7 +99,7 @@ impl Cli {
             Command::Stats(a) => a.run(),
             Command::Sample(a) => a.run(),
             Command::Demo(a) => a.run(),
-            Command::Cache(a) => a.run(&[]),
+            Command::Cache(a) => a.run(&[&ptpdata_trainer::stage1::Stage1Loader]),
             Command::Train(t) => t.run(),
             Command::Predict(a) => a.run(),
             Command::Bench(b) => b.run(),
