@@ -17,6 +17,8 @@
 
 #[cfg(feature = "robomimic")]
 mod h5util;
+#[cfg(feature = "mcap")]
+pub mod mcap_read;
 pub mod source;
 #[cfg(feature = "robomimic")]
 pub mod source_robomimic;

@@ -5,6 +5,7 @@
 
 mod bad_input;
 mod cache;
+mod mcap;
 mod robomimic;
 mod sampler;
 mod store_ops;

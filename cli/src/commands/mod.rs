@@ -8,6 +8,7 @@ mod cache;
 mod demo;
 mod info;
 mod ingest;
+mod mcap;
 mod predict;
 mod sample;
 mod stats;
@@ -73,6 +74,11 @@ enum Command {
     ///
     /// Example: ptpdata predict runs/ptp --store stores/square --episode 3 --t 40 --samples 8
     Predict(predict::Args),
+    /// Inspect MCAP recordings: channels, schemas, counts, rates; the raw record stream.
+    ///
+    /// Example: ptpdata mcap info robot.mcap
+    #[command(subcommand)]
+    Mcap(mcap::McapCommand),
     /// Benchmarks that print ptpdata's numbers next to a reference, with the ratio.
     ///
     /// Example: ptpdata bench ingest
@@ -102,6 +108,7 @@ impl Cli {
             Command::Cache(a) => a.run(&[&ptpdata_trainer::stage1::Stage1Loader]),
             Command::Train(t) => t.run(),
             Command::Predict(a) => a.run(),
+            Command::Mcap(m) => m.run(),
             Command::Bench(b) => b.run(),
         }
     }

@@ -1,0 +1,98 @@
+//! `ptpdata mcap info|records FILE`: look inside MCAP recordings before mapping them to episodes.
+
+use std::path::PathBuf;
+
+use ptpdata_ingest::mcap_read;
+
+use crate::util::{human_bytes, print_json};
+
+/// `ptpdata mcap …`.
+#[derive(clap::Subcommand, Debug)]
+pub enum McapCommand {
+    /// Channels (topic, encoding, schema), message counts, time span and rates of a recording.
+    ///
+    /// Example: ptpdata mcap info robot.mcap
+    Info {
+        /// The MCAP file.
+        file: PathBuf,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The file's record stream as JSON (chunks unpacked, message indexes left out), in the form
+    /// of the MCAP conformance suite.
+    ///
+    /// Example: ptpdata mcap records robot.mcap | head
+    Records {
+        /// The MCAP file.
+        file: PathBuf,
+    },
+}
+
+impl McapCommand {
+    pub fn run(&self) -> anyhow::Result<i32> {
+        match self {
+            McapCommand::Info { file, json } => {
+                let i = mcap_read::info(file)?;
+                if *json {
+                    print_json(&i)?;
+                    return Ok(0);
+                }
+                let span = i.log_time.map(|(a, b)| (b - a) as f64 * 1e-9);
+                println!(
+                    "{}: {}, profile {:?}, library {:?}",
+                    i.file.display(),
+                    human_bytes(i.bytes),
+                    i.profile,
+                    i.library
+                );
+                println!(
+                    "{} messages over {}; {} chunks ({}); {} attachments, {} metadata",
+                    i.messages,
+                    span.map(|s| format!("{s:.3} s"))
+                        .unwrap_or_else(|| "no time".into()),
+                    i.chunks,
+                    if i.compressions.is_empty() {
+                        "-".to_string()
+                    } else {
+                        i.compressions
+                            .iter()
+                            .map(|c| if c.is_empty() { "none" } else { c.as_str() })
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    },
+                    i.attachments,
+                    i.metadata
+                );
+                println!(
+                    "{:>4}  {:<32} {:<10} {:<36} {:>9} {:>9}",
+                    "id", "topic", "encoding", "schema", "messages", "rate Hz"
+                );
+                for c in &i.channels {
+                    println!(
+                        "{:>4}  {:<32} {:<10} {:<36} {:>9} {:>9}",
+                        c.id,
+                        c.topic,
+                        c.message_encoding,
+                        match (&c.schema, &c.schema_encoding) {
+                            (Some(s), Some(e)) => format!("{s} ({e})"),
+                            _ => "-".into(),
+                        },
+                        c.messages,
+                        c.rate_hz
+                            .map(|r| format!("{r:.2}"))
+                            .unwrap_or_else(|| "-".into())
+                    );
+                }
+                Ok(0)
+            }
+            McapCommand::Records { file } => {
+                let bytes =
+                    std::fs::read(file).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+                let r = mcap_read::record_stream(file, &bytes)?;
+                print_json(&serde_json::json!({ "records": r }))?;
+                Ok(0)
+            }
+        }
+    }
+}

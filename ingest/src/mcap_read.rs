@@ -1,0 +1,307 @@
+//! Reading MCAP files at the record level (the `mcap` crate): the record stream as the MCAP
+//! conformance suite defines it, and `ptpdata mcap info` — channels, schemas, counts and rates.
+//!
+//! This is the foundation the MCAP source builds on (message decoding and topic alignment come
+//! on top). Everything here works from a linear scan with chunks unpacked, so files without a
+//! summary section (streamed recordings, crashed writers) are read the same way; damage is an
+//! error naming the file, never a panic.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use mcap::records::Record;
+use serde::Serialize;
+use serde_json::{json, Value};
+
+/// MCAP reading failed.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {why}", file.display())]
+pub struct McapError {
+    /// The file.
+    pub file: PathBuf,
+    /// What went wrong.
+    pub why: String,
+}
+
+fn err(file: &Path, e: impl std::fmt::Display) -> McapError {
+    McapError {
+        file: file.to_path_buf(),
+        why: format!("not a readable MCAP file: {e}"),
+    }
+}
+
+fn s<T: ToString>(v: T) -> Value {
+    Value::String(v.to_string())
+}
+
+fn bytes(b: &[u8]) -> Value {
+    Value::Array(b.iter().map(s).collect())
+}
+
+fn map<K: ToString, V: ToString>(m: &BTreeMap<K, V>) -> Value {
+    Value::Object(
+        m.iter()
+            .map(|(k, v)| (k.to_string(), s(v.to_string())))
+            .collect(),
+    )
+}
+
+fn rec(kind: &str, mut fields: Vec<(&str, Value)>) -> Value {
+    fields.sort_by(|a, b| a.0.cmp(b.0));
+    json!({
+        "type": kind,
+        "fields": fields.into_iter().map(|(k, v)| json!([k, v])).collect::<Vec<_>>(),
+    })
+}
+
+/// The record stream of an MCAP file in the conformance suite's form: every record in file
+/// order with chunks replaced by the records inside them and message indexes left out; each
+/// record `{"type", "fields": [[name, value], …]}` with fields sorted by name, integers as
+/// strings, byte fields as lists of strings, maps as objects.
+pub fn record_stream(file: &Path, buf: &[u8]) -> Result<Vec<Value>, McapError> {
+    let reader = mcap::read::ChunkFlattener::new(buf).map_err(|e| err(file, e))?;
+    let mut out = Vec::new();
+    for r in reader {
+        let r = r.map_err(|e| err(file, e))?;
+        let v = match r {
+            Record::Header(h) => rec(
+                "Header",
+                vec![("library", s(h.library)), ("profile", s(h.profile))],
+            ),
+            Record::Footer(f) => rec(
+                "Footer",
+                vec![
+                    ("summary_crc", s(f.summary_crc)),
+                    ("summary_offset_start", s(f.summary_offset_start)),
+                    ("summary_start", s(f.summary_start)),
+                ],
+            ),
+            Record::Schema { header, data } => rec(
+                "Schema",
+                vec![
+                    ("data", bytes(&data)),
+                    ("encoding", s(header.encoding)),
+                    ("id", s(header.id)),
+                    ("name", s(header.name)),
+                ],
+            ),
+            Record::Channel(c) => rec(
+                "Channel",
+                vec![
+                    ("id", s(c.id)),
+                    ("message_encoding", s(c.message_encoding)),
+                    ("metadata", map(&c.metadata)),
+                    ("schema_id", s(c.schema_id)),
+                    ("topic", s(c.topic)),
+                ],
+            ),
+            Record::Message { header, data } => rec(
+                "Message",
+                vec![
+                    ("channel_id", s(header.channel_id)),
+                    ("data", bytes(&data)),
+                    ("log_time", s(header.log_time)),
+                    ("publish_time", s(header.publish_time)),
+                    ("sequence", s(header.sequence)),
+                ],
+            ),
+            Record::Chunk { .. } | Record::MessageIndex(_) | Record::Unknown { .. } => continue,
+            Record::ChunkIndex(c) => rec(
+                "ChunkIndex",
+                vec![
+                    ("chunk_length", s(c.chunk_length)),
+                    ("chunk_start_offset", s(c.chunk_start_offset)),
+                    ("compressed_size", s(c.compressed_size)),
+                    ("compression", s(c.compression)),
+                    ("message_end_time", s(c.message_end_time)),
+                    ("message_index_length", s(c.message_index_length)),
+                    ("message_index_offsets", map(&c.message_index_offsets)),
+                    ("message_start_time", s(c.message_start_time)),
+                    ("uncompressed_size", s(c.uncompressed_size)),
+                ],
+            ),
+            Record::Attachment { header, data, .. } => rec(
+                "Attachment",
+                vec![
+                    ("create_time", s(header.create_time)),
+                    ("data", bytes(&data)),
+                    ("log_time", s(header.log_time)),
+                    ("media_type", s(header.media_type)),
+                    ("name", s(header.name)),
+                ],
+            ),
+            Record::AttachmentIndex(a) => rec(
+                "AttachmentIndex",
+                vec![
+                    ("create_time", s(a.create_time)),
+                    ("data_size", s(a.data_size)),
+                    ("length", s(a.length)),
+                    ("log_time", s(a.log_time)),
+                    ("media_type", s(a.media_type)),
+                    ("name", s(a.name)),
+                    ("offset", s(a.offset)),
+                ],
+            ),
+            Record::Statistics(st) => rec(
+                "Statistics",
+                vec![
+                    ("attachment_count", s(st.attachment_count)),
+                    ("channel_count", s(st.channel_count)),
+                    ("channel_message_counts", map(&st.channel_message_counts)),
+                    ("chunk_count", s(st.chunk_count)),
+                    ("message_count", s(st.message_count)),
+                    ("message_end_time", s(st.message_end_time)),
+                    ("message_start_time", s(st.message_start_time)),
+                    ("metadata_count", s(st.metadata_count)),
+                    ("schema_count", s(st.schema_count)),
+                ],
+            ),
+            Record::Metadata(m) => rec(
+                "Metadata",
+                vec![("metadata", map(&m.metadata)), ("name", s(m.name))],
+            ),
+            Record::MetadataIndex(m) => rec(
+                "MetadataIndex",
+                vec![
+                    ("length", s(m.length)),
+                    ("name", s(m.name)),
+                    ("offset", s(m.offset)),
+                ],
+            ),
+            Record::SummaryOffset(o) => rec(
+                "SummaryOffset",
+                vec![
+                    ("group_length", s(o.group_length)),
+                    ("group_opcode", s(o.group_opcode)),
+                    ("group_start", s(o.group_start)),
+                ],
+            ),
+            Record::DataEnd(d) => rec("DataEnd", vec![("data_section_crc", s(d.data_section_crc))]),
+        };
+        out.push(v);
+    }
+    Ok(out)
+}
+
+/// One channel of `ptpdata mcap info`.
+#[derive(Clone, Debug, Serialize)]
+pub struct ChannelInfo {
+    /// Channel id.
+    pub id: u16,
+    /// Topic.
+    pub topic: String,
+    /// Message encoding (`cdr`, `json`, `protobuf`, `ros1`, …).
+    pub message_encoding: String,
+    /// Schema name (`sensor_msgs/msg/JointState`, …), if any.
+    pub schema: Option<String>,
+    /// Schema encoding (`ros2msg`, `jsonschema`, `protobuf`, …), if any.
+    pub schema_encoding: Option<String>,
+    /// Messages on it.
+    pub messages: u64,
+    /// First and last log time (ns).
+    pub log_time: Option<(u64, u64)>,
+    /// Mean rate over its own span, Hz.
+    pub rate_hz: Option<f64>,
+}
+
+/// `ptpdata mcap info FILE`.
+#[derive(Clone, Debug, Serialize)]
+pub struct McapInfo {
+    /// The file.
+    pub file: PathBuf,
+    /// Its size.
+    pub bytes: u64,
+    /// Header profile (`ros2`, …).
+    pub profile: String,
+    /// Header library.
+    pub library: String,
+    /// All messages.
+    pub messages: u64,
+    /// First and last log time (ns).
+    pub log_time: Option<(u64, u64)>,
+    /// Chunks, and their compressions.
+    pub chunks: u64,
+    /// Compression names used by the chunks (empty string: none).
+    pub compressions: Vec<String>,
+    /// Channels by id.
+    pub channels: Vec<ChannelInfo>,
+    /// Attachments.
+    pub attachments: u64,
+    /// Metadata records.
+    pub metadata: u64,
+}
+
+/// Scans a file (linear read, chunks unpacked) and summarises it.
+pub fn info(file: &Path) -> Result<McapInfo, McapError> {
+    let buf = std::fs::read(file).map_err(|e| McapError {
+        file: file.to_path_buf(),
+        why: e.to_string(),
+    })?;
+    let mut out = McapInfo {
+        file: file.to_path_buf(),
+        bytes: buf.len() as u64,
+        profile: String::new(),
+        library: String::new(),
+        messages: 0,
+        log_time: None,
+        chunks: 0,
+        compressions: Vec::new(),
+        channels: Vec::new(),
+        attachments: 0,
+        metadata: 0,
+    };
+    let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
+    let mut channels: BTreeMap<u16, ChannelInfo> = BTreeMap::new();
+    // chunk headers come from the raw linear pass; messages from the flattened one
+    for r in mcap::read::LinearReader::new(&buf).map_err(|e| err(file, e))? {
+        if let Record::Chunk { header, .. } = r.map_err(|e| err(file, e))? {
+            out.chunks += 1;
+            if !out.compressions.contains(&header.compression) {
+                out.compressions.push(header.compression);
+            }
+        }
+    }
+    for r in mcap::read::ChunkFlattener::new(&buf).map_err(|e| err(file, e))? {
+        match r.map_err(|e| err(file, e))? {
+            Record::Header(h) => {
+                out.profile = h.profile;
+                out.library = h.library;
+            }
+            Record::Schema { header, .. } => {
+                schemas.insert(header.id, (header.name, header.encoding));
+            }
+            Record::Channel(c) => {
+                let sch = schemas.get(&c.schema_id).cloned();
+                channels.entry(c.id).or_insert(ChannelInfo {
+                    id: c.id,
+                    topic: c.topic,
+                    message_encoding: c.message_encoding,
+                    schema: sch.as_ref().map(|s| s.0.clone()),
+                    schema_encoding: sch.map(|s| s.1),
+                    messages: 0,
+                    log_time: None,
+                    rate_hz: None,
+                });
+            }
+            Record::Message { header, .. } => {
+                out.messages += 1;
+                let t = header.log_time;
+                out.log_time = Some(out.log_time.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
+                if let Some(c) = channels.get_mut(&header.channel_id) {
+                    c.messages += 1;
+                    c.log_time = Some(c.log_time.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
+                }
+            }
+            Record::Attachment { .. } => out.attachments += 1,
+            Record::Metadata(_) => out.metadata += 1,
+            _ => {}
+        }
+    }
+    for c in channels.values_mut() {
+        c.rate_hz = c.log_time.and_then(|(a, b)| {
+            (b > a && c.messages > 1).then(|| (c.messages - 1) as f64 / ((b - a) as f64 * 1e-9))
+        });
+    }
+    out.channels = channels.into_values().collect();
+    Ok(out)
+}
