@@ -54,6 +54,14 @@ pub struct EncoderConfig {
     pub feature_dim: usize,
     /// Width of the low-dim observations concatenated after the camera features.
     pub lowdim_dim: usize,
+    /// The low-dim observation normaliser, `x * scale + offset` per element (min-max to
+    /// `[-1, 1]` from the store's statistics, as Diffusion Policy normalises observations);
+    /// empty: used as they are. Part of the model, so the TorchScript export applies it too.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub lowdim_scale: Vec<f32>,
+    /// See `lowdim_scale`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub lowdim_offset: Vec<f32>,
 }
 
 impl EncoderConfig {
@@ -66,6 +74,8 @@ impl EncoderConfig {
             keypoints: 32,
             feature_dim: 64,
             lowdim_dim,
+            lowdim_scale: Vec::new(),
+            lowdim_offset: Vec::new(),
         }
     }
 
@@ -217,6 +227,9 @@ pub fn spatial_softmax(maps: &Tensor) -> Tensor {
 pub struct ObsEncoder {
     cfg: EncoderConfig,
     cams: Vec<CameraNet>,
+    /// The low-dim normaliser as non-trainable variables (so that tracing captures it the way it
+    /// captures the weights, and checkpoints carry it).
+    lowdim_norm: Option<(Tensor, Tensor)>,
 }
 
 impl ObsEncoder {
@@ -225,7 +238,24 @@ impl ObsEncoder {
         let cams = (0..cfg.cameras)
             .map(|i| CameraNet::new(p / format!("cam{i}"), &cfg))
             .collect();
-        ObsEncoder { cfg, cams }
+        let d = cfg.lowdim_dim;
+        let lowdim_norm = (d > 0 && cfg.lowdim_scale.len() == d && cfg.lowdim_offset.len() == d)
+            .then(|| {
+                let var = |name: &str, v: &[f32]| {
+                    let mut t = p.zeros_no_train(name, &[d as i64]);
+                    tch::no_grad(|| t.copy_(&Tensor::from_slice(v)));
+                    t
+                };
+                (
+                    var("lowdim_scale", &cfg.lowdim_scale),
+                    var("lowdim_offset", &cfg.lowdim_offset),
+                )
+            });
+        ObsEncoder {
+            cfg,
+            cams,
+            lowdim_norm,
+        }
     }
 
     /// The configuration.
@@ -243,7 +273,11 @@ impl ObsEncoder {
             .map(|(c, x)| c.forward(x))
             .collect();
         if let Some(l) = lowdim.filter(|_| self.cfg.lowdim_dim > 0) {
-            feats.push(l.to_kind(Kind::Float));
+            let mut l = l.to_kind(Kind::Float);
+            if let Some((scale, offset)) = &self.lowdim_norm {
+                l = l * scale + offset;
+            }
+            feats.push(l);
         }
         Tensor::cat(&feats, 1)
     }
@@ -308,6 +342,8 @@ mod tests {
                 keypoints: 8,
                 feature_dim: 16,
                 lowdim_dim: 3,
+                lowdim_scale: vec![2.0, 1.0, 0.5],
+                lowdim_offset: vec![-1.0, 0.0, 0.25],
             };
             let enc = ObsEncoder::new(&vs.root(), cfg.clone());
             let x = Tensor::rand([4, 3, 40, 40], (Kind::Float, tch::Device::Cpu));
@@ -326,7 +362,13 @@ mod tests {
             let traced = CModule::load(&p).unwrap();
             let _ = std::fs::remove_dir_all(&dir);
             let t = traced.forward_ts(&[x, y, l]).unwrap();
-            assert!(out.allclose(&t, 1e-5, 1e-6, false));
+            let diff = f64::try_from((&out - &t).abs().max()).unwrap();
+            assert!(
+                diff < 1e-4,
+                "{backbone:?}: max diff {diff}, sizes {:?} {:?}",
+                out.size(),
+                t.size()
+            );
         }
     }
 

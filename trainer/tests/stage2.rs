@@ -404,6 +404,8 @@ fn stage1_loss_falls_and_its_encoder_builds_a_cache() {
         keypoints: 4,
         feature_dim: 8,
         lowdim_dim: 0,
+        lowdim_scale: vec![],
+        lowdim_offset: vec![],
     };
     let image = ImageModel {
         encoder: encoder.clone(),

@@ -166,11 +166,8 @@ impl TrainBench {
                 self.time_steps(&mut tr, &s, &store)?
             }
             "end-to-end" => {
-                let (mut model, s) = super::train::image_sampler(&store, SPEC, self.backbone)?;
-                model.encoder = EncoderConfig {
-                    lowdim_dim: model.encoder.lowdim_dim,
-                    ..encoder_config(self.backbone)
-                };
+                // the same encoder as the cache's (2 cameras, 76x76, 64-d, + 9 low-dim)
+                let (model, s) = super::train::image_sampler(&store, SPEC, self.backbone)?;
                 let ad = s.dims().1;
                 let cfg = decoder_config(model.encoder.output_dim(), ad);
                 let mut tr =

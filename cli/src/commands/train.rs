@@ -403,6 +403,18 @@ pub fn image_model(
     let lowdim_dims: Vec<usize> = (0..lowdim_keys.len()).map(|i| low.dim(i)).collect();
     let frames: std::sync::Arc<dyn Frames> =
         std::sync::Arc::new(StackedFrames::new(vec![cams, std::sync::Arc::new(low)]));
+    // the low-dim observations are normalised to [-1, 1] from the store's statistics (DP)
+    let stats = store.stats()?;
+    let (mut lo, mut hi) = (Vec::new(), Vec::new());
+    for k in &lowdim_keys {
+        let f = stats
+            .features
+            .get(k)
+            .with_context(|| format!("stats.json has no {k:?}"))?;
+        lo.extend_from_slice(&f.min);
+        hi.extend_from_slice(&f.max);
+    }
+    let norm = ptpdata_trainer::policy::Normalizer::from_min_max(&lo, &hi);
     let encoder = EncoderConfig {
         backbone,
         cameras: image_keys.len(),
@@ -410,6 +422,8 @@ pub fn image_model(
         keypoints: 32,
         feature_dim,
         lowdim_dim: lowdim_dims.iter().sum(),
+        lowdim_scale: norm.scale,
+        lowdim_offset: norm.offset,
     };
     let obs_cols: Vec<usize> = (0..image_keys.len() + lowdim_keys.len()).collect();
     Ok((
