@@ -2,14 +2,15 @@
 # Installs everything ptpdata needs on a fresh Debian 12 machine. Safe to re-run: each step checks
 # first and does nothing when it is already done.
 #   - apt: libhdf5-dev (robomimic HDF5 through the system libhdf5), pkg-config, a C compiler
-#   - .venv/: the project-local Python with h5py, numpy and pyarrow (test oracles, bench reference)
+#   - .venv/: the project-local Python with h5py, numpy, pyarrow and the mcap writers (test oracles,
+#     fixtures, bench reference)
 #   - .cache/libtorch/: the CPU part of libtorch 2.11.0 (what tch 0.24 links against), unzipped from
 #     the PyPI torch wheel (headers + CPU libraries only, ~0.5 GB; no 4.7 GB Python install)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 APT_PACKAGES=(libhdf5-dev pkg-config build-essential python3-venv)
-PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1")
+PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap-ros2-support==0.6.0")
 
 missing=()
 for p in "${APT_PACKAGES[@]}"; do

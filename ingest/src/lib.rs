@@ -19,6 +19,7 @@
 mod h5util;
 #[cfg(feature = "mcap")]
 pub mod mcap_read;
+pub mod ros2msg;
 pub mod source;
 #[cfg(feature = "robomimic")]
 pub mod source_robomimic;

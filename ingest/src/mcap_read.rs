@@ -305,3 +305,88 @@ pub fn info(file: &Path) -> Result<McapInfo, McapError> {
     out.channels = channels.into_values().collect();
     Ok(out)
 }
+
+/// One decoded message.
+#[derive(Clone, Debug)]
+pub struct Decoded {
+    /// Topic.
+    pub topic: String,
+    /// Log time (ns).
+    pub log_time: u64,
+    /// Publish time (ns).
+    pub publish_time: u64,
+    /// The message.
+    pub value: crate::ros2msg::RosValue,
+}
+
+/// Decodes the messages of `topics` (all when empty) in file order, calling `f` on each until it
+/// returns false. Channels must be `cdr` with a `ros2msg` schema; any other encoding on a wanted
+/// topic is an error naming the topic.
+pub fn for_each_message(
+    file: &Path,
+    buf: &[u8],
+    topics: &[String],
+    f: &mut dyn FnMut(Decoded) -> bool,
+) -> Result<(), McapError> {
+    use crate::ros2msg::Schema;
+    let mut schemas: BTreeMap<u16, (String, String, Vec<u8>)> = BTreeMap::new();
+    let mut channels: BTreeMap<u16, Option<(String, std::sync::Arc<Schema>)>> = BTreeMap::new();
+    let bad = |why: String| McapError {
+        file: file.to_path_buf(),
+        why,
+    };
+    for r in mcap::read::ChunkFlattener::new(buf).map_err(|e| err(file, e))? {
+        match r.map_err(|e| err(file, e))? {
+            Record::Schema { header, data } => {
+                schemas.insert(header.id, (header.name, header.encoding, data.into_owned()));
+            }
+            Record::Channel(c) => {
+                if channels.contains_key(&c.id) {
+                    continue;
+                }
+                if !topics.is_empty() && !topics.contains(&c.topic) {
+                    channels.insert(c.id, None);
+                    continue;
+                }
+                let (name, enc, text) = schemas.get(&c.schema_id).ok_or_else(|| {
+                    bad(format!(
+                        "topic {}: schema {} is not defined before its channel",
+                        c.topic, c.schema_id
+                    ))
+                })?;
+                if c.message_encoding != "cdr" || enc != "ros2msg" {
+                    return Err(bad(format!(
+                        "topic {}: message encoding {:?} with schema encoding {:?} is not supported \
+                         (ptpdata decodes cdr messages with ros2msg schemas)",
+                        c.topic, c.message_encoding, enc
+                    )));
+                }
+                let s = Schema::parse(name, &String::from_utf8_lossy(text))
+                    .map_err(|e| bad(format!("topic {}: schema {name}: {e}", c.topic)))?;
+                channels.insert(c.id, Some((c.topic.clone(), std::sync::Arc::new(s))));
+            }
+            Record::Message { header, data } => {
+                let Some(Some((topic, schema))) = channels.get(&header.channel_id) else {
+                    continue;
+                };
+                let value = schema.decode(&data).map_err(|e| {
+                    bad(format!(
+                        "topic {topic}: message at log time {}: {e}",
+                        header.log_time
+                    ))
+                })?;
+                let go = f(Decoded {
+                    topic: topic.clone(),
+                    log_time: header.log_time,
+                    publish_time: header.publish_time,
+                    value,
+                });
+                if !go {
+                    return Ok(());
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}

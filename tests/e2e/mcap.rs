@@ -48,3 +48,130 @@ fn mcap_info_and_records() {
         o.stderr
     );
 }
+
+#[test]
+fn mcap_cat_decodes_ros2_messages_written_by_the_reference_writer() {
+    let d = tmp();
+    let f = d.path().join("gen.mcap");
+    py("make_mcap.py", &[f.as_os_str()]).ok();
+    let o = ptpdata(&[
+        "mcap".as_ref(),
+        "cat".as_ref(),
+        f.as_os_str(),
+        "--topic".as_ref(),
+        "/joint_states".as_ref(),
+    ])
+    .ok();
+    let msgs: Vec<serde_json::Value> = o
+        .stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(msgs.len(), 50);
+    for (i, m) in msgs.iter().enumerate() {
+        let t = 1_000_000_000u64 + i as u64 * 20_000_000;
+        assert_eq!(m["log_time"], t);
+        let js = &m["message"];
+        assert_eq!(js["header"]["stamp"]["sec"], t / 1_000_000_000);
+        assert_eq!(js["header"]["stamp"]["nanosec"], t % 1_000_000_000);
+        assert_eq!(js["header"]["frame_id"], "base");
+        assert_eq!(js["name"], serde_json::json!(["j0", "j1", "j2"]));
+        let pos: Vec<f64> = js["position"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        // (serde_json's default float parsing may differ from the written value by an ulp)
+        let want = [i as f64 * 0.1, -(i as f64) * 0.2, 0.5];
+        assert!(
+            pos.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12),
+            "{pos:?} vs {want:?}"
+        );
+        assert_eq!(js["velocity"], serde_json::json!([1.0, 2.0, 3.0]));
+        assert_eq!(js["effort"], serde_json::json!([]));
+    }
+    // nested types, sequences of structs, and --limit
+    let o = ptpdata(&[
+        "mcap".as_ref(),
+        "cat".as_ref(),
+        f.as_os_str(),
+        "--topic".as_ref(),
+        "/pose".as_ref(),
+        "--topic".as_ref(),
+        "/cmd".as_ref(),
+        "--limit".as_ref(),
+        "4".as_ref(),
+    ])
+    .ok();
+    let msgs: Vec<serde_json::Value> = o
+        .stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(msgs.len(), 4);
+    let pose = msgs.iter().find(|m| m["topic"] == "/pose").unwrap();
+    assert_eq!(pose["message"]["pose"]["orientation"]["w"], 1.0);
+    assert_eq!(pose["message"]["header"]["frame_id"], "world");
+    let cmd = msgs.iter().find(|m| m["topic"] == "/cmd").unwrap();
+    assert_eq!(cmd["message"]["layout"]["dim"][0]["label"], "x");
+    assert_eq!(cmd["message"]["data"], serde_json::json!([0.0, 0.5]));
+
+    // a real rosbag2 bag with every CDR primitive and array kind decodes; the wrong-rmw one is
+    // refused naming its topic and encoding
+    let bag = testdata("mcap/rosbag2/cdr_test/cdr_test_0.mcap");
+    let o = ptpdata(&["mcap".as_ref(), "cat".as_ref(), bag.as_os_str()]).ok();
+    let n = o.stdout.lines().count();
+    let info: serde_json::Value = serde_json::from_str(
+        &ptpdata(&[
+            "mcap".as_ref(),
+            "info".as_ref(),
+            bag.as_os_str(),
+            "--json".as_ref(),
+        ])
+        .ok()
+        .stdout,
+    )
+    .unwrap();
+    assert_eq!(n as u64, info["messages"].as_u64().unwrap());
+    assert!(
+        o.stdout.contains("\"float64_value\""),
+        "{}",
+        &o.stdout[..o.stdout.len().min(500)]
+    );
+    // test_msgs/Arrays carries its schema defaults: every primitive array kind, nested structs
+    // (including constants-only ones) and the alignment after them decode to exactly those
+    let arrays: serde_json::Value = serde_json::from_str(
+        o.stdout
+            .lines()
+            .find(|l| l.contains("\"/array_topic\""))
+            .unwrap(),
+    )
+    .unwrap();
+    let m = &arrays["message"];
+    assert_eq!(
+        m["int32_values_default"],
+        serde_json::json!([0, 2147483647i64, -2147483648i64])
+    );
+    assert_eq!(
+        m["uint64_values_default"],
+        serde_json::json!([0u64, 1u64, u64::MAX])
+    );
+    assert_eq!(
+        m["string_values_default"],
+        serde_json::json!(["", "max value", "min value"])
+    );
+    assert_eq!(
+        m["float32_values_default"],
+        serde_json::json!([1.125, 0.0, -1.125])
+    );
+    assert_eq!(m["int8_values_default"], serde_json::json!([0, 127, -128]));
+    let wrong = testdata("mcap/rosbag2/wrong_rmw_test/wrong_rmw_test_0.mcap");
+    let o = ptpdata(&["mcap".as_ref(), "cat".as_ref(), wrong.as_os_str()]);
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("\"wrong_format\"") && o.stderr.contains("topic"),
+        "{}",
+        o.stderr
+    );
+}

@@ -19,6 +19,20 @@ pub enum McapCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Decoded messages as JSON lines (`{"topic", "log_time", "message"}`): the field paths a
+    /// mapping file names. ROS 2 (cdr + ros2msg) channels.
+    ///
+    /// Example: ptpdata mcap cat robot.mcap --topic /joint_states --limit 3
+    Cat {
+        /// The MCAP file.
+        file: PathBuf,
+        /// Only these topics (repeatable; default all).
+        #[arg(long)]
+        topic: Vec<String>,
+        /// Stop after this many messages.
+        #[arg(long)]
+        limit: Option<usize>,
+    },
     /// The file's record stream as JSON (chunks unpacked, message indexes left out), in the form
     /// of the MCAP conformance suite.
     ///
@@ -84,6 +98,32 @@ impl McapCommand {
                             .unwrap_or_else(|| "-".into())
                     );
                 }
+                Ok(0)
+            }
+            McapCommand::Cat { file, topic, limit } => {
+                use std::io::Write;
+                let bytes =
+                    std::fs::read(file).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+                let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+                let (mut n, mut werr) = (0usize, None);
+                mcap_read::for_each_message(file, &bytes, topic, &mut |m| {
+                    let line = serde_json::json!({
+                        "topic": m.topic,
+                        "log_time": m.log_time,
+                        "publish_time": m.publish_time,
+                        "message": m.value.to_json(),
+                    });
+                    if let Err(e) = writeln!(out, "{line}") {
+                        werr = Some(e);
+                        return false;
+                    }
+                    n += 1;
+                    limit.is_none_or(|l| n < l)
+                })?;
+                if let Some(e) = werr {
+                    return Err(e.into());
+                }
+                out.flush()?;
                 Ok(0)
             }
             McapCommand::Records { file } => {
