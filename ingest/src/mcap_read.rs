@@ -319,9 +319,15 @@ pub struct Decoded {
     pub value: crate::ros2msg::RosValue,
 }
 
+/// How a channel's messages are decoded.
+enum Codec {
+    Cdr(std::sync::Arc<crate::ros2msg::Schema>),
+    Json,
+}
+
 /// Decodes the messages of `topics` (all when empty) in file order, calling `f` on each until it
-/// returns false. Channels must be `cdr` with a `ros2msg` schema; any other encoding on a wanted
-/// topic is an error naming the topic.
+/// returns false. Channels must be `cdr` with a `ros2msg` schema or `json`; any other encoding on
+/// a wanted topic is an error naming the topic.
 pub fn for_each_message(
     file: &Path,
     buf: &[u8],
@@ -330,7 +336,7 @@ pub fn for_each_message(
 ) -> Result<(), McapError> {
     use crate::ros2msg::Schema;
     let mut schemas: BTreeMap<u16, (String, String, Vec<u8>)> = BTreeMap::new();
-    let mut channels: BTreeMap<u16, Option<(String, std::sync::Arc<Schema>)>> = BTreeMap::new();
+    let mut channels: BTreeMap<u16, Option<(String, Codec)>> = BTreeMap::new();
     let bad = |why: String| McapError {
         file: file.to_path_buf(),
         why,
@@ -348,6 +354,10 @@ pub fn for_each_message(
                     channels.insert(c.id, None);
                     continue;
                 }
+                if c.message_encoding == "json" {
+                    channels.insert(c.id, Some((c.topic.clone(), Codec::Json)));
+                    continue;
+                }
                 let (name, enc, text) = schemas.get(&c.schema_id).ok_or_else(|| {
                     bad(format!(
                         "topic {}: schema {} is not defined before its channel",
@@ -357,19 +367,28 @@ pub fn for_each_message(
                 if c.message_encoding != "cdr" || enc != "ros2msg" {
                     return Err(bad(format!(
                         "topic {}: message encoding {:?} with schema encoding {:?} is not supported \
-                         (ptpdata decodes cdr messages with ros2msg schemas)",
+                         (ptpdata decodes cdr messages with ros2msg schemas, and json messages)",
                         c.topic, c.message_encoding, enc
                     )));
                 }
                 let s = Schema::parse(name, &String::from_utf8_lossy(text))
                     .map_err(|e| bad(format!("topic {}: schema {name}: {e}", c.topic)))?;
-                channels.insert(c.id, Some((c.topic.clone(), std::sync::Arc::new(s))));
+                channels.insert(
+                    c.id,
+                    Some((c.topic.clone(), Codec::Cdr(std::sync::Arc::new(s)))),
+                );
             }
             Record::Message { header, data } => {
-                let Some(Some((topic, schema))) = channels.get(&header.channel_id) else {
+                let Some(Some((topic, codec))) = channels.get(&header.channel_id) else {
                     continue;
                 };
-                let value = schema.decode(&data).map_err(|e| {
+                let value = match codec {
+                    Codec::Cdr(schema) => schema.decode(&data),
+                    Codec::Json => serde_json::from_slice::<Value>(&data)
+                        .map(|j| crate::ros2msg::RosValue::from_json(&j))
+                        .map_err(|e| format!("not JSON: {e}")),
+                }
+                .map_err(|e| {
                     bad(format!(
                         "topic {topic}: message at log time {}: {e}",
                         header.log_time

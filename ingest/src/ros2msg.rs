@@ -63,6 +63,27 @@ impl RosValue {
         }
     }
 
+    /// From JSON (what JSON-encoded MCAP channels carry): objects become structs, integral
+    /// numbers integers, other numbers floats.
+    pub fn from_json(v: &Json) -> RosValue {
+        match v {
+            Json::Null => RosValue::Struct(Vec::new()),
+            Json::Bool(b) => RosValue::Bool(*b),
+            Json::Number(n) => match (n.as_i64(), n.as_u64()) {
+                (Some(i), _) => RosValue::Int(i),
+                (None, Some(u)) => RosValue::UInt(u),
+                _ => RosValue::Float(n.as_f64().unwrap_or(f64::NAN)),
+            },
+            Json::String(s) => RosValue::Str(s.clone()),
+            Json::Array(a) => RosValue::Array(a.iter().map(RosValue::from_json).collect()),
+            Json::Object(o) => RosValue::Struct(
+                o.iter()
+                    .map(|(k, v)| (k.clone(), RosValue::from_json(v)))
+                    .collect(),
+            ),
+        }
+    }
+
     /// As JSON (bytes as arrays of numbers).
     pub fn to_json(&self) -> Json {
         match self {

@@ -175,3 +175,23 @@ fn mcap_cat_decodes_ros2_messages_written_by_the_reference_writer() {
         o.stderr
     );
 }
+
+#[test]
+fn mcap_cat_decodes_json_channels() {
+    let d = tmp();
+    let f = d.path().join("json.mcap");
+    py("make_mcap.py", &[f.as_os_str(), "json".as_ref()]).ok();
+    let o = ptpdata(&["mcap".as_ref(), "cat".as_ref(), f.as_os_str()]).ok();
+    let msgs: Vec<serde_json::Value> = o
+        .stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(msgs.len(), 20);
+    for (i, m) in msgs.iter().enumerate() {
+        assert_eq!(m["topic"], "/gripper");
+        assert_eq!(m["message"]["width"], i as f64 * 0.25);
+        assert_eq!(m["message"]["closed"], i % 2 == 0);
+        assert_eq!(m["message"]["id"], i);
+    }
+}

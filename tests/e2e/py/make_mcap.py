@@ -2,8 +2,10 @@
 the Rust decoder is checked against: `make_mcap.py OUT.mcap`.
 
 Topics: /joint_states (sensor_msgs/msg/JointState, 50 msgs at 50 Hz), /cmd
-(std_msgs/msg/Float64MultiArray, 25 msgs), /pose (geometry_msgs/msg/PoseStamped, 10 msgs).
+(std_msgs/msg/Float64MultiArray, 25 msgs), /pose (geometry_msgs/msg/PoseStamped, 10 msgs);
+`make_mcap.py OUT.mcap json` writes /gripper as JSON (jsonschema) messages instead, 20 msgs.
 """
+import json
 import sys
 
 from mcap_ros2.writer import Writer
@@ -62,6 +64,21 @@ float64 y
 float64 z
 float64 w
 """
+
+if len(sys.argv) > 2 and sys.argv[2] == "json":
+    from mcap.writer import Writer as PlainWriter
+    with open(sys.argv[1], "wb") as f:
+        w = PlainWriter(f)
+        w.start()
+        schema = w.register_schema(
+            name="Gripper", encoding="jsonschema",
+            data=json.dumps({"type": "object", "properties": {"width": {"type": "number"}}}).encode())
+        ch = w.register_channel(topic="/gripper", message_encoding="json", schema_id=schema)
+        for i in range(20):
+            w.add_message(channel_id=ch, log_time=i * 1000, publish_time=i * 1000, sequence=i,
+                          data=json.dumps({"width": i * 0.25, "closed": i % 2 == 0, "id": i}).encode())
+        w.finish()
+    sys.exit(0)
 
 with open(sys.argv[1], "wb") as f:
     w = Writer(f)
