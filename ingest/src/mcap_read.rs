@@ -252,49 +252,57 @@ pub fn info(file: &Path) -> Result<McapInfo, McapError> {
     };
     let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
     let mut channels: BTreeMap<u16, ChannelInfo> = BTreeMap::new();
-    // chunk headers come from the raw linear pass; messages from the flattened one
-    for r in mcap::read::LinearReader::new(&buf).map_err(|e| err(file, e))? {
-        if let Record::Chunk { header, .. } = r.map_err(|e| err(file, e))? {
-            out.chunks += 1;
-            if !out.compressions.contains(&header.compression) {
-                out.compressions.push(header.compression);
+    let widen = |span: &mut Option<(u64, u64)>, t: u64| {
+        *span = Some(span.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
+    };
+    // one linear pass; each chunk's records are read where the chunk is met
+    let mut visit = |r: Record, out: &mut McapInfo| match r {
+        Record::Header(h) => {
+            out.profile = h.profile;
+            out.library = h.library;
+        }
+        Record::Schema { header, .. } => {
+            schemas.insert(header.id, (header.name, header.encoding));
+        }
+        Record::Channel(c) => {
+            let sch = schemas.get(&c.schema_id).cloned();
+            channels.entry(c.id).or_insert(ChannelInfo {
+                id: c.id,
+                topic: c.topic,
+                message_encoding: c.message_encoding,
+                schema: sch.as_ref().map(|s| s.0.clone()),
+                schema_encoding: sch.map(|s| s.1),
+                messages: 0,
+                log_time: None,
+                rate_hz: None,
+            });
+        }
+        Record::Message { header, .. } => {
+            out.messages += 1;
+            widen(&mut out.log_time, header.log_time);
+            if let Some(c) = channels.get_mut(&header.channel_id) {
+                c.messages += 1;
+                widen(&mut c.log_time, header.log_time);
             }
         }
-    }
-    for r in mcap::read::ChunkFlattener::new(&buf).map_err(|e| err(file, e))? {
+        Record::Attachment { .. } => out.attachments += 1,
+        Record::Metadata(_) => out.metadata += 1,
+        _ => {}
+    };
+    for r in mcap::read::LinearReader::new(&buf).map_err(|e| err(file, e))? {
         match r.map_err(|e| err(file, e))? {
-            Record::Header(h) => {
-                out.profile = h.profile;
-                out.library = h.library;
-            }
-            Record::Schema { header, .. } => {
-                schemas.insert(header.id, (header.name, header.encoding));
-            }
-            Record::Channel(c) => {
-                let sch = schemas.get(&c.schema_id).cloned();
-                channels.entry(c.id).or_insert(ChannelInfo {
-                    id: c.id,
-                    topic: c.topic,
-                    message_encoding: c.message_encoding,
-                    schema: sch.as_ref().map(|s| s.0.clone()),
-                    schema_encoding: sch.map(|s| s.1),
-                    messages: 0,
-                    log_time: None,
-                    rate_hz: None,
-                });
-            }
-            Record::Message { header, .. } => {
-                out.messages += 1;
-                let t = header.log_time;
-                out.log_time = Some(out.log_time.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
-                if let Some(c) = channels.get_mut(&header.channel_id) {
-                    c.messages += 1;
-                    c.log_time = Some(c.log_time.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
+            Record::Chunk { header, data } => {
+                out.chunks += 1;
+                if !out.compressions.contains(&header.compression) {
+                    out.compressions.push(header.compression.clone());
+                }
+                for inner in
+                    mcap::read::ChunkReader::new(header, &data).map_err(|e| err(file, e))?
+                {
+                    visit(inner.map_err(|e| err(file, e))?, &mut out);
                 }
             }
-            Record::Attachment { .. } => out.attachments += 1,
-            Record::Metadata(_) => out.metadata += 1,
-            _ => {}
+            other => visit(other, &mut out),
         }
     }
     for c in channels.values_mut() {
