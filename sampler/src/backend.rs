@@ -21,12 +21,9 @@ pub trait Frames: Send + Sync {
     fn gather(&self, c: usize, rows: &[u64], out: &mut [f32]);
 }
 
-/// The feature `name` of `store` with its position, if it can be sampled as a vector.
-pub(crate) fn lowdim_feature<'a>(
-    store: &'a Store,
-    name: &str,
-) -> Result<(usize, &'a ptpdata_schemas::Feature)> {
-    let (i, f) = store.feature(name).ok_or_else(|| Error::UnknownFeature {
+/// The feature `name` of `store` with its position.
+fn feature<'a>(store: &'a Store, name: &str) -> Result<(usize, &'a ptpdata_schemas::Feature)> {
+    store.feature(name).ok_or_else(|| Error::UnknownFeature {
         name: name.to_string(),
         available: store
             .manifest()
@@ -34,7 +31,35 @@ pub(crate) fn lowdim_feature<'a>(
             .iter()
             .map(|f| f.name.clone())
             .collect(),
+    })
+}
+
+/// Reads the store features at positions `idx` (repeats allowed) in one pass over the parts,
+/// calling `f(slot, values)` for each slot of `idx` in row order.
+fn for_each_slot(
+    store: &Store,
+    idx: &[usize],
+    mut f: impl FnMut(usize, &ptpdata_schemas::Values),
+) -> Result<()> {
+    let mut unique = idx.to_vec();
+    unique.sort_unstable();
+    unique.dedup();
+    store.for_each_column_values(&unique, |fi, v| {
+        for (slot, &i) in idx.iter().enumerate() {
+            if i == fi {
+                f(slot, v);
+            }
+        }
     })?;
+    Ok(())
+}
+
+/// The feature `name` of `store` with its position, if it can be sampled as a vector.
+pub(crate) fn lowdim_feature<'a>(
+    store: &'a Store,
+    name: &str,
+) -> Result<(usize, &'a ptpdata_schemas::Feature)> {
+    let (i, f) = feature(store, name)?;
     if f.is_image() {
         return Err(Error::NotLowDim {
             name: name.to_string(),
@@ -121,16 +146,7 @@ impl InMemoryFrames {
             .iter()
             .map(|d| Vec::with_capacity(frames * d))
             .collect();
-        let mut unique = idx.clone();
-        unique.sort_unstable();
-        unique.dedup();
-        store.for_each_column_values(&unique, |fi, v| {
-            for (slot, &i) in idx.iter().enumerate() {
-                if i == fi {
-                    v.extend_f32(&mut data[slot]);
-                }
-            }
-        })?;
+        for_each_slot(store, &idx, |slot, v| v.extend_f32(&mut data[slot]))?;
         for (slot, d) in data.iter().enumerate() {
             if d.len() != frames * dims[slot] {
                 return Err(Error::Store(ptpdata_schemas::Error::Corrupt {
@@ -239,15 +255,7 @@ impl ImageFrames {
         let mut idx = Vec::new();
         let mut dims = Vec::new();
         for n in names {
-            let (i, f) = store.feature(n).ok_or_else(|| Error::UnknownFeature {
-                name: n.clone(),
-                available: store
-                    .manifest()
-                    .features
-                    .iter()
-                    .map(|f| f.name.clone())
-                    .collect(),
-            })?;
+            let (i, f) = feature(store, n)?;
             if !f.is_image() || f.dtype != ptpdata_schemas::DType::Uint8 {
                 return Err(Error::NotLowDim {
                     name: n.clone(),
@@ -258,16 +266,9 @@ impl ImageFrames {
             dims.push(f.elements());
         }
         let mut data: Vec<Vec<u8>> = vec![Vec::new(); names.len()];
-        let mut unique = idx.clone();
-        unique.sort_unstable();
-        unique.dedup();
-        store.for_each_column_values(&unique, |fi, v| {
+        for_each_slot(store, &idx, |slot, v| {
             if let ptpdata_schemas::Values::Uint8(px) = v {
-                for (slot, &i) in idx.iter().enumerate() {
-                    if i == fi {
-                        data[slot].extend_from_slice(px);
-                    }
-                }
+                data[slot].extend_from_slice(px);
             }
         })?;
         Ok(ImageFrames { dims, data })
