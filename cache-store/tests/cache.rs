@@ -70,36 +70,12 @@ fn features() -> Vec<Feature> {
 
 /// Writes episodes `eps` (index, length) with small row groups (~3 episodes each).
 fn write(dir: &Path, eps: &[(usize, usize)], mode: WriteMode) -> Store {
-    let f = features();
-    let w = StoreWriter::create(
-        dir,
-        f.clone(),
-        mode,
-        WriterOptions {
-            row_group_bytes: 3 * 20 * H * W * 3,
-            ..WriterOptions::default()
-        },
-    )
-    .unwrap();
-    let mut pw = w.part_writer(w.first_part_index()).unwrap();
-    let mut stats = StatsBuilder::new(&f);
-    for &(e, len) in eps {
-        let data = episode(e, len);
-        stats.add_episode(e as u64, &data);
-        pw.write_episode(
-            EpisodeInfo {
-                episode_index: e as u64,
-                source_name: format!("demo_{e}"),
-                splits: vec![],
-                metadata: "{}".into(),
-            },
-            data,
-        )
-        .unwrap();
-    }
-    w.commit(vec![pw.finish(stats).unwrap()], DatasetMeta::default())
-        .unwrap();
-    Store::open(dir).unwrap()
+    let opts = WriterOptions {
+        row_group_bytes: 3 * 20 * H * W * 3,
+        ..WriterOptions::default()
+    };
+    let data = eps.iter().map(|&(e, len)| (e as u64, episode(e, len)));
+    write_store(dir, features(), mode, opts, data).unwrap()
 }
 
 fn lens(from: usize, to: usize) -> Vec<(usize, usize)> {

@@ -40,7 +40,9 @@ pub use reader::Store;
 pub use stats::{FeatureStats, StatsBuilder, StoreStats};
 pub use validate::{validate, Problem, ValidationReport};
 pub use values::{EpisodeData, Values};
-pub use writer::{DatasetMeta, EpisodeInfo, PartOutput, StoreWriter, WriteMode, WriterOptions};
+pub use writer::{
+    write_store, DatasetMeta, EpisodeInfo, PartOutput, StoreWriter, WriteMode, WriterOptions,
+};
 
 /// Errors of the store.
 #[derive(Debug, thiserror::Error)]

@@ -356,6 +356,35 @@ impl StoreWriter {
     }
 }
 
+/// Writes in-memory episodes `(episode_index, data)` (named `demo_{index}`, no splits) as one
+/// new part of the store at `target` and opens the result: for generators and tests whose data
+/// is already in memory.
+pub fn write_store(
+    target: &Path,
+    features: Vec<Feature>,
+    mode: WriteMode,
+    options: WriterOptions,
+    episodes: impl IntoIterator<Item = (u64, crate::EpisodeData)>,
+) -> Result<Store> {
+    let w = StoreWriter::create(target, features.clone(), mode, options)?;
+    let mut pw = w.part_writer(w.first_part_index())?;
+    let mut stats = StatsBuilder::new(&features);
+    for (e, data) in episodes {
+        stats.add_episode(e, &data);
+        pw.write_episode(
+            EpisodeInfo {
+                episode_index: e,
+                source_name: format!("demo_{e}"),
+                splits: vec![],
+                metadata: "{}".into(),
+            },
+            data,
+        )?;
+    }
+    w.commit(vec![pw.finish(stats)?], DatasetMeta::default())?;
+    Store::open(target)
+}
+
 /// Hard-links the complete embedding-cache entries of the store being replaced into the new one.
 ///
 /// The caches are keyed by the store's content hash, so after `--append` they are stale — but

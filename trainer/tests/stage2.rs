@@ -32,16 +32,7 @@ fn store(dir: &Path) -> Store {
             kind: FeatureKind::Action,
         },
     ];
-    let w = StoreWriter::create(
-        dir,
-        f.clone(),
-        WriteMode::CreateNew,
-        WriterOptions::default(),
-    )
-    .unwrap();
-    let mut pw = w.part_writer(0).unwrap();
-    let mut stats = StatsBuilder::new(&f);
-    for e in 0..12usize {
+    let episodes = (0..12usize).map(|e| {
         let len = 40;
         let phase = e as f32 * 0.7;
         let mut s = Vec::new();
@@ -56,21 +47,16 @@ fn store(dir: &Path) -> Store {
             columns: vec![Values::Float32(s), Values::Float32(a)],
             timestamps: None,
         };
-        stats.add_episode(e as u64, &data);
-        pw.write_episode(
-            EpisodeInfo {
-                episode_index: e as u64,
-                source_name: format!("demo_{e}"),
-                splits: vec![],
-                metadata: "{}".into(),
-            },
-            data,
-        )
-        .unwrap();
-    }
-    w.commit(vec![pw.finish(stats).unwrap()], DatasetMeta::default())
-        .unwrap();
-    Store::open(dir).unwrap()
+        (e as u64, data)
+    });
+    write_store(
+        dir,
+        f,
+        WriteMode::CreateNew,
+        WriterOptions::default(),
+        episodes,
+    )
+    .unwrap()
 }
 
 /// libtorch's random generator is process-global: tests that seed it must not interleave.
@@ -333,16 +319,7 @@ fn image_store(dir: &Path) -> Store {
             kind: FeatureKind::Action,
         },
     ];
-    let wr = StoreWriter::create(
-        dir,
-        f.clone(),
-        WriteMode::CreateNew,
-        WriterOptions::default(),
-    )
-    .unwrap();
-    let mut pw = wr.part_writer(0).unwrap();
-    let mut stats = StatsBuilder::new(&f);
-    for e in 0..8usize {
+    let episodes = (0..8usize).map(|e| {
         let len = 30;
         let mut img = Vec::new();
         let mut a = Vec::new();
@@ -357,21 +334,16 @@ fn image_store(dir: &Path) -> Store {
             columns: vec![Values::Uint8(img), Values::Float32(a)],
             timestamps: None,
         };
-        stats.add_episode(e as u64, &data);
-        pw.write_episode(
-            EpisodeInfo {
-                episode_index: e as u64,
-                source_name: format!("demo_{e}"),
-                splits: vec![],
-                metadata: "{}".into(),
-            },
-            data,
-        )
-        .unwrap();
-    }
-    wr.commit(vec![pw.finish(stats).unwrap()], DatasetMeta::default())
-        .unwrap();
-    Store::open(dir).unwrap()
+        (e as u64, data)
+    });
+    write_store(
+        dir,
+        f,
+        WriteMode::CreateNew,
+        WriterOptions::default(),
+        episodes,
+    )
+    .unwrap()
 }
 
 #[test]
