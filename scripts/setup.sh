@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Installs everything ptpdata needs on a fresh Debian 12 machine. Safe to re-run: each step checks
 # first and does nothing when it is already done.
-#   - apt: libhdf5-dev (robomimic HDF5 through the system libhdf5), pkg-config, a C compiler
+#   - apt: libhdf5-dev (robomimic HDF5 through the system libhdf5), pkg-config, a C compiler,
+#     FFmpeg 5.1's libraries + clang (ffmpeg-next's bindgen) for LeRobot video, and the ffmpeg CLI
+#     (test fixtures, the decode floor of `ptpdata bench lerobot`)
 #   - .venv/: the project-local Python with h5py, numpy, pyarrow and the mcap writers (test oracles,
 #     fixtures, bench reference)
 #   - .cache/libtorch/: the CPU part of libtorch 2.11.0 (what tch 0.24 links against), unzipped from
@@ -9,7 +11,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(libhdf5-dev pkg-config build-essential python3-venv)
+APT_PACKAGES=(libhdf5-dev pkg-config build-essential python3-venv
+  ffmpeg libavcodec-dev libavformat-dev libavutil-dev libswscale-dev clang libclang-dev)
 PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap-ros2-support==0.6.0")
 
 missing=()

@@ -21,10 +21,14 @@ mod h5util;
 pub mod mcap_read;
 pub mod ros2msg;
 pub mod source;
+#[cfg(feature = "lerobot")]
+pub mod source_lerobot;
 #[cfg(feature = "robomimic")]
 pub mod source_robomimic;
 #[cfg(feature = "robomimic")]
 pub mod synth;
+#[cfg(feature = "video")]
+pub mod video;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -135,6 +139,26 @@ pub enum Error {
         frame: usize,
         /// Element within the frame.
         element: usize,
+    },
+    /// A video file an episode needs is not there.
+    #[error("{}: missing video for episode {episode} ({missing} episode(s) in all lack a video); pass --skip-missing-video to ingest the others, or --no-video to ingest without cameras", file.display())]
+    MissingVideo {
+        /// The first missing file.
+        file: PathBuf,
+        /// Its episode.
+        episode: u64,
+        /// How many episodes lack a video.
+        missing: usize,
+    },
+    /// A video could not be decoded at the episode's timestamps.
+    #[cfg(feature = "video")]
+    #[error("episode {episode}: cannot read its video")]
+    Video {
+        /// The episode (the source's own index).
+        episode: u64,
+        /// The cause.
+        #[source]
+        source: video::VideoError,
     },
     /// The store rejected the data.
     #[error(transparent)]

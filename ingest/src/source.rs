@@ -23,6 +23,10 @@ pub struct SourceSettings {
     pub next_obs: bool,
     /// Let NaN/Inf through instead of refusing the input.
     pub allow_nonfinite: bool,
+    /// Skip video features (LeRobot).
+    pub no_video: bool,
+    /// Drop episodes whose video files are missing instead of refusing the input (LeRobot).
+    pub skip_missing_video: bool,
 }
 
 /// One episode as planned from metadata.
@@ -96,6 +100,8 @@ pub fn iter_sources() -> impl Iterator<Item = &'static dyn Source> {
 static BUILTIN_SOURCES: &[&dyn Source] = &[
     #[cfg(feature = "robomimic")]
     &crate::source_robomimic::RobomimicSource,
+    #[cfg(feature = "lerobot")]
+    &crate::source_lerobot::LerobotSource,
 ];
 
 /// The source named `name`, or the first that can read `path` when `name` is `None`/`"auto"`.

@@ -17,12 +17,14 @@ pub enum Format {
     Auto,
     /// robomimic HDF5, or robosuite's raw demo.hdf5.
     Robomimic,
+    /// A LeRobot v2.1 / v3.0 dataset directory (meta/info.json).
+    Lerobot,
 }
 
 /// Arguments of `ptpdata ingest`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// The input file.
+    /// The input: a robomimic .hdf5 file or a LeRobot dataset directory.
     pub src: PathBuf,
     /// The store directory to create.
     #[arg(long, short)]
@@ -42,6 +44,12 @@ pub struct Args {
     /// Ingest NaN/Inf values instead of refusing the file.
     #[arg(long)]
     pub allow_nonfinite: bool,
+    /// LeRobot: leave out video features (cameras).
+    #[arg(long)]
+    pub no_video: bool,
+    /// LeRobot: drop episodes whose video files are missing (and say how many) instead of failing.
+    #[arg(long)]
+    pub skip_missing_video: bool,
     /// Replace an existing store (atomically).
     #[arg(long, conflicts_with = "append")]
     pub overwrite: bool,
@@ -96,12 +104,15 @@ impl Args {
             format: match self.format {
                 Format::Auto => None,
                 Format::Robomimic => Some("robomimic".into()),
+                Format::Lerobot => Some("lerobot".into()),
             },
             settings: SourceSettings {
                 obs_keys: self.obs_keys.clone(),
                 filter_key: self.filter_key.clone(),
                 next_obs: self.next_obs,
                 allow_nonfinite: self.allow_nonfinite,
+                no_video: self.no_video,
+                skip_missing_video: self.skip_missing_video,
             },
             mode,
             writer: WriterOptions {
