@@ -15,6 +15,8 @@
 //! nothing on disk.
 #![warn(missing_docs)]
 
+#[cfg(all(feature = "lerobot", feature = "video", feature = "robomimic"))]
+pub mod export;
 #[cfg(feature = "robomimic")]
 mod h5util;
 #[cfg(feature = "mcap")]

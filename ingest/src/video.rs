@@ -423,6 +423,10 @@ impl VideoWriter {
         let mut packet = ffmpeg::Packet::empty();
         while self.enc.receive_packet(&mut packet).is_ok() {
             packet.set_stream(0);
+            // Every frame lasts one tick of 1/fps. Packets flushed at the end come back without a
+            // duration, and the mp4 muxer then ends the edit list one frame early (the last frame
+            // would be flagged discard and never decoded).
+            packet.set_duration(1);
             packet.rescale_ts(self.enc_tb, ost_tb);
             packet
                 .write_interleaved(&mut self.octx)

@@ -6,6 +6,7 @@ mod bench_sampler;
 mod bench_train;
 mod cache;
 mod demo;
+mod export;
 mod info;
 mod ingest;
 mod mcap;
@@ -37,10 +38,14 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Convert a dataset (robomimic / robosuite HDF5) into an episode store.
+    /// Convert a dataset (robomimic / robosuite HDF5, LeRobot v2.1 / v3.0) into an episode store.
     ///
     /// Example: ptpdata ingest image.hdf5 --out stores/square --filter-key train
     Ingest(ingest::Args),
+    /// Write a store back out as a LeRobot v3.0 dataset (videos encoded) or a robomimic HDF5 file.
+    ///
+    /// Example: ptpdata export stores/square --to lerobot-v3 exports/square
+    Export(export::Args),
     /// Describe a store: features, episodes, frames, size, sources, splits.
     ///
     /// Example: ptpdata info stores/square --json
@@ -100,6 +105,7 @@ impl Cli {
     pub fn run(self) -> anyhow::Result<i32> {
         match self.command {
             Command::Ingest(a) => a.run(),
+            Command::Export(a) => a.run(),
             Command::Info(a) => a.run(),
             Command::Validate(a) => a.run(),
             Command::Stats(a) => a.run(),
