@@ -351,9 +351,13 @@ impl VideoWriter {
         ectx.set_frame_rate(Some(ffmpeg::Rational::new(fps as i32, 1)));
         ectx.set_gop(2);
         ectx.set_max_b_frames(0);
+        // Closed GOPs: without it libsvtav1 makes "forward" keyframes, which the mp4 does not mark
+        // as sync samples, so a reader could only seek to the very first frame.
+        let mut flags = ffmpeg::codec::Flags::CLOSED_GOP;
         if global {
-            ectx.set_flags(ffmpeg::codec::Flags::GLOBAL_HEADER);
+            flags |= ffmpeg::codec::Flags::GLOBAL_HEADER;
         }
+        ectx.set_flags(flags);
         let mut opts = ffmpeg::Dictionary::new();
         match codec {
             Codec::Av1 => {

@@ -76,6 +76,32 @@ fn lerobot_v3_round_trip_within_codec_tolerance() {
         );
         assert_eq!(info["total_frames"], manifest(&a)["num_frames"]);
         assert!(out.join("meta/stats.json").is_file() && out.join("meta/tasks.parquet").is_file());
+        // A keyframe (mp4 sync sample) every 2 frames, as LeRobot writes them, so that readers
+        // can seek to any episode of the concatenated file.
+        let video = out.join("videos/observation.images.cam0/chunk-000/file-000.mp4");
+        let probe = std::process::Command::new("ffprobe")
+            .args([
+                "-v",
+                "error",
+                "-select_streams",
+                "v:0",
+                "-show_entries",
+                "packet=flags",
+                "-of",
+                "csv",
+            ])
+            .arg(&video)
+            .output()
+            .expect("ffprobe runs");
+        let flags = String::from_utf8_lossy(&probe.stdout);
+        let (keys, packets) = (
+            flags.lines().filter(|l| l.contains('K')).count(),
+            flags.lines().count(),
+        );
+        assert!(
+            packets > 0 && keys * 2 >= packets,
+            "{codec}: {keys} keyframes in {packets} packets"
+        );
         let b = d.path().join(format!("b-{codec}"));
         ingest(&out, &b, &[]).ok();
         // What we decode is what the ffmpeg CLI decodes, frame for frame …

@@ -32,6 +32,9 @@ pub enum BenchCommand {
     /// Training step at history 16: the PTP decoder on cached embeddings vs the same decoder
     /// with the ResNet-18 encoder in the loop, same windows; step time, peak RSS, ratios.
     Train(super::bench_train::TrainBench),
+    /// LeRobot v3.0 ingest (two AV1 96x96 cameras): ptpdata vs the ffmpeg command line decoding
+    /// the same videos into raw RGB frames (the decode floor), frames/s and the ratio.
+    Lerobot(super::bench_lerobot::LerobotBench),
 }
 
 impl BenchCommand {
@@ -41,6 +44,7 @@ impl BenchCommand {
             BenchCommand::Sampler(b) => b.run(SAMPLER_REFERENCE_PY),
             BenchCommand::Cache(b) => b.run(),
             BenchCommand::Train(b) => b.run(),
+            BenchCommand::Lerobot(b) => b.run(),
         }
     }
 }
@@ -120,7 +124,7 @@ pub(crate) fn timed(cmd: &mut Command) -> anyhow::Result<(Run, String)> {
 
 /// Restricts the child to the first CPU this process may use, so that "one core" means one
 /// core (ptpdata overlaps reading and encoding on two threads even with `--threads 1`).
-fn pin_to_one_cpu(cmd: &mut Command) {
+pub(crate) fn pin_to_one_cpu(cmd: &mut Command) {
     use std::os::unix::process::CommandExt;
     // SAFETY: the closure only calls async-signal-safe sched_{get,set}affinity between fork and exec.
     unsafe {
@@ -140,7 +144,7 @@ fn pin_to_one_cpu(cmd: &mut Command) {
     }
 }
 
-fn median(mut v: Vec<Run>) -> Run {
+pub(crate) fn median(mut v: Vec<Run>) -> Run {
     v.sort_by(|a, b| a.seconds.total_cmp(&b.seconds));
     let mut m = v[v.len() / 2];
     m.peak_rss_bytes = v.iter().map(|r| r.peak_rss_bytes).max().unwrap_or(0);
