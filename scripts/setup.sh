@@ -13,7 +13,8 @@ cd "$(dirname "$0")/.."
 
 APT_PACKAGES=(libhdf5-dev pkg-config build-essential python3-venv
   ffmpeg libavcodec-dev libavformat-dev libavutil-dev libswscale-dev clang libclang-dev)
-PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap-ros2-support==0.6.0")
+PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap-ros2-support==0.6.0"
+  "mcap-protobuf-support==0.6.0" "foxglove-schemas-protobuf==0.4.0" "protobuf==7.37.0" "pillow==12.0.0")
 
 missing=()
 for p in "${APT_PACKAGES[@]}"; do

@@ -25,6 +25,8 @@ pub mod ros2msg;
 pub mod source;
 #[cfg(feature = "lerobot")]
 pub mod source_lerobot;
+#[cfg(feature = "mcap")]
+pub mod source_mcap;
 #[cfg(feature = "robomimic")]
 pub mod source_robomimic;
 #[cfg(feature = "robomimic")]

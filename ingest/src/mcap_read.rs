@@ -331,11 +331,60 @@ pub struct Decoded {
 enum Codec {
     Cdr(std::sync::Arc<crate::ros2msg::Schema>),
     Json,
+    Protobuf(prost_reflect::MessageDescriptor),
+}
+
+/// A protobuf value as a [`RosValue`](crate::ros2msg::RosValue): messages become structs (every
+/// field, unset ones at their defaults, as protobuf readers see them), repeated fields arrays,
+/// enums their numbers, maps structs keyed by the map key's text.
+fn proto_value(v: &prost_reflect::Value) -> crate::ros2msg::RosValue {
+    use crate::ros2msg::RosValue as R;
+    use prost_reflect::{MapKey, Value as P};
+    match v {
+        P::Bool(b) => R::Bool(*b),
+        P::I32(i) => R::Int(*i as i64),
+        P::I64(i) => R::Int(*i),
+        P::U32(u) => R::UInt(*u as u64),
+        P::U64(u) => R::UInt(*u),
+        P::F32(f) => R::Float(*f as f64),
+        P::F64(f) => R::Float(*f),
+        P::String(s) => R::Str(s.clone()),
+        P::Bytes(b) => R::Bytes(b.to_vec()),
+        P::EnumNumber(n) => R::Int(*n as i64),
+        P::Message(m) => proto_message(m),
+        P::List(l) => R::Array(l.iter().map(proto_value).collect()),
+        P::Map(m) => R::Struct(
+            m.iter()
+                .map(|(k, v)| {
+                    let key = match k {
+                        MapKey::Bool(b) => b.to_string(),
+                        MapKey::I32(i) => i.to_string(),
+                        MapKey::I64(i) => i.to_string(),
+                        MapKey::U32(u) => u.to_string(),
+                        MapKey::U64(u) => u.to_string(),
+                        MapKey::String(s) => s.clone(),
+                    };
+                    (key, proto_value(v))
+                })
+                .collect(),
+        ),
+    }
+}
+
+fn proto_message(m: &prost_reflect::DynamicMessage) -> crate::ros2msg::RosValue {
+    use prost_reflect::ReflectMessage;
+    crate::ros2msg::RosValue::Struct(
+        m.descriptor()
+            .fields()
+            .map(|f| (f.name().to_string(), proto_value(&m.get_field(&f))))
+            .collect(),
+    )
 }
 
 /// Decodes the messages of `topics` (all when empty) in file order, calling `f` on each until it
-/// returns false. Channels must be `cdr` with a `ros2msg` schema or `json`; any other encoding on
-/// a wanted topic is an error naming the topic.
+/// returns false. Channels must be `cdr` with a `ros2msg` schema, `protobuf` with a
+/// FileDescriptorSet schema, or `json`; any other encoding on a wanted topic is an error naming
+/// the topic.
 pub fn for_each_message(
     file: &Path,
     buf: &[u8],
@@ -372,10 +421,28 @@ pub fn for_each_message(
                         c.topic, c.schema_id
                     ))
                 })?;
+                if c.message_encoding == "protobuf" && enc == "protobuf" {
+                    let pool =
+                        prost_reflect::DescriptorPool::decode(text.as_slice()).map_err(|e| {
+                            bad(format!(
+                                "topic {}: schema {name}: not a FileDescriptorSet: {e}",
+                                c.topic
+                            ))
+                        })?;
+                    let desc = pool.get_message_by_name(name).ok_or_else(|| {
+                        bad(format!(
+                            "topic {}: the FileDescriptorSet has no message {name}",
+                            c.topic
+                        ))
+                    })?;
+                    channels.insert(c.id, Some((c.topic.clone(), Codec::Protobuf(desc))));
+                    continue;
+                }
                 if c.message_encoding != "cdr" || enc != "ros2msg" {
                     return Err(bad(format!(
                         "topic {}: message encoding {:?} with schema encoding {:?} is not supported \
-                         (ptpdata decodes cdr messages with ros2msg schemas, and json messages)",
+                         (ptpdata decodes cdr messages with ros2msg schemas, protobuf messages \
+                         with FileDescriptorSet schemas, and json messages)",
                         c.topic, c.message_encoding, enc
                     )));
                 }
@@ -395,6 +462,11 @@ pub fn for_each_message(
                     Codec::Json => serde_json::from_slice::<Value>(&data)
                         .map(|j| crate::ros2msg::RosValue::from_json(&j))
                         .map_err(|e| format!("not JSON: {e}")),
+                    Codec::Protobuf(desc) => {
+                        prost_reflect::DynamicMessage::decode(desc.clone(), data.as_ref())
+                            .map(|m| proto_message(&m))
+                            .map_err(|e| format!("not a valid {} protobuf: {e}", desc.full_name()))
+                    }
                 }
                 .map_err(|e| {
                     bad(format!(

@@ -27,6 +27,8 @@ pub struct SourceSettings {
     pub no_video: bool,
     /// Drop episodes whose video files are missing instead of refusing the input (LeRobot).
     pub skip_missing_video: bool,
+    /// The mapping file that turns topics into features (MCAP).
+    pub mapping: Option<std::path::PathBuf>,
 }
 
 /// One episode as planned from metadata.
@@ -102,6 +104,8 @@ static BUILTIN_SOURCES: &[&dyn Source] = &[
     &crate::source_robomimic::RobomimicSource,
     #[cfg(feature = "lerobot")]
     &crate::source_lerobot::LerobotSource,
+    #[cfg(feature = "mcap")]
+    &crate::source_mcap::McapSource,
 ];
 
 /// The source named `name`, or the first that can read `path` when `name` is `None`/`"auto"`.

@@ -8,6 +8,7 @@ mod cache;
 mod export;
 mod lerobot;
 mod mcap;
+mod mcap_ingest;
 mod robomimic;
 mod sampler;
 mod store_ops;

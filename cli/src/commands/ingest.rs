@@ -19,12 +19,15 @@ pub enum Format {
     Robomimic,
     /// A LeRobot v2.1 / v3.0 dataset directory (meta/info.json).
     Lerobot,
+    /// An MCAP recording (or a directory of them), with --mapping.
+    Mcap,
 }
 
 /// Arguments of `ptpdata ingest`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// The input: a robomimic .hdf5 file or a LeRobot dataset directory.
+    /// The input: a robomimic .hdf5 file, a LeRobot dataset directory, or an MCAP file (or a
+    /// directory of .mcap files) with --mapping.
     pub src: PathBuf,
     /// The store directory to create.
     #[arg(long, short)]
@@ -44,6 +47,10 @@ pub struct Args {
     /// Ingest NaN/Inf values instead of refusing the file.
     #[arg(long)]
     pub allow_nonfinite: bool,
+    /// MCAP: the mapping file (TOML or JSON) saying which topic and field make each feature, the
+    /// target fps, the clock, max_age and what an episode is (see docs/mcap.md).
+    #[arg(long)]
+    pub mapping: Option<PathBuf>,
     /// LeRobot: leave out video features (cameras).
     #[arg(long)]
     pub no_video: bool,
@@ -89,6 +96,8 @@ struct Summary<'a> {
     frames_per_second: f64,
     content_hash: &'a str,
     warnings: &'a [String],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sync_report: Option<&'a serde_json::Value>,
 }
 
 impl Args {
@@ -105,6 +114,7 @@ impl Args {
                 Format::Auto => None,
                 Format::Robomimic => Some("robomimic".into()),
                 Format::Lerobot => Some("lerobot".into()),
+                Format::Mcap => Some("mcap".into()),
             },
             settings: SourceSettings {
                 obs_keys: self.obs_keys.clone(),
@@ -113,6 +123,7 @@ impl Args {
                 allow_nonfinite: self.allow_nonfinite,
                 no_video: self.no_video,
                 skip_missing_video: self.skip_missing_video,
+                mapping: self.mapping.clone(),
             },
             mode,
             writer: WriterOptions {
@@ -151,6 +162,7 @@ impl Args {
                 frames_per_second: report.frames_added as f64 / secs.max(1e-9),
                 content_hash: &m.content_hash,
                 warnings: &report.warnings,
+                sync_report: m.env.pointer("/mcap/sync_report"),
             })?;
         } else {
             for w in &report.warnings {
@@ -170,7 +182,41 @@ impl Args {
                 m.num_frames,
                 human_bytes(size)
             );
+            if let Some(r) = m.env.pointer("/mcap/sync_report") {
+                print_sync_report(r);
+            }
         }
         Ok(0)
+    }
+}
+
+/// The MCAP alignment's sync report as a table on stderr.
+fn print_sync_report(r: &serde_json::Value) {
+    let f = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.1}"));
+    eprintln!(
+        "sync: {} ticks at {} fps on {} time, {} kept, {} dropped as stale (max_age {:.3} s)",
+        r["ticks"],
+        r["fps"],
+        r["time"].as_str().unwrap_or("?"),
+        r["kept_ticks"],
+        r["dropped_ticks"],
+        r["max_age_s"].as_f64().unwrap_or(f64::NAN)
+    );
+    eprintln!(
+        "  {:32} {:24} {:>9} {:>9} {:>9} {:>9} {:>7}",
+        "feature", "topic", "messages", "p50 ms", "p95 ms", "max ms", "stale"
+    );
+    if let Some(feats) = r["features"].as_object() {
+        for (name, x) in feats {
+            eprintln!(
+                "  {name:32} {:24} {:>9} {:>9} {:>9} {:>9} {:>7}",
+                x["topic"].as_str().unwrap_or(""),
+                x["messages"].to_string(),
+                f(&x["lag_ms_p50"]),
+                f(&x["lag_ms_p95"]),
+                f(&x["lag_ms_max"]),
+                x["stale_ticks"].to_string()
+            );
+        }
     }
 }
