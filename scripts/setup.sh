@@ -3,7 +3,7 @@
 # first and does nothing when it is already done.
 #   - apt: libhdf5-dev (robomimic HDF5 through the system libhdf5), pkg-config, a C compiler,
 #     FFmpeg 5.1's libraries + clang (ffmpeg-next's bindgen) for LeRobot video, and the ffmpeg CLI
-#     (test fixtures, the decode floor of `ptpdata bench lerobot`)
+#     (test fixtures, the decode floor of `ptpdata bench lerobot`), c-blosc for zarr replay buffers
 #   - .venv/: the project-local Python with h5py, numpy, pyarrow and the mcap writers (test oracles,
 #     fixtures, bench reference)
 #   - .cache/libtorch/: the CPU part of libtorch 2.11.0 (what tch 0.24 links against), unzipped from
@@ -12,9 +12,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 APT_PACKAGES=(libhdf5-dev pkg-config build-essential python3-venv
-  ffmpeg libavcodec-dev libavformat-dev libavutil-dev libswscale-dev clang libclang-dev)
+  ffmpeg libavcodec-dev libavformat-dev libavutil-dev libswscale-dev clang libclang-dev libblosc-dev)
 PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap-ros2-support==0.6.0"
-  "mcap-protobuf-support==0.6.0" "foxglove-schemas-protobuf==0.4.0" "protobuf==7.37.0" "pillow==12.0.0")
+  "mcap-protobuf-support==0.6.0" "foxglove-schemas-protobuf==0.4.0" "protobuf==7.37.0" "pillow==12.0.0"
+  "zarr==2.18.7" "numcodecs==0.15.2")
 
 missing=()
 for p in "${APT_PACKAGES[@]}"; do

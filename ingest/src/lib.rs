@@ -29,6 +29,8 @@ pub mod source_lerobot;
 pub mod source_mcap;
 #[cfg(feature = "robomimic")]
 pub mod source_robomimic;
+#[cfg(feature = "zarr")]
+pub mod source_zarr;
 #[cfg(feature = "robomimic")]
 pub mod synth;
 #[cfg(feature = "video")]

@@ -106,6 +106,8 @@ static BUILTIN_SOURCES: &[&dyn Source] = &[
     &crate::source_lerobot::LerobotSource,
     #[cfg(feature = "mcap")]
     &crate::source_mcap::McapSource,
+    #[cfg(feature = "zarr")]
+    &crate::source_zarr::ZarrSource,
 ];
 
 /// The source named `name`, or the first that can read `path` when `name` is `None`/`"auto"`.

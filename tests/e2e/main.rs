@@ -14,3 +14,4 @@ mod sampler;
 mod store_ops;
 mod train;
 mod util;
+mod zarr;

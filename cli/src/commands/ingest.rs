@@ -21,6 +21,8 @@ pub enum Format {
     Lerobot,
     /// An MCAP recording (or a directory of them), with --mapping.
     Mcap,
+    /// A Diffusion Policy zarr replay buffer directory (data/<key>, meta/episode_ends).
+    Zarr,
 }
 
 /// Arguments of `ptpdata ingest`.
@@ -115,6 +117,7 @@ impl Args {
                 Format::Robomimic => Some("robomimic".into()),
                 Format::Lerobot => Some("lerobot".into()),
                 Format::Mcap => Some("mcap".into()),
+                Format::Zarr => Some("zarr".into()),
             },
             settings: SourceSettings {
                 obs_keys: self.obs_keys.clone(),

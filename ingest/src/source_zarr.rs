@@ -1,0 +1,612 @@
+//! Diffusion Policy zarr replay buffers → store episodes.
+//!
+//! Layout read (REFERENCE §5): a zarr v2 directory store with `data/<key>` arrays that
+//! concatenate every step of every episode along axis 0 and `meta/episode_ends` (cumulative
+//! int64 ends). Each array is `.zarray` metadata (shape, chunks, `<f4`-style dtype, compressor,
+//! fill value, C order) plus one file per chunk, named by chunk coordinates joined by the
+//! array's `dimension_separator`.
+//!
+//! Decisions:
+//! - a small reader of our own rather than a general zarr library: the replay buffer uses a
+//!   narrow slice of zarr v2 (directory store, no filters, C order), and reading only the chunks
+//!   an episode overlaps keeps memory at one episode; chunks may be split along any axis;
+//! - compressors: Blosc (through the system c-blosc, any inner codec and shuffle — what
+//!   zarr-python and Diffusion Policy write by default), zstd, zlib and gzip; a missing chunk
+//!   file is the array's fill value, as zarr defines;
+//! - feature kinds by name (`action*` → action, uint8 rank-4 arrays → images, anything else →
+//!   state), names kept (`img`, `state`, `action`);
+//! - everything is validated at open from metadata: every array must have `episode_ends[-1]`
+//!   rows, `episode_ends` must increase.
+
+use std::path::{Path, PathBuf};
+
+use ptpdata_schemas::{DType, EpisodeData, Feature, FeatureKind, SourceInfo, Values};
+use serde_json::Value as Json;
+
+use crate::source::{DatasetPlan, EpisodePlan, OpenedSource, Source, SourceSettings};
+use crate::{Error, Result};
+
+/// The Diffusion Policy zarr source.
+pub struct ZarrSource;
+
+impl Source for ZarrSource {
+    fn name(&self) -> &'static str {
+        "zarr"
+    }
+
+    fn expects(&self) -> &'static str {
+        "a Diffusion Policy zarr replay buffer directory (data/<key>, meta/episode_ends)"
+    }
+
+    fn can_read(&self, path: &Path) -> bool {
+        path.is_dir() && path.join("meta/episode_ends/.zarray").is_file()
+    }
+
+    fn open(&self, path: &Path, settings: &SourceSettings) -> Result<Box<dyn OpenedSource>> {
+        Ok(Box::new(Zarr::open(path, settings)?))
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Compressor {
+    None,
+    Blosc,
+    Zstd,
+    Zlib,
+    Gzip,
+}
+
+/// One zarr v2 array.
+#[derive(Clone, Debug)]
+struct Array {
+    dir: PathBuf,
+    shape: Vec<usize>,
+    chunks: Vec<usize>,
+    dtype: DType,
+    big_endian: bool,
+    compressor: Compressor,
+    fill: Vec<u8>,
+    sep: String,
+}
+
+fn layout(file: &Path, object: impl Into<String>, expected: impl Into<String>) -> Error {
+    Error::Layout {
+        file: file.to_path_buf(),
+        object: object.into(),
+        expected: expected.into(),
+    }
+}
+
+impl Array {
+    fn open(dir: &Path) -> Result<Array> {
+        let meta = dir.join(".zarray");
+        let text = std::fs::read_to_string(&meta).map_err(|e| Error::Io {
+            path: meta.clone(),
+            source: e,
+        })?;
+        let j: Json = serde_json::from_str(&text)
+            .map_err(|e| layout(&meta, "file", format!("zarr v2 array metadata ({e})")))?;
+        let bad = |what: &str, exp: String| layout(&meta, what, exp);
+        if j.get("zarr_format").and_then(|v| v.as_u64()) != Some(2) {
+            return Err(bad("zarr_format", "2".into()));
+        }
+        let ints = |k: &str| -> Result<Vec<usize>> {
+            j.get(k)
+                .and_then(|v| serde_json::from_value::<Vec<usize>>(v.clone()).ok())
+                .ok_or_else(|| bad(k, "a list of integers".into()))
+        };
+        let shape = ints("shape")?;
+        let chunks = ints("chunks")?;
+        if shape.is_empty() || chunks.len() != shape.len() || chunks.contains(&0) {
+            return Err(bad(
+                "chunks",
+                format!("one positive chunk size per dimension of {shape:?}, found {chunks:?}"),
+            ));
+        }
+        let dt = j
+            .get("dtype")
+            .and_then(|v| v.as_str())
+            .ok_or_else(|| bad("dtype", "a string such as \"<f4\"".into()))?;
+        let (big_endian, code) = match dt.as_bytes().first() {
+            Some(b'<') | Some(b'|') | Some(b'=') => (false, &dt[1..]),
+            Some(b'>') => (true, &dt[1..]),
+            _ => (false, dt),
+        };
+        let dtype = match code {
+            "f4" => DType::Float32,
+            "f8" => DType::Float64,
+            "u1" => DType::Uint8,
+            "i1" => DType::Int8,
+            "u2" => DType::Uint16,
+            "i2" => DType::Int16,
+            "u4" => DType::Uint32,
+            "i4" => DType::Int32,
+            "u8" => DType::Uint64,
+            "i8" => DType::Int64,
+            "b1" => DType::Bool,
+            other => {
+                return Err(bad(
+                    "dtype",
+                    format!("a numeric dtype (f4, f8, u1, i8, b1, …), found {other:?}"),
+                ))
+            }
+        };
+        if j.get("order").and_then(|v| v.as_str()).unwrap_or("C") != "C" {
+            return Err(bad("order", "C (row-major) order".into()));
+        }
+        if !j
+            .get("filters")
+            .is_none_or(|f| f.is_null() || f.as_array().is_some_and(|a| a.is_empty()))
+        {
+            return Err(bad(
+                "filters",
+                format!("no filters, found {}", j["filters"]),
+            ));
+        }
+        let compressor = match j.get("compressor") {
+            None | Some(Json::Null) => Compressor::None,
+            Some(c) => match c.get("id").and_then(|v| v.as_str()) {
+                Some("blosc") => Compressor::Blosc,
+                Some("zstd") => Compressor::Zstd,
+                Some("zlib") => Compressor::Zlib,
+                Some("gzip") => Compressor::Gzip,
+                other => {
+                    return Err(bad(
+                        "compressor",
+                        format!("blosc, zstd, zlib or gzip, found {other:?}"),
+                    ))
+                }
+            },
+        };
+        let size = dtype.size();
+        let fill = match j.get("fill_value") {
+            Some(Json::Number(n)) => {
+                let f = n.as_f64().unwrap_or(0.0);
+                let mut b = match dtype {
+                    DType::Float32 => (f as f32).to_le_bytes().to_vec(),
+                    DType::Float64 => f.to_le_bytes().to_vec(),
+                    _ => (n.as_i64().unwrap_or(f as i64)).to_le_bytes()[..size].to_vec(),
+                };
+                b.truncate(size);
+                b
+            }
+            Some(Json::Bool(x)) => vec![*x as u8],
+            _ => vec![0u8; size],
+        };
+        Ok(Array {
+            dir: dir.to_path_buf(),
+            shape,
+            chunks,
+            dtype,
+            big_endian,
+            compressor,
+            fill,
+            sep: j
+                .get("dimension_separator")
+                .and_then(|v| v.as_str())
+                .unwrap_or(".")
+                .to_string(),
+        })
+    }
+
+    /// Bytes of one element.
+    fn item(&self) -> usize {
+        self.dtype.size()
+    }
+
+    /// Elements of one row (all axes after the first).
+    fn row_elems(&self) -> usize {
+        self.shape[1..].iter().product()
+    }
+
+    /// The decoded bytes of chunk `coords` (full chunk shape, fill value when absent).
+    fn chunk(&self, coords: &[usize]) -> Result<Vec<u8>> {
+        let name: Vec<String> = coords.iter().map(|c| c.to_string()).collect();
+        let path = self.dir.join(name.join(&self.sep));
+        let n: usize = self.chunks.iter().product::<usize>() * self.item();
+        let raw = match std::fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Ok(self.fill.iter().copied().cycle().take(n).collect());
+            }
+            Err(e) => return Err(Error::Io { path, source: e }),
+        };
+        let bad = |why: String| layout(&path, "chunk", why);
+        let mut out = match self.compressor {
+            Compressor::None => raw,
+            Compressor::Blosc => blosc_decompress(&raw, n).map_err(bad)?,
+            Compressor::Zstd => zstd::bulk::decompress(&raw, n)
+                .map_err(|e| bad(format!("a zstd frame of {n} bytes ({e})")))?,
+            Compressor::Zlib | Compressor::Gzip => {
+                let mut d = libdeflater::Decompressor::new();
+                let mut buf = vec![0u8; n];
+                let got = if self.compressor == Compressor::Zlib {
+                    d.zlib_decompress(&raw, &mut buf)
+                } else {
+                    d.gzip_decompress(&raw, &mut buf)
+                }
+                .map_err(|e| bad(format!("a {:?} stream of {n} bytes ({e})", self.compressor)))?;
+                buf.truncate(got);
+                buf
+            }
+        };
+        if out.len() != n {
+            return Err(bad(format!(
+                "{n} bytes once decompressed ({:?} chunk of {:?}), found {}",
+                self.compressor,
+                self.chunks,
+                out.len()
+            )));
+        }
+        if self.big_endian && self.item() > 1 {
+            for e in out.chunks_exact_mut(self.item()) {
+                e.reverse();
+            }
+        }
+        Ok(out)
+    }
+
+    /// Rows `a..b` (C order, native endian), assembled from every chunk they overlap.
+    fn rows(&self, a: usize, b: usize) -> Result<Vec<u8>> {
+        let nd = self.shape.len();
+        let mut out = vec![0u8; (b - a) * self.row_elems() * self.item()];
+        if b <= a {
+            return Ok(out);
+        }
+        let grid: Vec<usize> = (0..nd)
+            .map(|d| self.shape[d].div_ceil(self.chunks[d]))
+            .collect();
+        let others: usize = grid[1..].iter().product();
+        let c0 = self.chunks[0];
+        for ci0 in a / c0..=(b - 1) / c0 {
+            for k in 0..others {
+                // k → chunk indices along axes 1.. (row-major)
+                let mut coords = vec![0usize; nd];
+                coords[0] = ci0;
+                let mut rem = k;
+                for d in (1..nd).rev() {
+                    coords[d] = rem % grid[d];
+                    rem /= grid[d];
+                }
+                let chunk = self.chunk(&coords)?;
+                self.copy_chunk(&chunk, &coords, a, b, &mut out);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Copies the part of `chunk` (at chunk coordinates `coords`) inside rows `a..b` into `out`
+    /// (rows `a..b` of the full array), one contiguous run along the last axis at a time.
+    fn copy_chunk(&self, chunk: &[u8], coords: &[usize], a: usize, b: usize, out: &mut [u8]) {
+        let item = self.item();
+        let nd = self.shape.len();
+        let start: Vec<usize> = (0..nd).map(|d| coords[d] * self.chunks[d]).collect();
+        let ext: Vec<usize> = (0..nd)
+            .map(|d| self.chunks[d].min(self.shape[d] - start[d]))
+            .collect();
+        let mut cstride = vec![1usize; nd];
+        let mut ostride = vec![1usize; nd];
+        for d in (0..nd - 1).rev() {
+            cstride[d] = cstride[d + 1] * self.chunks[d + 1];
+            ostride[d] = ostride[d + 1] * self.shape[d + 1];
+        }
+        let (r0, r1) = (
+            start[0].max(a) - start[0],
+            (start[0] + ext[0]).min(b) - start[0],
+        );
+        if r0 >= r1 {
+            return;
+        }
+        if nd == 1 {
+            let (src, dst) = (r0 * item, (start[0] + r0 - a) * item);
+            let len = (r1 - r0) * item;
+            out[dst..dst + len].copy_from_slice(&chunk[src..src + len]);
+            return;
+        }
+        let run = ext[nd - 1] * item;
+        // Odometer over the chunk-local indices of axes 0..nd-1 (the last axis is the run).
+        let mut idx = vec![0usize; nd - 1];
+        idx[0] = r0;
+        loop {
+            let mut coff = 0;
+            let mut ooff = (start[0] + idx[0] - a) * ostride[0] + start[nd - 1];
+            coff += idx[0] * cstride[0];
+            for d in 1..nd - 1 {
+                coff += idx[d] * cstride[d];
+                ooff += (start[d] + idx[d]) * ostride[d];
+            }
+            out[ooff * item..ooff * item + run]
+                .copy_from_slice(&chunk[coff * item..coff * item + run]);
+            let mut d = nd - 2;
+            loop {
+                idx[d] += 1;
+                let lim = if d == 0 { r1 } else { ext[d] };
+                if idx[d] < lim {
+                    break;
+                }
+                if d == 0 {
+                    return;
+                }
+                idx[d] = 0;
+                d -= 1;
+            }
+        }
+    }
+}
+
+/// Decompresses one Blosc frame of `n` bytes with the system c-blosc.
+fn blosc_decompress(src: &[u8], n: usize) -> std::result::Result<Vec<u8>, String> {
+    let mut nbytes = 0usize;
+    // SAFETY: blosc_cbuffer_validate reads at most `src.len()` bytes of `src`.
+    let ok =
+        unsafe { blosc_sys::blosc_cbuffer_validate(src.as_ptr().cast(), src.len(), &mut nbytes) };
+    if ok < 0 {
+        return Err(format!(
+            "a Blosc frame ({} bytes do not form one)",
+            src.len()
+        ));
+    }
+    if nbytes != n {
+        return Err(format!("a Blosc frame of {n} bytes, it holds {nbytes}"));
+    }
+    let mut out = vec![0u8; n];
+    // SAFETY: `out` has room for `n` bytes, the frame was validated to hold exactly `n`.
+    let got = unsafe {
+        blosc_sys::blosc_decompress_ctx(src.as_ptr().cast(), out.as_mut_ptr().cast(), n, 1)
+    };
+    if got < 0 || got as usize != n {
+        return Err(format!("a decodable Blosc frame (c-blosc returned {got})"));
+    }
+    Ok(out)
+}
+
+/// An opened replay buffer.
+pub struct Zarr {
+    root: PathBuf,
+    arrays: Vec<Array>,
+    ends: Vec<usize>,
+    plan: DatasetPlan,
+    allow_nonfinite: bool,
+}
+
+fn bytes_to_values(dtype: DType, b: Vec<u8>) -> Values {
+    macro_rules! cast {
+        ($t:ty, $n:literal) => {
+            b.chunks_exact($n)
+                .map(|c| <$t>::from_le_bytes(c.try_into().expect("sized")))
+                .collect()
+        };
+    }
+    match dtype {
+        DType::Bool => Values::Bool(b.iter().map(|&x| x != 0).collect()),
+        DType::Uint8 => Values::Uint8(b),
+        DType::Int8 => Values::Int8(b.iter().map(|&x| x as i8).collect()),
+        DType::Uint16 => Values::Uint16(cast!(u16, 2)),
+        DType::Int16 => Values::Int16(cast!(i16, 2)),
+        DType::Uint32 => Values::Uint32(cast!(u32, 4)),
+        DType::Int32 => Values::Int32(cast!(i32, 4)),
+        DType::Uint64 => Values::Uint64(cast!(u64, 8)),
+        DType::Int64 => Values::Int64(cast!(i64, 8)),
+        DType::Float32 => Values::Float32(cast!(f32, 4)),
+        DType::Float64 => Values::Float64(cast!(f64, 8)),
+    }
+}
+
+impl Zarr {
+    /// Opens the replay buffer at `root`.
+    pub fn open(root: &Path, settings: &SourceSettings) -> Result<Zarr> {
+        let ends_arr = Array::open(&root.join("meta/episode_ends"))?;
+        let meta = root.join("meta/episode_ends/.zarray");
+        if ends_arr.shape.len() != 1
+            || !matches!(
+                ends_arr.dtype,
+                DType::Int64 | DType::Int32 | DType::Uint64 | DType::Uint32
+            )
+        {
+            return Err(layout(
+                &meta,
+                "meta/episode_ends",
+                format!(
+                    "a 1-d integer array, found {:?} of shape {:?}",
+                    ends_arr.dtype, ends_arr.shape
+                ),
+            ));
+        }
+        let raw = ends_arr.rows(0, ends_arr.shape[0])?;
+        let ends: Vec<usize> = match bytes_to_values(ends_arr.dtype, raw) {
+            Values::Int64(v) => v.into_iter().map(|x| x.max(0) as usize).collect(),
+            Values::Int32(v) => v.into_iter().map(|x| x.max(0) as usize).collect(),
+            Values::Uint64(v) => v.into_iter().map(|x| x as usize).collect(),
+            Values::Uint32(v) => v.into_iter().map(|x| x as usize).collect(),
+            _ => unreachable!("checked"),
+        };
+        if ends.is_empty() {
+            return Err(layout(&meta, "meta/episode_ends", "at least one episode"));
+        }
+        let mut prev = 0;
+        for (i, &e) in ends.iter().enumerate() {
+            if e <= prev {
+                return Err(layout(&meta, "meta/episode_ends", format!("strictly increasing cumulative ends (episode {i} ends at {e}, the one before at {prev})")));
+            }
+            prev = e;
+        }
+        let total = *ends.last().expect("non-empty");
+        let data = root.join("data");
+        let mut keys: Vec<String> = std::fs::read_dir(&data)
+            .map_err(|e| Error::Io {
+                path: data.clone(),
+                source: e,
+            })?
+            .flatten()
+            .filter(|e| e.path().join(".zarray").is_file())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        keys.sort();
+        if let Some(want) = &settings.obs_keys {
+            for k in want {
+                if !keys.contains(k) {
+                    return Err(Error::UnknownObsKey {
+                        file: root.to_path_buf(),
+                        key: k.clone(),
+                        group: "data".into(),
+                        available: keys.clone(),
+                    });
+                }
+            }
+            keys.retain(|k| want.contains(k) || k.starts_with("action"));
+        }
+        if keys.is_empty() {
+            return Err(layout(
+                &data,
+                "data",
+                "at least one array (data/<key>/.zarray)",
+            ));
+        }
+        let mut arrays = Vec::new();
+        let mut features = Vec::new();
+        for k in &keys {
+            let a = Array::open(&data.join(k))?;
+            if a.shape[0] != total {
+                return Err(layout(
+                    &data.join(k).join(".zarray"),
+                    format!("data/{k}"),
+                    format!("{total} rows (meta/episode_ends[-1]), found {}", a.shape[0]),
+                ));
+            }
+            let image =
+                a.dtype == DType::Uint8 && a.shape.len() == 4 && matches!(a.shape[3], 1 | 3 | 4);
+            let kind = if image {
+                FeatureKind::Image
+            } else if k.starts_with("action") {
+                FeatureKind::Action
+            } else if k.contains("reward") {
+                FeatureKind::Reward
+            } else {
+                FeatureKind::State
+            };
+            features.push(Feature {
+                name: k.clone(),
+                dtype: a.dtype,
+                shape: a.shape[1..].to_vec(),
+                kind,
+            });
+            arrays.push(a);
+        }
+        let mut start = 0;
+        let episodes = ends
+            .iter()
+            .enumerate()
+            .map(|(i, &e)| {
+                let p = EpisodePlan {
+                    source_name: format!("episode_{i}"),
+                    len: e - start,
+                    splits: Vec::new(),
+                    metadata: serde_json::json!({"from_step": start, "to_step": e}),
+                };
+                start = e;
+                p
+            })
+            .collect();
+        let plan = DatasetPlan {
+            dataset_name: root
+                .file_stem()
+                .map(|s| s.to_string_lossy().trim_end_matches(".zarr").to_string())
+                .unwrap_or_else(|| "zarr".into()),
+            fps: None,
+            env: serde_json::json!({"zarr": {"arrays": keys}}),
+            features,
+            episodes,
+            sources: vec![SourceInfo {
+                path: std::fs::canonicalize(root)
+                    .unwrap_or_else(|_| root.to_path_buf())
+                    .display()
+                    .to_string(),
+                format: "zarr".into(),
+                blake3: String::new(),
+                bytes: 0,
+                episodes: ends.len() as u64,
+            }],
+            warnings: Vec::new(),
+        };
+        Ok(Zarr {
+            root: root.to_path_buf(),
+            arrays,
+            ends,
+            plan,
+            allow_nonfinite: settings.allow_nonfinite,
+        })
+    }
+}
+
+impl OpenedSource for Zarr {
+    fn plan(&self) -> &DatasetPlan {
+        &self.plan
+    }
+
+    fn provenance(&self) -> Result<Vec<SourceInfo>> {
+        // blake3 over (relative path, blake3) of every file of the store, in path order.
+        fn walk(d: &Path, out: &mut Vec<PathBuf>) {
+            if let Ok(rd) = std::fs::read_dir(d) {
+                for e in rd.flatten() {
+                    let p = e.path();
+                    if p.is_dir() {
+                        walk(&p, out);
+                    } else {
+                        out.push(p);
+                    }
+                }
+            }
+        }
+        let mut files = Vec::new();
+        walk(&self.root, &mut files);
+        files.sort();
+        let mut h = blake3::Hasher::new();
+        let mut total = 0;
+        for f in &files {
+            let (hash, n) = ptpdata_schemas::fsutil::hash_file(f).map_err(|e| Error::Io {
+                path: f.clone(),
+                source: e,
+            })?;
+            total += n;
+            h.update(
+                f.strip_prefix(&self.root)
+                    .unwrap_or(f)
+                    .to_string_lossy()
+                    .as_bytes(),
+            );
+            h.update(b"\0");
+            h.update(hash.as_bytes());
+            h.update(b"\n");
+        }
+        let mut s = self.plan.sources.clone();
+        s[0].blake3 = h.finalize().to_hex().to_string();
+        s[0].bytes = total;
+        Ok(s)
+    }
+
+    fn read_episode(&self, index: usize) -> Result<EpisodeData> {
+        let b = self.ends[index];
+        let a = if index == 0 { 0 } else { self.ends[index - 1] };
+        let mut columns = Vec::with_capacity(self.arrays.len());
+        for (arr, f) in self.arrays.iter().zip(&self.plan.features) {
+            let v = bytes_to_values(arr.dtype, arr.rows(a, b)?);
+            if !self.allow_nonfinite {
+                if let Some(at) = v.first_nonfinite() {
+                    let n = f.elements().max(1);
+                    return Err(Error::NonFinite {
+                        file: arr.dir.clone(),
+                        object: format!("data/{}", f.name),
+                        frame: at / n,
+                        element: at % n,
+                    });
+                }
+            }
+            columns.push(v);
+        }
+        Ok(EpisodeData {
+            len: b - a,
+            columns,
+            timestamps: None,
+        })
+    }
+}

@@ -1,0 +1,77 @@
+"""Diffusion Policy replay buffers written with zarr-python 2 (what DP itself uses), and an oracle.
+
+  zarr_buffer.py make OUT.zarr VARIANT   VARIANT: good | bad_ends | short_array | filters
+  zarr_buffer.py check OUT.zarr STORE
+
+`good`: data/img uint8 (N, 32, 40, 3) with DP's image compressor (Blosc zstd, no shuffle) in
+chunks of 7 frames, data/state float32 (N, 5) with zarr's default Blosc (lz4, byte shuffle),
+data/action float32 (N, 2) zstd, data/keypoint float64 (N, 9, 2) zlib chunked on two axes,
+data/stamp int64 (N,) bit-shuffled Blosc, big-endian data/force >f4 (N, 3) uncompressed, with one
+chunk file deleted (read as the fill value), and meta/episode_ends for 4 episodes.
+`check` compares every value of the store with zarr-python's reading of the same arrays.
+"""
+import glob
+import json
+import os
+import shutil
+import sys
+
+import numpy as np
+import zarr
+from numcodecs import Blosc, Zlib, Zstd
+
+
+def make(out, variant):
+    rng = np.random.default_rng(5)
+    lens = [23, 17, 31, 12]
+    n = sum(lens)
+    shutil.rmtree(out, ignore_errors=True)
+    root = zarr.group(zarr.DirectoryStore(out))
+    data, meta = root.create_group("data"), root.create_group("meta")
+    img = rng.integers(0, 256, size=(n, 32, 40, 3), dtype=np.uint8)
+    data.array("img", img, chunks=(7, 32, 40, 3), compressor=Blosc(cname="zstd", clevel=5, shuffle=Blosc.NOSHUFFLE))
+    data.array("state", rng.standard_normal((n, 5)).astype(np.float32), chunks=(10, 5))
+    data.array("action", rng.standard_normal((n, 2)).astype(np.float32), chunks=(n, 2), compressor=Zstd(level=3))
+    data.array("keypoint", rng.standard_normal((n, 9, 2)), chunks=(16, 4, 2), compressor=Zlib(level=1))
+    data.array("stamp", np.arange(n, dtype=np.int64) * 100, chunks=(20,),
+               compressor=Blosc(cname="lz4", clevel=3, shuffle=Blosc.BITSHUFFLE))
+    force = data.array("force", rng.standard_normal((n, 3)).astype(">f4"), chunks=(25, 3), compressor=None, fill_value=0.0)
+    os.remove(os.path.join(out, "data/force/1.0"))  # zarr reads a missing chunk as fill_value
+    ends = np.cumsum(lens).astype(np.int64)
+    if variant == "bad_ends":
+        ends[2] = ends[1]
+    if variant == "short_array":
+        data.array("short", np.zeros((n - 1, 2), np.float32))
+    if variant == "filters":
+        from numcodecs import Delta
+        data.array("delta", np.zeros((n, 2), np.float32), filters=[Delta(dtype="f4")])
+    meta.array("episode_ends", ends)
+
+
+def check(src, store):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    root = zarr.open(zarr.DirectoryStore(src), mode="r")
+    m = json.load(open(os.path.join(store, "manifest.json")))
+    frames = pa.concat_tables([pq.read_table(p) for p in sorted(glob.glob(os.path.join(store, "frames/part-*.parquet")))])
+    eps = pq.read_table(os.path.join(store, "episodes.parquet")).to_pylist()
+    ends = root["meta/episode_ends"][:]
+    assert [e["length"] for e in eps] == list(np.diff(np.concatenate([[0], ends]))), eps
+    for f in m["features"]:
+        ref = root["data"][f["name"]][:]
+        col = frames.column(f["name"]).combine_chunks()
+        n = len(col)
+        if pa.types.is_fixed_size_binary(col.type):
+            w = col.type.byte_width
+            got = np.frombuffer(col.buffers()[1], np.uint8)[col.offset * w:(col.offset + n) * w].reshape(ref.shape)
+        elif pa.types.is_fixed_size_list(col.type):
+            got = col.flatten().to_numpy(zero_copy_only=False).reshape(ref.shape)
+        else:
+            got = col.to_numpy(zero_copy_only=False).reshape(ref.shape)
+        assert np.array_equal(got, ref.astype(ref.dtype.newbyteorder("="))), f["name"]
+        assert f["shape"] == list(ref.shape[1:]), (f["name"], f["shape"], ref.shape)
+    print(f"OK {len(eps)} episodes, {frames.num_rows} frames, {len(m['features'])} arrays")
+
+
+if __name__ == "__main__":
+    make(sys.argv[2], sys.argv[3]) if sys.argv[1] == "make" else check(sys.argv[2], sys.argv[3])
