@@ -50,7 +50,7 @@ pub struct Args {
     #[arg(long)]
     pub allow_nonfinite: bool,
     /// MCAP: the mapping file (TOML or JSON) saying which topic and field make each feature, the
-    /// target fps, the clock, max_age and what an episode is (see docs/mcap.md).
+    /// target fps, the clock, max_age and what an episode is (see docs/formats.md).
     #[arg(long)]
     pub mapping: Option<PathBuf>,
     /// LeRobot: leave out video features (cameras).
