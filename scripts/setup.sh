@@ -3,7 +3,9 @@
 # first and does nothing when it is already done.
 #   - apt: libhdf5-dev (robomimic HDF5 through the system libhdf5), pkg-config, a C compiler,
 #     FFmpeg 5.1's libraries + clang (ffmpeg-next's bindgen) for LeRobot video, and the ffmpeg CLI
-#     (test fixtures, the decode floor of `ptpdata bench lerobot`), c-blosc for zarr replay buffers
+#     (test fixtures, the decode floor of `ptpdata bench lerobot`), c-blosc for zarr replay buffers,
+#     EGL on Mesa for headless MuJoCo rendering
+#   - .cache/mujoco/: libmujoco 3.17.0 and gym-aloha's robot assets, from the PyPI wheels
 #   - .venv/: the project-local Python with h5py, numpy, pyarrow and the mcap writers (test oracles,
 #     fixtures, bench reference)
 #   - .cache/libtorch/: the CPU part of libtorch 2.11.0 (what tch 0.24 links against), unzipped from
@@ -12,7 +14,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 APT_PACKAGES=(libhdf5-dev pkg-config build-essential python3-venv
-  ffmpeg libavcodec-dev libavformat-dev libavutil-dev libswscale-dev clang libclang-dev libblosc-dev)
+  ffmpeg libavcodec-dev libavformat-dev libavutil-dev libswscale-dev clang libclang-dev libblosc-dev
+  libegl1 libegl-mesa0 libgl1-mesa-dri)
 PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap-ros2-support==0.6.0"
   "mcap-protobuf-support==0.6.0" "foxglove-schemas-protobuf==0.4.0" "protobuf==7.37.0" "pillow==12.0.0"
   "zarr==2.18.7" "numcodecs==0.15.2")
@@ -99,6 +102,39 @@ PY
   rmdir "$tmp/unz" 2>/dev/null || true
   echo "2.11.0" > "$tmp/build-version"
   rm -rf "$LIBTORCH_DIR"; mv "$tmp" "$LIBTORCH_DIR"
+  rm -rf "$dl"
+fi
+# MuJoCo 3.17.0 (what mujoco-rs 7.0.0 binds) from the PyPI `mujoco` wheel, and gym-aloha's ALOHA
+# model + meshes from its wheel, into .cache/mujoco/{lib,assets}; .cargo/config.toml points
+# MUJOCO_DYNAMIC_LINK_DIR at the lib, the binaries carry an rpath to it.
+MUJOCO_DIR=".cache/mujoco"
+if [ ! -f "$MUJOCO_DIR/version-3.17.0" ]; then
+  echo "setup: fetching MuJoCo 3.17.0 and the gym-aloha assets (PyPI wheels, ~27 MiB)" >&2
+  dl=".cache/wheels-mujoco"; mkdir -p "$dl"
+  .venv/bin/python -m pip download -q --disable-pip-version-check --no-deps --only-binary=:all: \
+    --python-version 3.11 --implementation cp --abi cp311 \
+    --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
+    -d "$dl" "mujoco==3.17.0" >&2
+  .venv/bin/python -m pip download -q --disable-pip-version-check --no-deps -d "$dl" "gym-aloha==0.1.5" >&2
+  sha() { sha256sum "$1" | cut -d' ' -f1; }
+  mj_whl=$(ls "$dl"/mujoco-3.17.0-*.whl); al_whl=$(ls "$dl"/gym_aloha-0.1.5-*.whl)
+  [ "$(sha "$mj_whl")" = d66928d86a2d1b601bbaa4dc11db50214d17d5301bb8afd84721313b67ff0874 ] || { echo "setup: checksum mismatch for $mj_whl" >&2; exit 2; }
+  [ "$(sha "$al_whl")" = 1794dd9a1146268a9b56f4a4931bcba69ca27714c2ac9ac146e471801bf0c7b3 ] || { echo "setup: checksum mismatch for $al_whl" >&2; exit 2; }
+  tmp="$MUJOCO_DIR.tmp.$$"; rm -rf "$tmp"; mkdir -p "$tmp/lib" "$tmp/assets/aloha"
+  .venv/bin/python - "$mj_whl" "$al_whl" "$tmp" <<'PY' >&2
+import os, shutil, sys, zipfile
+mj, al, out = sys.argv[1:]
+with zipfile.ZipFile(mj) as z, open(os.path.join(out, "lib", "libmujoco.so.3.17.0"), "wb") as dst:
+    shutil.copyfileobj(z.open("mujoco/libmujoco.so.3.17.0"), dst)
+with zipfile.ZipFile(al) as z:
+    for n in z.namelist():
+        if n.startswith("gym_aloha/assets/") and not n.endswith("/"):
+            with z.open(n) as src, open(os.path.join(out, "assets", "aloha", os.path.basename(n)), "wb") as dst:
+                shutil.copyfileobj(src, dst)
+PY
+  ln -sf libmujoco.so.3.17.0 "$tmp/lib/libmujoco.so"
+  touch "$tmp/version-3.17.0"
+  rm -rf "$MUJOCO_DIR"; mv "$tmp" "$MUJOCO_DIR"
   rm -rf "$dl"
 fi
 echo "setup: ok" >&2

@@ -11,6 +11,7 @@ mod mcap;
 mod mcap_ingest;
 mod robomimic;
 mod sampler;
+mod sim;
 mod store_ops;
 mod train;
 mod util;

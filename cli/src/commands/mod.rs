@@ -6,7 +6,9 @@ mod bench_lerobot;
 mod bench_sampler;
 mod bench_train;
 mod cache;
+mod collect;
 mod demo;
+mod eval;
 mod export;
 mod info;
 mod ingest;
@@ -43,6 +45,16 @@ enum Command {
     ///
     /// Example: ptpdata ingest image.hdf5 --out stores/square --filter-key train
     Ingest(ingest::Args),
+    /// Collect scripted demonstrations in MuJoCo into a store (aloha-return).
+    ///
+    /// Example: ptpdata collect aloha-return --episodes 100 --out stores/aloha
+    #[command(subcommand)]
+    Collect(collect::CollectCommand),
+    /// Run a policy in closed loop in MuJoCo: success rate with a 95 % interval, per-episode
+    /// JSON, a PNG strip of one rollout.
+    ///
+    /// Example: ptpdata eval --task aloha-return --policy scripted --episodes 50
+    Eval(eval::Args),
     /// Write a store back out as a LeRobot v3.0 dataset (videos encoded) or a robomimic HDF5 file.
     ///
     /// Example: ptpdata export stores/square --to lerobot-v3 exports/square
@@ -107,6 +119,8 @@ impl Cli {
         match self.command {
             Command::Ingest(a) => a.run(),
             Command::Export(a) => a.run(),
+            Command::Collect(c) => c.run(),
+            Command::Eval(a) => a.run(),
             Command::Info(a) => a.run(),
             Command::Validate(a) => a.run(),
             Command::Stats(a) => a.run(),

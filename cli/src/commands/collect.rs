@@ -1,0 +1,141 @@
+//! `ptpdata collect aloha-return --episodes N --out STORE`: scripted demonstrations in MuJoCo.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use ptpdata_schemas::WriteMode;
+use ptpdata_sim::collect::{collect_aloha, CollectOptions};
+
+use crate::util::print_json;
+
+#[derive(Subcommand, Debug)]
+pub enum CollectCommand {
+    /// ALOHA pick-centre-return: the right ViperX arm picks a cube, carries it to the centre and
+    /// wiggles it, then puts it back on the start spot nearer to where it began (50 Hz, 500
+    /// steps; cameras top and right_wrist 84x84; 7-d state and actions).
+    #[command(name = "aloha-return")]
+    AlohaReturn(Args),
+}
+
+/// Cameras of aloha-return.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum Camera {
+    /// The overhead camera.
+    Top,
+    /// The camera on the right wrist.
+    RightWrist,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Episodes to run.
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// The store to write.
+    #[arg(long, short)]
+    pub out: PathBuf,
+    /// Seed of episode 0 (episode i uses seed + i): scene draw and policy noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Waypoint noise (metres, uniform ±).
+    #[arg(long, default_value_t = 0.03)]
+    pub noise: f64,
+    /// Parallel workers (default: all cores).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Drop failed episodes (default: keep them, in split "failed"; successes in "success").
+    #[arg(long)]
+    pub only_success: bool,
+    /// Cameras to render, comma-separated.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Camera::Top, Camera::RightWrist])]
+    pub cameras: Vec<Camera>,
+    /// Replace an existing store (atomically).
+    #[arg(long)]
+    pub overwrite: bool,
+    /// No progress bar.
+    #[arg(long, short)]
+    pub quiet: bool,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl CollectCommand {
+    pub fn run(&self) -> anyhow::Result<i32> {
+        let CollectCommand::AlohaReturn(a) = self;
+        let opts = CollectOptions {
+            episodes: a.episodes,
+            seed: a.seed,
+            noise: a.noise,
+            workers: a
+                .workers
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            only_success: a.only_success,
+            cameras: a
+                .cameras
+                .iter()
+                .map(|c| match c {
+                    Camera::Top => "top".to_string(),
+                    Camera::RightWrist => "right_wrist".to_string(),
+                })
+                .collect(),
+            mode: if a.overwrite {
+                WriteMode::Overwrite
+            } else {
+                WriteMode::CreateNew
+            },
+        };
+        let bar = if a.quiet || a.json {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(a.episodes as u64)
+        };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "collect [{bar:30}] {pos}/{len} episodes {msg} {elapsed_precise} ETA {eta}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        let rep = collect_aloha(&a.out, &opts, &|done, ok| {
+            bar.set_position(done as u64);
+            bar.set_message(format!("{ok}/{done} successful"));
+        });
+        bar.finish_and_clear();
+        let rep = rep.with_context(|| {
+            format!(
+                "collection failed; nothing was written to {}",
+                a.out.display()
+            )
+        })?;
+        if a.json {
+            print_json(&rep)?;
+        } else {
+            eprintln!(
+                "collected {} aloha-return episodes ({} frames) into {} in {:.1} s ({:.2} s per episode per worker)",
+                rep.episodes_written, rep.frames, a.out.display(), rep.seconds, rep.seconds_per_episode
+            );
+            eprintln!(
+                "scripted success: {}/{} = {:.1} %{}",
+                rep.successes,
+                rep.episodes_run,
+                100.0 * rep.success_rate,
+                if a.only_success {
+                    " (failures dropped)"
+                } else {
+                    " (failures kept in split \"failed\")"
+                }
+            );
+            eprintln!(
+                "memory: the target guessed from the state at step {} by leave-one-out nearest neighbour: {:.1} % (chance {:.1} %, {} episodes)",
+                rep.memory.at_step,
+                100.0 * rep.memory.nn_accuracy,
+                100.0 * rep.memory.chance,
+                rep.memory.episodes
+            );
+        }
+        Ok(0)
+    }
+}

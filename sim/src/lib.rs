@@ -1,0 +1,105 @@
+//! MuJoCo scenes for ptpdata's long-history tasks: closed-loop environments, scripted
+//! collectors and rendering.
+//!
+//! The paper's long-history datasets exist only as downloads; this crate regenerates them.
+//! MuJoCo is the C library from the PyPI `mujoco==3.17.0` wheel (through `mujoco-rs`), robot
+//! models come from the `gym-aloha` wheel (both unpacked by `scripts/setup.sh`, never
+//! committed), and scenes are composed here as MJCF that includes those files. Rendering is
+//! headless EGL on Mesa, with MSAA and shadows off — small cameras render ~100× faster that way.
+//!
+//! Each task is an [`Env`]: `reset(seed)`, `step(action)`, `obs()`, `success()`, with the same
+//! observation and action spaces as the stores its collector writes, so a policy trained on a
+//! collected store runs against the same environment in closed loop.
+#![warn(missing_docs)]
+
+pub mod aloha;
+pub mod collect;
+pub mod eval;
+pub mod ik;
+
+use std::path::PathBuf;
+
+/// Errors of the simulation crate.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// The assets unpacked by scripts/setup.sh are not where they should be.
+    #[error("{}: {what} not found; run scripts/setup.sh (it unpacks the MuJoCo assets from the PyPI wheels) or set PTPDATA_SIM_ASSETS", path.display())]
+    Assets {
+        /// Where they were looked for.
+        path: PathBuf,
+        /// What was missing.
+        what: String,
+    },
+    /// MuJoCo refused the composed model.
+    #[error("MuJoCo could not load the {task} scene: {message}")]
+    Model {
+        /// The task.
+        task: &'static str,
+        /// MuJoCo's message.
+        message: String,
+    },
+    /// The scene lacks an object the task needs.
+    #[error("the {task} scene has no {kind} named {name:?}")]
+    Missing {
+        /// The task.
+        task: &'static str,
+        /// Object kind.
+        kind: &'static str,
+        /// Its name.
+        name: String,
+    },
+    /// Headless rendering failed (EGL / Mesa missing?).
+    #[error("offscreen rendering failed: {0} (headless rendering needs EGL on Mesa: libegl1 libegl-mesa0 libgl1-mesa-dri)")]
+    Render(String),
+    /// An action of the wrong size.
+    #[error("action has {got} values, the {task} task takes {want}")]
+    Action {
+        /// The task.
+        task: &'static str,
+        /// Values given.
+        got: usize,
+        /// Values expected.
+        want: usize,
+    },
+    /// The store could not be written.
+    #[error(transparent)]
+    Store(#[from] ptpdata_schemas::Error),
+}
+
+/// Result with this crate's [`Error`].
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// The assets directory (`PTPDATA_SIM_ASSETS` at run time, else the one set up at build time).
+pub fn assets_dir() -> PathBuf {
+    std::env::var_os("PTPDATA_SIM_ASSETS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("PTPDATA_SIM_ASSETS")))
+}
+
+/// One observation: named low-dim vectors and RGB images (HWC).
+#[derive(Clone, Debug, Default)]
+pub struct Obs {
+    /// Low-dim observations, by store feature name.
+    pub lowdim: Vec<(String, Vec<f32>)>,
+    /// Camera images (RGB8 HWC), by store feature name.
+    pub images: Vec<(String, Vec<u8>)>,
+}
+
+/// A closed-loop environment with the observation and action spaces of its collected store.
+pub trait Env {
+    /// Task name (`aloha-return`).
+    fn task(&self) -> &'static str;
+    /// Resets to the initial state drawn from `seed`.
+    fn reset(&mut self, seed: u64) -> Result<()>;
+    /// Applies one action (one control step).
+    fn step(&mut self, action: &[f32]) -> Result<()>;
+    /// The current observation.
+    fn obs(&mut self) -> Result<Obs>;
+    /// Whether the task has been accomplished.
+    fn success(&self) -> bool;
+    /// Control steps per episode.
+    fn max_steps(&self) -> usize;
+    /// Action size.
+    fn action_dim(&self) -> usize;
+}

@@ -1,0 +1,80 @@
+//! The aloha-return scene in MuJoCo: it loads, renders, the scripted policy does the task, and
+//! episodes are a function of their seed.
+
+use ptpdata_sim::aloha::{AlohaEnv, ScriptedPolicy, IMAGE};
+use ptpdata_sim::Env;
+
+#[test]
+fn scene_loads_and_renders_non_blank_images() {
+    let mut env = AlohaEnv::new(&["top", "right_wrist"]).expect("scene loads");
+    env.reset(0).unwrap();
+    for _ in 0..3 {
+        let a: Vec<f32> = env.arm_q().iter().map(|&q| q as f32).chain([1.0]).collect();
+        env.step(&a).unwrap();
+    }
+    let obs = env.obs().unwrap();
+    assert_eq!(obs.lowdim[0].0, "observation.state");
+    assert_eq!(obs.lowdim[0].1.len(), 7);
+    assert_eq!(obs.images.len(), 2);
+    for (name, px) in &obs.images {
+        assert_eq!(px.len(), IMAGE * IMAGE * 3, "{name}");
+        let mean = px.iter().map(|&v| v as f64).sum::<f64>() / px.len() as f64;
+        let var = px.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / px.len() as f64;
+        assert!(
+            var > 25.0,
+            "{name}: nearly uniform image (mean {mean:.1}, var {var:.1})"
+        );
+    }
+    // The two cameras see different things.
+    assert_ne!(obs.images[0].1, obs.images[1].1);
+    assert!(env.step(&[0.0; 3]).is_err(), "a 3-d action is refused");
+}
+
+#[test]
+fn scripted_episode_succeeds_and_is_a_function_of_its_seed() {
+    let run = |seed: u64| {
+        let mut env = AlohaEnv::new(&[]).unwrap();
+        env.reset(seed).unwrap();
+        let mut pol = ScriptedPolicy::new(&env, seed, 0.03);
+        let d0 = dist(env.pinch(), env.start);
+        let mut d60 = 0.0;
+        let mut lifted = 0.0f64;
+        for t in 0..env.max_steps() {
+            let a = pol.act(&mut env, t);
+            env.step(&a).unwrap();
+            if t == 90 {
+                d60 = dist(env.pinch(), [env.start[0], env.start[1], 0.14]);
+            }
+            lifted = lifted.max(env.cube()[2]);
+        }
+        (
+            env.success(),
+            env.cube(),
+            d0,
+            d60,
+            lifted,
+            env.start,
+            env.target,
+        )
+    };
+    let (ok, end, d0, d_above, lifted, start, target) = run(0);
+    assert!(
+        d_above < 0.03 && d0 > 0.2,
+        "the gripper reaches the cube: {d0:.3} → {d_above:.3}"
+    );
+    assert!(lifted > 0.15, "the cube is lifted: {lifted:.3}");
+    assert!(
+        ok,
+        "scripted episode 0 fails: cube {end:?}, start {start:?}, target {target:?}"
+    );
+    // the target is the spot nearer the start
+    let near = if start[1] < 0.5 { 0.4 } else { 0.6 };
+    assert_eq!(target[1], near);
+    let again = run(0);
+    assert_eq!(again.1, end, "same seed, same episode");
+    assert_ne!(run(1).5, start, "another seed, another cube position");
+}
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
