@@ -171,6 +171,15 @@ pub enum Error {
     Store(#[from] ptpdata_schemas::Error),
 }
 
+/// An [`Error::Layout`]: `file`, the object inside it, and what was expected there.
+pub(crate) fn layout(file: &Path, object: impl Into<String>, expected: impl Into<String>) -> Error {
+    Error::Layout {
+        file: file.to_path_buf(),
+        object: object.into(),
+        expected: expected.into(),
+    }
+}
+
 /// Result with this crate's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 

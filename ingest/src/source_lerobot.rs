@@ -34,7 +34,7 @@ use rayon::prelude::*;
 use serde_json::Value as Json;
 
 use crate::source::{DatasetPlan, EpisodePlan, OpenedSource, Source, SourceSettings};
-use crate::{Error, Result};
+use crate::{layout, Error, Result};
 
 /// LeRobot's timestamp tolerance when matching video frames to data rows.
 pub const VIDEO_TOLERANCE_S: f64 = 1e-4;
@@ -114,14 +114,6 @@ pub struct Lerobot {
     features: Vec<LFeature>,
     episodes: Vec<LEpisode>,
     allow_nonfinite: bool,
-}
-
-fn layout(file: &Path, object: impl Into<String>, expected: impl Into<String>) -> Error {
-    Error::Layout {
-        file: file.to_path_buf(),
-        object: object.into(),
-        expected: expected.into(),
-    }
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {

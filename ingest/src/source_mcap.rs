@@ -46,7 +46,7 @@ use serde_json::Value as Json;
 use crate::mcap_read::{for_each_message, Decoded};
 use crate::ros2msg::RosValue;
 use crate::source::{DatasetPlan, EpisodePlan, OpenedSource, Source, SourceSettings};
-use crate::{Error, Result};
+use crate::{layout, Error, Result};
 
 const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
 
@@ -260,14 +260,6 @@ pub struct Mcap {
     files: Vec<FileData>,
     episodes: Vec<McapEpisode>,
     plan: DatasetPlan,
-}
-
-fn layout(file: &Path, object: impl Into<String>, expected: impl Into<String>) -> Error {
-    Error::Layout {
-        file: file.to_path_buf(),
-        object: object.into(),
-        expected: expected.into(),
-    }
 }
 
 fn is_image_message(v: &RosValue) -> bool {

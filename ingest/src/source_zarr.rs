@@ -24,7 +24,7 @@ use ptpdata_schemas::{DType, EpisodeData, Feature, FeatureKind, SourceInfo, Valu
 use serde_json::Value as Json;
 
 use crate::source::{DatasetPlan, EpisodePlan, OpenedSource, Source, SourceSettings};
-use crate::{Error, Result};
+use crate::{layout, Error, Result};
 
 /// The Diffusion Policy zarr source.
 pub struct ZarrSource;
@@ -67,14 +67,6 @@ struct Array {
     compressor: Compressor,
     fill: Vec<u8>,
     sep: String,
-}
-
-fn layout(file: &Path, object: impl Into<String>, expected: impl Into<String>) -> Error {
-    Error::Layout {
-        file: file.to_path_buf(),
-        object: object.into(),
-        expected: expected.into(),
-    }
 }
 
 impl Array {

@@ -86,26 +86,12 @@ pub fn init() {
     });
 }
 
-/// What a video file holds.
-#[derive(Clone, Debug)]
-pub struct VideoInfo {
-    /// Width in pixels.
-    pub width: u32,
-    /// Height in pixels.
-    pub height: u32,
-    /// Codec name (`av1`, `h264`).
-    pub codec: String,
-    /// Frames, when the container says.
-    pub frames: Option<u64>,
-    /// Duration in seconds, when known.
-    pub duration: Option<f64>,
-}
-
-/// Reads the stream parameters of `path`'s best video stream.
-pub fn probe(path: &Path) -> Result<VideoInfo, VideoError> {
-    init();
-    let ictx = ffmpeg::format::input(path).map_err(ff(path, "open"))?;
-    let stream = ictx
+/// The index and time base (seconds per tick) of the file's best video stream.
+fn best_video(
+    ictx: &ffmpeg::format::context::Input,
+    path: &Path,
+) -> Result<(usize, f64), VideoError> {
+    let s = ictx
         .streams()
         .best(ffmpeg::media::Type::Video)
         .ok_or_else(|| VideoError::Ffmpeg {
@@ -113,23 +99,7 @@ pub fn probe(path: &Path) -> Result<VideoInfo, VideoError> {
             what: "find a video stream",
             message: "the file has no video stream".into(),
         })?;
-    let ctx = ffmpeg::codec::context::Context::from_parameters(stream.parameters())
-        .map_err(ff(path, "read the stream parameters"))?;
-    let dec = ctx
-        .decoder()
-        .video()
-        .map_err(ff(path, "open the decoder"))?;
-    let tb = f64::from(stream.time_base());
-    Ok(VideoInfo {
-        width: dec.width(),
-        height: dec.height(),
-        codec: dec
-            .codec()
-            .map(|c| c.name().to_string())
-            .unwrap_or_default(),
-        frames: u64::try_from(stream.frames()).ok().filter(|&n| n > 0),
-        duration: (stream.duration() > 0).then(|| stream.duration() as f64 * tb),
-    })
+    Ok((s.index(), f64::from(s.time_base())))
 }
 
 /// Decodes, from `path`, the frames at `times` (seconds from the start of the file, ascending),
@@ -148,17 +118,7 @@ pub fn decode_at(
         return Ok(out);
     }
     let mut ictx = ffmpeg::format::input(path).map_err(ff(path, "open"))?;
-    let (index, tb) = {
-        let s = ictx
-            .streams()
-            .best(ffmpeg::media::Type::Video)
-            .ok_or_else(|| VideoError::Ffmpeg {
-                file: path.to_path_buf(),
-                what: "find a video stream",
-                message: "the file has no video stream".into(),
-            })?;
-        (s.index(), f64::from(s.time_base()))
-    };
+    let (index, tb) = best_video(&ictx, path)?;
     let params = ictx.stream(index).expect("index is valid").parameters();
     let mut ctx = ffmpeg::codec::context::Context::from_parameters(params)
         .map_err(ff(path, "read the stream parameters"))?;

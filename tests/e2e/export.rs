@@ -7,17 +7,11 @@ use crate::lerobot::{check_lerobot, lerobot_fixture};
 use crate::util::*;
 
 fn compare(a: &Path, b: &Path, opts: &str) -> String {
-    let o = py(
+    oracle(
         "compare_stores.py",
         &[a.as_os_str(), b.as_os_str(), opts.as_ref()],
-    );
-    assert!(
-        o.code == 0 && o.stdout.starts_with("OK"),
-        "stores differ:\n{}\n{}",
-        o.stdout,
-        o.stderr
-    );
-    o.stdout
+        b,
+    )
 }
 
 fn export(store: &Path, to: &str, out: &Path, extra: &[&str]) -> Out {

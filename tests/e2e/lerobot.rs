@@ -16,18 +16,11 @@ pub fn lerobot_fixture(dir: &Path, version: &str, variant: &str, extra: &[&str])
 
 /// Checks a store against its LeRobot source with the pyarrow + ffmpeg CLI oracle.
 pub fn check_lerobot(src: &Path, store: &Path, opts: &str) -> String {
-    let o = py(
+    oracle(
         "check_lerobot.py",
         &[src.as_os_str(), store.as_os_str(), opts.as_ref()],
-    );
-    assert!(
-        o.code == 0 && o.stdout.starts_with("OK"),
-        "oracle rejected {}:\n{}\n{}",
-        store.display(),
-        o.stdout,
-        o.stderr
-    );
-    o.stdout
+        store,
+    )
 }
 
 #[test]

@@ -17,7 +17,7 @@ fn recording(dir: &Path, variant: &str) -> PathBuf {
 }
 
 fn check(src: &Path, mapping: &Path, store: &Path) -> String {
-    let o = py(
+    oracle(
         "mcap_robot.py",
         &[
             "check".as_ref(),
@@ -25,15 +25,8 @@ fn check(src: &Path, mapping: &Path, store: &Path) -> String {
             mapping.as_os_str(),
             store.as_os_str(),
         ],
-    );
-    assert!(
-        o.code == 0 && o.stdout.starts_with("OK"),
-        "oracle rejected {}:\n{}\n{}",
-        store.display(),
-        o.stdout,
-        o.stderr
-    );
-    o.stdout
+        store,
+    )
 }
 
 fn write(dir: &Path, name: &str, text: &str) -> PathBuf {

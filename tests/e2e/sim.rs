@@ -37,6 +37,27 @@ fn collect_validate_and_evaluate_aloha_return() {
         names,
         ["observation.state", "observation.images.top", "action"]
     );
+    // --only-success (a blind pre-pass finds failures first) into a second store.
+    let kept = d.path().join("kept");
+    let o = ptpdata(&[
+        "collect".as_ref(),
+        "aloha-return".as_ref(),
+        "--episodes".as_ref(),
+        "2".as_ref(),
+        "--seed".as_ref(),
+        "5".as_ref(),
+        "--cameras".as_ref(),
+        "right-wrist".as_ref(),
+        "--only-success".as_ref(),
+        "--out".as_ref(),
+        kept.as_os_str(),
+    ])
+    .ok();
+    assert!(o.stderr.contains("failures dropped"), "{}", o.stderr);
+    assert_eq!(
+        manifest(&kept)["features"][1]["name"],
+        "observation.images.right_wrist"
+    );
     // An existing store is not replaced without --overwrite.
     let o = ptpdata(&[
         "collect".as_ref(),

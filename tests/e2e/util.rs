@@ -97,18 +97,25 @@ pub fn fixture(dir: &Path, variant: &str) -> PathBuf {
     p
 }
 
-/// Checks a store against its source with the h5py + pyarrow oracle.
-pub fn check_store(src: &Path, store: &Path, opts: &str) {
-    let o = py(
-        "check_store.py",
-        &[src.as_os_str(), store.as_os_str(), opts.as_ref()],
-    );
+/// Runs an oracle script that prints `OK …` when `store` is right, and returns what it printed.
+pub fn oracle<S: AsRef<std::ffi::OsStr>>(script: &str, args: &[S], store: &Path) -> String {
+    let o = py(script, args);
     assert!(
         o.code == 0 && o.stdout.starts_with("OK"),
-        "oracle rejected {}:\n{}\n{}",
+        "{script} rejected {}:\n{}\n{}",
         store.display(),
         o.stdout,
         o.stderr
+    );
+    o.stdout
+}
+
+/// Checks a store against its source with the h5py + pyarrow oracle.
+pub fn check_store(src: &Path, store: &Path, opts: &str) {
+    oracle(
+        "check_store.py",
+        &[src.as_os_str(), store.as_os_str(), opts.as_ref()],
+        store,
     );
 }
 

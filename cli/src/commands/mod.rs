@@ -2,6 +2,7 @@
 
 mod bench;
 mod bench_cache;
+mod bench_collect;
 mod bench_lerobot;
 mod bench_sampler;
 mod bench_train;
