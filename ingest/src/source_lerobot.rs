@@ -113,6 +113,8 @@ pub struct Lerobot {
     plan: DatasetPlan,
     features: Vec<LFeature>,
     episodes: Vec<LEpisode>,
+    /// Whether the data files have LeRobot's `timestamp` column (checked on the first at open).
+    has_ts: bool,
     allow_nonfinite: bool,
 }
 
@@ -282,10 +284,39 @@ fn files_under(dir: &Path, ext: &str) -> Vec<PathBuf> {
     out
 }
 
-/// Reads all record batches of `file` with only `columns` (names; missing ones are an error).
-fn read_parquet(file: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>> {
+/// Reads the record batches of `file` with only `columns` (names; missing ones are an error).
+/// With `episode`, only the row groups whose `episode_index` statistics may hold it are read: a
+/// v3.0 data file holds many episodes, and reading it whole for each one would read it once per
+/// episode.
+fn read_parquet(file: &Path, columns: &[&str], episode: Option<u64>) -> Result<Vec<RecordBatch>> {
     let f = File::open(file).map_err(io_err(file))?;
-    let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(pq_err(file))?;
+    let mut b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(pq_err(file))?;
+    if let Some(e) = episode {
+        let col = b
+            .parquet_schema()
+            .columns()
+            .iter()
+            .position(|c| c.path().string() == "episode_index");
+        if let Some(col) = col {
+            let groups: Vec<usize> = b
+                .metadata()
+                .row_groups()
+                .iter()
+                .enumerate()
+                .filter(|(_, rg)| match rg.column(col).statistics() {
+                    Some(parquet::file::statistics::Statistics::Int64(st)) => {
+                        match (st.min_opt(), st.max_opt()) {
+                            (Some(&lo), Some(&hi)) => lo <= e as i64 && e as i64 <= hi,
+                            _ => true,
+                        }
+                    }
+                    _ => true,
+                })
+                .map(|(i, _)| i)
+                .collect();
+            b = b.with_row_groups(groups);
+        }
+    }
     let schema = b.schema().clone();
     let mut idx = Vec::new();
     for c in columns {
@@ -624,7 +655,7 @@ impl Lerobot {
         }
 
         // The features against the first data file's schema.
-        {
+        let has_ts = {
             let file = &raw[0].data_file;
             let f = File::open(file).map_err(io_err(file))?;
             let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(pq_err(file))?;
@@ -642,14 +673,16 @@ impl Lerobot {
                 })?;
                 check_type(file, lf, field.data_type())?;
             }
-            if schema.field_with_name("timestamp").is_err() && !video_keys.is_empty() {
+            let has_ts = schema.field_with_name("timestamp").is_ok();
+            if !has_ts && !video_keys.is_empty() {
                 return Err(layout(
                     file,
                     "column \"timestamp\"",
                     "the timestamp column (needed to find video frames)",
                 ));
             }
-        }
+            has_ts
+        };
 
         let splits: Vec<(String, (u64, u64))> = info
             .get("splits")
@@ -719,6 +752,7 @@ impl Lerobot {
             plan,
             features,
             episodes,
+            has_ts,
             allow_nonfinite: settings.allow_nonfinite,
         })
     }
@@ -958,6 +992,24 @@ fn read_v3_episodes(
     Ok(())
 }
 
+/// The child values of rows `start..start+len` of a (large) list column, checking that each row
+/// holds `n` values: (child array, first child index, child count).
+fn list_rows<O: arrow_array::OffsetSizeTrait>(
+    l: &arrow_array::GenericListArray<O>,
+    start: usize,
+    len: usize,
+    n: usize,
+) -> std::result::Result<(ArrayRef, usize, usize), String> {
+    let off = l.value_offsets();
+    for r in start..start + len {
+        let k = (off[r + 1] - off[r]).as_usize();
+        if k != n {
+            return Err(format!("{n} values per frame, row {r} has {k}"));
+        }
+    }
+    Ok((l.values().clone(), off[start].as_usize(), len * n))
+}
+
 /// Appends rows `start..start+len` of a data column to `out`, checking the per-frame size.
 fn append_rows(
     file: &Path,
@@ -977,28 +1029,8 @@ fn append_rows(
             let l = a.as_fixed_size_list();
             (l.values().clone(), l.value_offset_at(start), len * n)
         }
-        DataType::List(_) => {
-            let l = a.as_list::<i32>();
-            let off = l.value_offsets();
-            for r in start..start + len {
-                let k = (off[r + 1] - off[r]) as usize;
-                if k != n {
-                    return Err(bad(format!("{n} values per frame, row {r} has {k}")));
-                }
-            }
-            (l.values().clone(), off[start] as usize, len * n)
-        }
-        DataType::LargeList(_) => {
-            let l = a.as_list::<i64>();
-            let off = l.value_offsets();
-            for r in start..start + len {
-                let k = (off[r + 1] - off[r]) as usize;
-                if k != n {
-                    return Err(bad(format!("{n} values per frame, row {r} has {k}")));
-                }
-            }
-            (l.values().clone(), off[start] as usize, len * n)
-        }
+        DataType::List(_) => list_rows(a.as_list::<i32>(), start, len, n).map_err(bad)?,
+        DataType::LargeList(_) => list_rows(a.as_list::<i64>(), start, len, n).map_err(bad)?,
         _ => (arrow_array::make_array(a.to_data()), start, len),
     };
     macro_rules! ext {
@@ -1145,18 +1177,15 @@ impl OpenedSource for Lerobot {
             .filter(|f| !matches!(f.col, Col::Video))
             .map(|f| f.key.as_str())
             .collect();
-        let has_ts = {
-            let f = File::open(file).map_err(io_err(file))?;
-            let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(pq_err(file))?;
-            b.schema().field_with_name("timestamp").is_ok()
-        };
+        let has_ts = self.has_ts;
         if has_ts {
             names.push("timestamp");
         }
         if self.version == Version::V3 {
             names.push("episode_index");
         }
-        let batches = read_parquet(file, &names)?;
+        let only = (self.version == Version::V3).then_some(ep.index);
+        let batches = read_parquet(file, &names, only)?;
         let mut columns: Vec<Values> = self
             .features
             .iter()

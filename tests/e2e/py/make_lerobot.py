@@ -134,8 +134,9 @@ def main(out, version, variant, n_eps=3, hw="64x64", cams=2, codec="av1"):
         groups = [list(range(n_eps - 1)), [n_eps - 1]] if n_eps > 1 else [[0]]
         os.makedirs(os.path.join(out, "data/chunk-000"), exist_ok=True)
         for fi, g in enumerate(groups):
+            # small row groups, so that episodes span several and readers must select them
             pq.write_table(pa.concat_tables([tables[e] for e in g]),
-                           os.path.join(out, "data/chunk-000", f"file-{fi:03d}.parquet"))
+                           os.path.join(out, "data/chunk-000", f"file-{fi:03d}.parquet"), row_group_size=16)
         starts = np.concatenate([[0], np.cumsum(lengths)])
         for k in cam_keys:
             if videos[k]:
