@@ -136,7 +136,6 @@ impl Rng {
 
 /// The environment.
 pub struct AlohaEnv {
-    model: Arc<MjModel>,
     data: MjData<Arc<MjModel>>,
     scratch: MjData<Arc<MjModel>>,
     renderer: Option<MjRenderer>,
@@ -147,6 +146,8 @@ pub struct AlohaEnv {
     finger_qpos: usize,
     cube_qpos: usize,
     cube_body: usize,
+    /// (qpos address, actuator, value) of both arms' home pose.
+    home: Vec<(usize, usize, f64)>,
     t: usize,
     /// Cube start (xyz).
     pub start: [f64; 3],
@@ -234,6 +235,29 @@ impl AlohaEnv {
                     .map_err(|e| Error::Render(e.to_string()))?,
             )
         };
+        let mut home = Vec::new();
+        for side in ["left", "right"] {
+            let pose = [0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.024, -0.024];
+            let names = JOINTS
+                .iter()
+                .copied()
+                .chain(["left_finger", "right_finger"]);
+            for (j, v) in names.zip(pose) {
+                let jid = id(
+                    &model,
+                    MjtObjBase::mjOBJ_JOINT,
+                    "joint",
+                    &format!("vx300s_{side}/{j}"),
+                )?;
+                let act = id(
+                    &model,
+                    MjtObjBase::mjOBJ_ACTUATOR,
+                    "actuator",
+                    &format!("{side}_{j}"),
+                )?;
+                home.push((model.jnt_qposadr()[jid] as usize, act, v));
+            }
+        }
         let data = MjData::new(model.clone());
         let scratch = MjData::new(model.clone());
         Ok(AlohaEnv {
@@ -248,11 +272,11 @@ impl AlohaEnv {
             finger_qpos: model.jnt_qposadr()[finger] as usize,
             cube_qpos: model.jnt_qposadr()[cube_joint] as usize,
             cube_body,
-            model,
             data,
             scratch,
             renderer,
             cameras: cams,
+            home,
             t: 0,
             start: [0.0; 3],
             target: [0.0; 2],
@@ -264,6 +288,18 @@ impl AlohaEnv {
     /// The right arm's joint angles.
     pub fn arm_q(&self) -> Vec<f64> {
         self.ik.qpos.iter().map(|&a| self.data.qpos()[a]).collect()
+    }
+
+    /// The low-dim observation: the right arm's joint angles and the gripper opening.
+    pub fn state(&self) -> Vec<f32> {
+        let mut s: Vec<f32> = self.arm_q().iter().map(|&q| q as f32).collect();
+        s.push(self.gripper() as f32);
+        s
+    }
+
+    /// Cameras rendered by [`Env::obs`].
+    pub fn n_cameras(&self) -> usize {
+        self.cameras.len()
     }
 
     /// Gripper opening in [0, 1].
@@ -313,37 +349,10 @@ impl Env for AlohaEnv {
     fn reset(&mut self, seed: u64) -> Result<()> {
         let mut rng = Rng::new(seed);
         self.data.reset();
-        // Both arms at gym-aloha's home pose.
-        let home = [0.0, -0.96, 1.16, 0.0, -0.3, 0.0];
-        let nq = self.model.ffi().nq as usize;
-        let _ = nq;
-        for side in ["left", "right"] {
-            for (k, j) in JOINTS.iter().enumerate() {
-                let jid = self
-                    .model
-                    .name_to_id(MjtObjBase::mjOBJ_JOINT, &format!("vx300s_{side}/{j}"))
-                    .expect("checked in new");
-                let a = self.model.jnt_qposadr()[jid] as usize;
-                self.data.qpos_mut()[a] = home[k];
-                let act = self
-                    .model
-                    .name_to_id(MjtObjBase::mjOBJ_ACTUATOR, &format!("{side}_{j}"))
-                    .expect("checked");
-                self.data.ctrl_mut()[act] = home[k];
-            }
-            for (f, v) in [("left_finger", 0.024), ("right_finger", -0.024)] {
-                let jid = self
-                    .model
-                    .name_to_id(MjtObjBase::mjOBJ_JOINT, &format!("vx300s_{side}/{f}"))
-                    .expect("checked");
-                let a = self.model.jnt_qposadr()[jid] as usize;
-                self.data.qpos_mut()[a] = v;
-                let act = self
-                    .model
-                    .name_to_id(MjtObjBase::mjOBJ_ACTUATOR, &format!("{side}_{f}"))
-                    .expect("checked");
-                self.data.ctrl_mut()[act] = v;
-            }
+        // Both arms at gym-aloha's home pose, their targets too.
+        for &(q, act, v) in &self.home {
+            self.data.qpos_mut()[q] = v;
+            self.data.ctrl_mut()[act] = v;
         }
         let x = rng.uniform(0.0, 0.2);
         let y = rng.uniform(0.4, 0.6);
@@ -391,8 +400,7 @@ impl Env for AlohaEnv {
     }
 
     fn obs(&mut self) -> Result<Obs> {
-        let mut state: Vec<f32> = self.arm_q().iter().map(|&q| q as f32).collect();
-        state.push(self.gripper() as f32);
+        let state = self.state();
         let mut images = Vec::new();
         if let Some(r) = &mut self.renderer {
             for (name, cam) in &self.cameras {

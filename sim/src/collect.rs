@@ -119,7 +119,7 @@ fn features(cameras: &[String]) -> Vec<Feature> {
 fn rollout(env: &mut AlohaEnv, seed: u64, noise: f64, record: bool) -> Result<Rollout> {
     env.reset(seed)?;
     let mut pol = ScriptedPolicy::new(env, seed, noise);
-    let ncam = if record { env.obs()?.images.len() } else { 0 };
+    let ncam = if record { env.n_cameras() } else { 0 };
     let mut state = Vec::with_capacity(STEPS * 7);
     let mut images: Vec<Vec<u8>> = vec![Vec::with_capacity(STEPS * IMAGE * IMAGE * 3); ncam];
     let mut actions = Vec::with_capacity(STEPS * 7);
@@ -129,11 +129,7 @@ fn rollout(env: &mut AlohaEnv, seed: u64, noise: f64, record: bool) -> Result<Ro
         let a = pol.act(env, t);
         let s: Vec<f32> = match &obs {
             Some(o) => o.lowdim[0].1.clone(),
-            None => {
-                let mut s: Vec<f32> = env.arm_q().iter().map(|&q| q as f32).collect();
-                s.push(env.gripper() as f32);
-                s
-            }
+            None => env.state(),
         };
         if t == STEPS / 2 {
             mid_state = s.clone();
