@@ -123,3 +123,22 @@ fn collect_validate_and_evaluate_aloha_return() {
         o.stderr
     );
 }
+
+#[test]
+fn missing_assets_are_a_clear_error_and_write_nothing() {
+    let d = tmp();
+    let store = d.path().join("aloha");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
+        .args(["collect", "aloha-return", "--episodes", "1", "--out"])
+        .arg(&store)
+        .env("PTPDATA_SIM_ASSETS", d.path().join("no-assets"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("no-assets/aloha/scene.xml: gym-aloha's MJCF not found; run scripts/setup.sh"),
+        "{err}"
+    );
+    assert!(!store.exists() && temp_leftovers(d.path()).is_empty());
+}

@@ -57,6 +57,27 @@ struct LerobotResult {
 }
 
 impl LerobotBench {
+    /// `ffmpeg` decoding `video` to raw RGB frames that are thrown away (one decoder thread when
+    /// `one_thread`, FFmpeg's own choice otherwise); same pixel conversion as ptpdata's.
+    fn decode_cmd(&self, video: &std::path::Path, one_thread: bool) -> Command {
+        let mut cmd = Command::new(&self.ffmpeg);
+        cmd.args(["-v", "error"]);
+        if one_thread {
+            cmd.args(["-threads", "1"]);
+        }
+        cmd.arg("-i").arg(video).args([
+            "-sws_flags",
+            "bilinear+accurate_rnd",
+            "-f",
+            "rawvideo",
+            "-pix_fmt",
+            "rgb24",
+            "-y",
+            "/dev/null",
+        ]);
+        cmd
+    }
+
     pub fn run(&self) -> anyhow::Result<i32> {
         if Command::new(&self.ffmpeg).arg("-version").output().is_err() {
             bail!(
@@ -159,20 +180,8 @@ impl LerobotBench {
             let mut peak = 0;
             if one_core {
                 for v in &videos {
-                    let mut cmd = Command::new(&self.ffmpeg);
+                    let mut cmd = self.decode_cmd(v, true);
                     pin_to_one_cpu(&mut cmd);
-                    cmd.args(["-v", "error", "-threads", "1", "-i"])
-                        .arg(v)
-                        .args([
-                            "-sws_flags",
-                            "bilinear+accurate_rnd",
-                            "-f",
-                            "rawvideo",
-                            "-pix_fmt",
-                            "rgb24",
-                            "-y",
-                            "/dev/null",
-                        ]);
                     peak = peak.max(timed(&mut cmd)?.0.peak_rss_bytes);
                 }
             } else {
@@ -180,20 +189,7 @@ impl LerobotBench {
                     let hs: Vec<_> = videos
                         .iter()
                         .map(|v| {
-                            s.spawn(move || {
-                                let mut cmd = Command::new(&self.ffmpeg);
-                                cmd.args(["-v", "error", "-i"]).arg(v).args([
-                                    "-sws_flags",
-                                    "bilinear+accurate_rnd",
-                                    "-f",
-                                    "rawvideo",
-                                    "-pix_fmt",
-                                    "rgb24",
-                                    "-y",
-                                    "/dev/null",
-                                ]);
-                                timed(&mut cmd).map(|r| r.0)
-                            })
+                            s.spawn(move || timed(&mut self.decode_cmd(v, false)).map(|r| r.0))
                         })
                         .collect();
                     hs.into_iter()

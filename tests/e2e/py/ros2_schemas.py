@@ -1,12 +1,8 @@
 """ROS 2 message definitions (ros2msg schema text, as rosbag2 writes them) shared by the MCAP
 fixture writers."""
 
-JOINT_STATE = """std_msgs/Header header
-string[] name
-float64[] position
-float64[] velocity
-float64[] effort
-================================================================================
+# The definitions std_msgs/Header depends on, appended to every message that has a header.
+HEADER_DEPS = """================================================================================
 MSG: std_msgs/Header
 builtin_interfaces/Time stamp
 string frame_id
@@ -15,6 +11,13 @@ MSG: builtin_interfaces/Time
 int32 sec
 uint32 nanosec
 """
+
+JOINT_STATE = """std_msgs/Header header
+string[] name
+float64[] position
+float64[] velocity
+float64[] effort
+""" + HEADER_DEPS
 
 MULTI_ARRAY = """std_msgs/MultiArrayLayout layout
 float64[] data
@@ -59,15 +62,7 @@ float64 w
 COMPRESSED = """std_msgs/Header header
 string format
 uint8[] data
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-"""
+""" + HEADER_DEPS
 
 IMAGE = """std_msgs/Header header
 uint32 height
@@ -76,14 +71,6 @@ string encoding
 uint8 is_bigendian
 uint32 step
 uint8[] data
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-"""
+""" + HEADER_DEPS
 
 STRING = "string data\n"
