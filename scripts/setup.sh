@@ -5,7 +5,8 @@
 #     FFmpeg 5.1's libraries + clang (ffmpeg-next's bindgen) for LeRobot video, and the ffmpeg CLI
 #     (test fixtures, the decode floor of `ptpdata bench lerobot`), c-blosc for zarr replay buffers,
 #     EGL on Mesa for headless MuJoCo rendering
-#   - .cache/mujoco/: libmujoco 3.17.0 and gym-aloha's robot assets, from the PyPI wheels
+#   - .cache/mujoco/: libmujoco 3.17.0, gym-aloha's ALOHA and robosuite's Panda/nut/pegs assets,
+#     from the PyPI wheels
 #   - .venv/: the project-local Python with h5py, numpy, pyarrow and the mcap writers (test oracles,
 #     fixtures, bench reference)
 #   - .cache/libtorch/: the CPU part of libtorch 2.11.0 (what tch 0.24 links against), unzipped from
@@ -135,6 +136,42 @@ PY
   ln -sf libmujoco.so.3.17.0 "$tmp/lib/libmujoco.so"
   touch "$tmp/version-3.17.0"
   rm -rf "$MUJOCO_DIR"; mv "$tmp" "$MUJOCO_DIR"
+  rm -rf "$dl"
+fi
+# robosuite's Panda, its gripper, the square nut and the pegs arena (square-long), from the
+# robosuite 1.5.1 wheel (~150 MiB download), into .cache/mujoco/assets/robosuite/ with the wheel's
+# relative layout (the XMLs refer to ../textures/…). Only the collision STL meshes of the arm are
+# taken: its OBJ visual meshes (~45 MB, millions of triangles) would make every 84×84 frame ~10×
+# slower; the scene drops the geoms that use them (sim/src/square.rs).
+RS_DIR="$MUJOCO_DIR/assets/robosuite"
+if [ ! -f "$RS_DIR/version-1.5.1" ]; then
+  echo "setup: fetching robosuite 1.5.1's Panda, gripper, nut and peg models (PyPI wheel, ~150 MiB)" >&2
+  dl=".cache/wheels-robosuite"; mkdir -p "$dl"
+  .venv/bin/python -m pip download -q --disable-pip-version-check --no-deps -d "$dl" "robosuite==1.5.1" >&2
+  rs_whl=$(ls "$dl"/robosuite-1.5.1-*.whl)
+  [ "$(sha256sum "$rs_whl" | cut -d' ' -f1)" = 39810a9e9f193455fcb13a9b4846424abef77481ac3091892c2077c88dcdc153 ] || { echo "setup: checksum mismatch for $rs_whl" >&2; exit 2; }
+  tmp="$RS_DIR.tmp.$$"; rm -rf "$tmp"; mkdir -p "$tmp"
+  .venv/bin/python - "$rs_whl" "$tmp" <<'PY' >&2
+import os, re, shutil, sys, zipfile
+whl, out = sys.argv[1:]
+root = "robosuite/models/assets/"
+keep = [r"robots/panda/robot\.xml", r"robots/panda/meshes/[^/]+\.stl", r"grippers/panda_gripper\.xml",
+        r"grippers/meshes/panda_gripper/[^/]+\.stl", r"objects/square-nut\.xml", r"arenas/pegs_arena\.xml",
+        r"textures/(light-gray-floor-tile|steel-scratched|brass-ambra|ceramic|steel-brushed|light-gray-plaster)\.png"]
+n = 0
+with zipfile.ZipFile(whl) as z:
+    for name in z.namelist():
+        rel = name[len(root):] if name.startswith(root) else None
+        if rel and any(re.fullmatch(k, rel) for k in keep):
+            os.makedirs(os.path.join(out, os.path.dirname(rel)), exist_ok=True)
+            with z.open(name) as src, open(os.path.join(out, rel), "wb") as dst:
+                shutil.copyfileobj(src, dst)
+            n += 1
+if n < 20:
+    sys.exit(f"setup: only {n} robosuite assets found in {whl}")
+PY
+  touch "$tmp/version-1.5.1"
+  rm -rf "$RS_DIR"; mv "$tmp" "$RS_DIR"
   rm -rf "$dl"
 fi
 echo "setup: ok" >&2

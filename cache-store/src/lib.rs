@@ -27,13 +27,15 @@
 //! (image resize / crop / normalisation), [`encoder`] (the [`Encoder`] trait: TorchScript,
 //! identity, and the [`EncoderLoader`] hook through which the trainer's stage-1 checkpoints plug
 //! in), [`builder`] (the parallel build), [`entry`] (layout, list, verify, gc) and [`frames`]
-//! (the sampler backends: memory-mapped, in memory, streaming).
+//! (the sampler backends: memory-mapped, in memory, streaming); [`live`] encodes single frames
+//! the way an entry was built, for closed-loop inference.
 #![warn(missing_docs)]
 
 pub mod builder;
 pub mod encoder;
 pub mod entry;
 pub mod frames;
+pub mod live;
 pub mod prep;
 pub mod spec;
 
@@ -48,6 +50,7 @@ pub use entry::{
     gc, list, verify, CacheEntry, CacheManifest, EntryListing, GcReport, VerifyReport,
 };
 pub use frames::{cached_sampler, cached_streaming_sampler, Access, CacheEpisodes, CachedFrames};
+pub use live::{LiveEncoder, LiveFrame};
 pub use spec::{EmbeddingDtype, EncoderSpec, ImageInput, Preprocessing};
 pub use tch;
 

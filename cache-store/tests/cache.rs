@@ -510,3 +510,56 @@ fn verify_finds_a_corrupted_shard() {
         v.problems
     );
 }
+
+/// Live frames encoded through an entry's manifest give the rows the build stored (same crop,
+/// normalisation, appended features, dtype); a checkpoint changed since the build is refused.
+#[test]
+fn live_frames_encode_like_the_entry() {
+    use ptpdata_cache_store::{LiveEncoder, LiveFrame};
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let store = write(&tmp.path().join("store"), &lens(0, 3), WriteMode::CreateNew);
+    let ckpt = mean_max_encoder(tmp.path(), &crop_spec(), [3, 6, 8]);
+    for dtype in [EmbeddingDtype::F32, EmbeddingDtype::F16] {
+        let r = build_with(&store, &ckpt, &BuildOptions { dtype, ..opts(4) }).unwrap();
+        let entry = CacheEntry::open(&store, &r.key).unwrap();
+        let cached = CachedFrames::open(&entry, Access::InMemory).unwrap();
+        let mut live = LiveEncoder::open(&entry, tch::Device::Cpu, &[]).unwrap();
+        assert_eq!(live.dim(), 8);
+        let ep = 1;
+        let e = &store.episodes()[ep];
+        let vals = store.read_episode_values(ep, &[0, 1]).unwrap();
+        let (Values::Uint8(img), Values::Float64(pos)) = (&vals[0], &vals[1]) else {
+            panic!("fixture dtypes")
+        };
+        for t in [0usize, 3, 7] {
+            let px = &img[t * H * W * 3..(t + 1) * H * W * 3];
+            let p: Vec<f32> = pos[2 * t..2 * t + 2].iter().map(|&v| v as f32).collect();
+            let frame = LiveFrame {
+                images: &[("obs.cam", px, [H, W, 3])],
+                lowdim: &[("obs.pos", &p), ("actions", &[0.0])],
+            };
+            let got = live.encode(&frame).unwrap();
+            let mut want = vec![0f32; 8];
+            ptpdata_sampler::Frames::gather(&cached, 0, &[e.from_row + t as u64], &mut want);
+            assert_eq!(got, want, "{dtype:?} frame {t}");
+        }
+        let frame = LiveFrame {
+            images: &[],
+            lowdim: &[("obs.pos", &[0.0, 0.0])],
+        };
+        let err = live.encode(&frame).unwrap_err().to_string();
+        assert!(err.contains("\"obs.cam\""), "{err}");
+    }
+    // The checkpoint changed after the build: its embeddings would differ.
+    let r = build_with(&store, &ckpt, &opts(4)).unwrap();
+    let entry = CacheEntry::open(&store, &r.key).unwrap();
+    let mut bytes = std::fs::read(&ckpt).unwrap();
+    bytes.extend_from_slice(b"\0");
+    std::fs::write(&ckpt, bytes).unwrap();
+    let err = LiveEncoder::open(&entry, tch::Device::Cpu, &[])
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(err.contains("changed since cache entry"), "{err}");
+}

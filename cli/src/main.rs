@@ -17,6 +17,16 @@ fn main() {
     if std::env::var_os("MKL_CBWR").is_none() {
         std::env::set_var("MKL_CBWR", "AUTO,STRICT");
     }
+    // Mesa's llvmpipe splits every frame over its own threads (one per core); for 84x84 camera
+    // frames the hand-off buys little and the collector's workers already use every core, so
+    // W workers would run W x cores render threads. Rendering on the calling thread instead
+    // (LP_NUM_THREADS=0): in alternating `bench collect` runs on the noisy 2-core machine, 2
+    // workers scaled 1.93x vs 1.58x for aloha-return (medians of 3) and square-long's one-worker
+    // time was 3.5 vs 4.2 s per 400 steps. Read when EGL starts, so set it here, before any
+    // thread exists; a value the user set is kept.
+    if std::env::var_os("LP_NUM_THREADS").is_none() {
+        std::env::set_var("LP_NUM_THREADS", "0");
+    }
     let cli = commands::Cli::parse();
     if cli.ingests() {
         // Ingest allocates and frees episode-sized buffers (megabytes) in a loop. glibc would map

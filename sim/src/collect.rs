@@ -7,10 +7,13 @@
 //! finds the seeds whose scripted episode fails, so the kept episodes can be numbered before any
 //! frame is written.
 //!
-//! Memory statistic: for every episode the robot state halfway through (at the meeting point)
-//! and the episode's target are kept; a leave-one-out nearest-neighbour classifier then guesses
+//! Memory statistic: for every episode the robot state halfway through (at aloha-return's meeting
+//! point, in square-long's hover circle) and the episode's target are kept; a leave-one-out nearest-neighbour classifier then guesses
 //! each episode's target from that state alone. Near the majority-class rate means the state
-//! does not tell the target — the policy has to remember where the cube came from.
+//! does not tell the target — the policy has to remember where the cube (the nut) came from.
+//!
+//! The driver is generic over [`Task`]: an [`Env`] that also knows its store features and its
+//! scripted policy.
 
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -22,10 +25,45 @@ use ptpdata_schemas::{
 };
 use serde::Serialize;
 
-use crate::aloha::{AlohaEnv, ScriptedPolicy, FPS, IMAGE, STEPS};
+use crate::aloha::AlohaEnv;
+use crate::square::SquareEnv;
 use crate::{Env, Result};
 
-/// Options of [`collect_aloha`].
+/// A task with a scripted collector: the environment, its store features and its scripted
+/// policy.
+pub trait Task: Env + Sized {
+    /// Task (and dataset) name.
+    const NAME: &'static str;
+    /// Control rate.
+    const FPS: f64;
+    /// The cameras it can render, the first one the view of `rollout.png`.
+    const CAMERAS: &'static [&'static str];
+    /// The scripted policy of one episode.
+    type Script;
+    /// Opens the environment rendering `cameras` (none: blind, physics only).
+    fn open(cameras: &[&str]) -> Result<Self>;
+    /// Store features for `cameras`: the low-dim observations in [`Env::obs`] order, the
+    /// cameras, then `action`.
+    fn features(cameras: &[String]) -> Vec<Feature>;
+    /// The scripted policy for the episode the environment was just reset to.
+    fn script(&self, seed: u64, noise: f64) -> Self::Script;
+    /// Control steps the script runs.
+    fn script_steps(script: &Self::Script) -> usize;
+    /// The step at which the memory statistic looks at the state.
+    fn script_mid(script: &Self::Script) -> usize;
+    /// The script's action at step `t`.
+    fn script_act(&mut self, script: &mut Self::Script, t: usize) -> Vec<f32>;
+    /// The low-dim observations, concatenated, without rendering.
+    fn lowdim_state(&mut self) -> Vec<f32>;
+    /// Which of the two targets this episode has (0 or 1).
+    fn target_mode(&self) -> usize;
+    /// Facts about the episode so far (start, target, where the object is), for its metadata.
+    fn facts(&self) -> serde_json::Value;
+    /// The store's `env.sim` description.
+    fn describe(opts: &CollectOptions) -> serde_json::Value;
+}
+
+/// Options of [`collect`].
 #[derive(Clone, Debug)]
 pub struct CollectOptions {
     /// Episodes to collect (before dropping failures).
@@ -47,8 +85,8 @@ pub struct CollectOptions {
 /// The memory statistic.
 #[derive(Clone, Debug, Serialize)]
 pub struct MemoryStat {
-    /// Control step at which the state was taken.
-    pub at_step: usize,
+    /// When in each episode the state was taken.
+    pub at: &'static str,
     /// Leave-one-out 1-NN accuracy of guessing the target from the state.
     pub nn_accuracy: f64,
     /// The majority-class rate (what always guessing the commoner target gets).
@@ -80,8 +118,9 @@ pub struct CollectReport {
     pub memory: MemoryStat,
 }
 
-/// What collection keeps of each written episode: (index, mid-episode state, target mode, success).
-type Kept = (usize, Vec<f32>, usize, bool);
+/// What collection keeps of each written episode: (index, mid-episode state, target mode,
+/// success, steps).
+type Kept = (usize, Vec<f32>, usize, bool, usize);
 
 /// One scripted episode: frames (if `record`), success, mid-episode state, target mode.
 struct Rollout {
@@ -90,89 +129,237 @@ struct Rollout {
     mid_state: Vec<f32>,
     mode: usize,
     meta: serde_json::Value,
+    steps: usize,
 }
 
-fn features(cameras: &[String]) -> Vec<Feature> {
-    let mut f = vec![Feature {
-        name: "observation.state".into(),
-        dtype: DType::Float32,
-        shape: vec![7],
-        kind: FeatureKind::State,
-    }];
-    for c in cameras {
-        f.push(Feature {
-            name: format!("observation.images.{c}"),
-            dtype: DType::Uint8,
-            shape: vec![IMAGE, IMAGE, 3],
-            kind: FeatureKind::Image,
-        });
+fn feature(name: &str, dtype: DType, shape: Vec<usize>, kind: FeatureKind) -> Feature {
+    Feature {
+        name: name.into(),
+        dtype,
+        shape,
+        kind,
     }
-    f.push(Feature {
-        name: "action".into(),
-        dtype: DType::Float32,
-        shape: vec![7],
-        kind: FeatureKind::Action,
-    });
-    f
 }
 
-fn rollout(env: &mut AlohaEnv, seed: u64, noise: f64, record: bool) -> Result<Rollout> {
+fn image_features(cameras: &[String], side: usize) -> impl Iterator<Item = Feature> + '_ {
+    cameras.iter().map(move |c| {
+        feature(
+            &format!("observation.images.{c}"),
+            DType::Uint8,
+            vec![side, side, 3],
+            FeatureKind::Image,
+        )
+    })
+}
+
+fn rollout<E: Task>(env: &mut E, seed: u64, noise: f64, record: bool) -> Result<Rollout> {
     env.reset(seed)?;
-    let mut pol = ScriptedPolicy::new(env, seed, noise);
-    let ncam = if record { env.n_cameras() } else { 0 };
-    let mut state = Vec::with_capacity(STEPS * 7);
-    let mut images: Vec<Vec<u8>> = vec![Vec::with_capacity(STEPS * IMAGE * IMAGE * 3); ncam];
-    let mut actions = Vec::with_capacity(STEPS * 7);
+    let mut script = env.script(seed, noise);
+    let steps = E::script_steps(&script);
+    let mid = E::script_mid(&script);
+    let mut lowdim: Vec<Vec<f32>> = Vec::new();
+    let mut images: Vec<Vec<u8>> = Vec::new();
+    let mut actions = Vec::new();
     let mut mid_state = Vec::new();
-    for t in 0..STEPS {
+    for t in 0..steps {
         let obs = if record { Some(env.obs()?) } else { None };
-        let a = pol.act(env, t);
-        let s: Vec<f32> = match &obs {
-            Some(o) => o.lowdim[0].1.clone(),
-            None => env.state(),
-        };
-        if t == STEPS / 2 {
-            mid_state = s.clone();
+        let a = env.script_act(&mut script, t);
+        if t == mid {
+            mid_state = match &obs {
+                Some(o) => o
+                    .lowdim
+                    .iter()
+                    .flat_map(|(_, v)| v.iter().copied())
+                    .collect(),
+                None => env.lowdim_state(),
+            };
         }
         if let Some(o) = obs {
+            lowdim.resize_with(o.lowdim.len(), Vec::new);
+            for (k, (_, v)) in o.lowdim.into_iter().enumerate() {
+                lowdim[k].extend_from_slice(&v);
+            }
+            images.resize_with(o.images.len(), Vec::new);
             for (k, (_, px)) in o.images.into_iter().enumerate() {
                 images[k].extend_from_slice(&px);
             }
         }
-        state.extend_from_slice(&s);
         actions.extend_from_slice(&a);
         env.step(&a)?;
     }
     let success = env.success();
-    let mode = usize::from(env.target[1] > 0.5);
-    let meta = serde_json::json!({
-        "seed": seed,
-        "success": success,
-        "cube_start": env.start,
-        "target": env.target,
-        "cube_end": env.cube(),
-    });
+    let mut meta = serde_json::json!({ "seed": seed, "success": success });
+    if let (Some(m), serde_json::Value::Object(f)) = (meta.as_object_mut(), env.facts()) {
+        m.extend(f);
+    }
     let data = record.then(|| {
-        let mut columns = vec![Values::Float32(state)];
+        let mut columns: Vec<Values> = lowdim.into_iter().map(Values::Float32).collect();
         columns.extend(images.into_iter().map(Values::Uint8));
         columns.push(Values::Float32(actions));
         EpisodeData {
-            len: STEPS,
+            len: steps,
             columns,
-            timestamps: Some((0..STEPS).map(|t| t as f64 / FPS).collect()),
+            timestamps: Some((0..steps).map(|t| t as f64 / E::FPS).collect()),
         }
     });
     Ok(Rollout {
         data,
         success,
         mid_state,
-        mode,
+        mode: env.target_mode(),
         meta,
+        steps,
     })
 }
 
+impl Task for AlohaEnv {
+    const NAME: &'static str = "aloha-return";
+    const FPS: f64 = crate::aloha::FPS;
+    const CAMERAS: &'static [&'static str] = &["top", "right_wrist"];
+    type Script = crate::aloha::ScriptedPolicy;
+    fn open(cameras: &[&str]) -> Result<Self> {
+        AlohaEnv::new(cameras)
+    }
+    fn features(cameras: &[String]) -> Vec<Feature> {
+        let mut f = vec![feature(
+            "observation.state",
+            DType::Float32,
+            vec![7],
+            FeatureKind::State,
+        )];
+        f.extend(image_features(cameras, crate::aloha::IMAGE));
+        f.push(feature(
+            "action",
+            DType::Float32,
+            vec![7],
+            FeatureKind::Action,
+        ));
+        f
+    }
+    fn script(&self, seed: u64, noise: f64) -> Self::Script {
+        crate::aloha::ScriptedPolicy::new(self, seed, noise)
+    }
+    fn script_steps(_: &Self::Script) -> usize {
+        crate::aloha::STEPS
+    }
+    fn script_mid(_: &Self::Script) -> usize {
+        crate::aloha::STEPS / 2
+    }
+    fn script_act(&mut self, script: &mut Self::Script, t: usize) -> Vec<f32> {
+        script.act(self, t)
+    }
+    fn lowdim_state(&mut self) -> Vec<f32> {
+        self.state()
+    }
+    fn target_mode(&self) -> usize {
+        usize::from(self.target[1] > 0.5)
+    }
+    fn facts(&self) -> serde_json::Value {
+        serde_json::json!({
+            "cube_start": self.start,
+            "target": self.target,
+            "cube_end": self.cube(),
+        })
+    }
+    fn describe(opts: &CollectOptions) -> serde_json::Value {
+        serde_json::json!({
+            "task": Self::NAME,
+            "mujoco": "3.17.0",
+            "robot": "ViperX 300s (right arm of ALOHA), joint position control",
+            "control_hz": Self::FPS,
+            "steps": crate::aloha::STEPS,
+            "seed": opts.seed,
+            "noise": opts.noise,
+            "cameras": opts.cameras,
+            "spots": crate::aloha::SPOTS,
+        })
+    }
+}
+
+impl Task for SquareEnv {
+    const NAME: &'static str = "square-long";
+    const FPS: f64 = crate::square::FPS;
+    const CAMERAS: &'static [&'static str] = &crate::square::CAMERAS;
+    type Script = crate::square::ScriptedPolicy;
+    fn open(cameras: &[&str]) -> Result<Self> {
+        SquareEnv::new(cameras)
+    }
+    fn features(cameras: &[String]) -> Vec<Feature> {
+        let mut f = vec![
+            feature(
+                "observation.eef_pos",
+                DType::Float32,
+                vec![3],
+                FeatureKind::State,
+            ),
+            feature(
+                "observation.eef_quat",
+                DType::Float32,
+                vec![4],
+                FeatureKind::State,
+            ),
+            feature(
+                "observation.gripper_qpos",
+                DType::Float32,
+                vec![2],
+                FeatureKind::State,
+            ),
+        ];
+        f.extend(image_features(cameras, crate::square::IMAGE));
+        f.push(feature(
+            "action",
+            DType::Float32,
+            vec![crate::square::ACTION_DIM],
+            FeatureKind::Action,
+        ));
+        f
+    }
+    fn script(&self, seed: u64, noise: f64) -> Self::Script {
+        crate::square::ScriptedPolicy::new(self, seed, noise)
+    }
+    fn script_steps(script: &Self::Script) -> usize {
+        script.steps
+    }
+    fn script_mid(script: &Self::Script) -> usize {
+        script.steps / 2
+    }
+    fn script_act(&mut self, script: &mut Self::Script, _t: usize) -> Vec<f32> {
+        script.act(self)
+    }
+    fn lowdim_state(&mut self) -> Vec<f32> {
+        self.lowdim().concat()
+    }
+    fn target_mode(&self) -> usize {
+        self.target
+    }
+    fn facts(&self) -> serde_json::Value {
+        serde_json::json!({
+            "nut_start": self.start,
+            "nut_start_yaw": self.start_yaw,
+            "target_peg": crate::square::PEG_NAMES[self.target],
+            "nut_end": self.nut(),
+        })
+    }
+    fn describe(opts: &CollectOptions) -> serde_json::Value {
+        serde_json::json!({
+            "task": Self::NAME,
+            "mujoco": "3.17.0",
+            "assets": "robosuite 1.5.1 (Panda, panda gripper, square nut, pegs arena)",
+            "robot": "Franka Panda, grip-site pose targets -> DLS IK -> computed-torque PD",
+            "action": "grip-site position (3), rotation 6D (first two columns, 6), gripper (-1 open .. 1 closed)",
+            "control_hz": Self::FPS,
+            "max_steps": crate::square::MAX_STEPS,
+            "seed": opts.seed,
+            "noise": opts.noise,
+            "cameras": opts.cameras,
+            "pegs": crate::square::PEGS,
+            "target": "the peg farther from the nut's start",
+        })
+    }
+}
+
 /// Leave-one-out 1-NN accuracy of `labels` from `x`, and the majority-class rate.
-pub fn memory_stat(x: &[Vec<f32>], labels: &[usize], at_step: usize) -> MemoryStat {
+pub fn memory_stat(x: &[Vec<f32>], labels: &[usize], at: &'static str) -> MemoryStat {
     let n = x.len();
     let mut correct = 0;
     for i in 0..n {
@@ -191,7 +378,7 @@ pub fn memory_stat(x: &[Vec<f32>], labels: &[usize], at_step: usize) -> MemorySt
     }
     let ones = labels.iter().filter(|&&l| l == 1).count();
     MemoryStat {
-        at_step,
+        at,
         nn_accuracy: if n > 1 {
             correct as f64 / n as f64
         } else {
@@ -206,9 +393,9 @@ pub fn memory_stat(x: &[Vec<f32>], labels: &[usize], at_step: usize) -> MemorySt
     }
 }
 
-/// Collects `opts.episodes` scripted aloha-return episodes into the store at `out`; `progress`
-/// is called after each episode with (done, successes).
-pub fn collect_aloha(
+/// Collects `opts.episodes` scripted episodes of task `E` into the store at `out`; `progress` is
+/// called after each episode with (done, successes).
+pub fn collect<E: Task>(
     out: &Path,
     opts: &CollectOptions,
     progress: &(dyn Fn(usize, usize) + Sync),
@@ -224,7 +411,7 @@ pub fn collect_aloha(
         std::thread::scope(|s| {
             for _ in 0..workers {
                 s.spawn(|| {
-                    let mut env = match AlohaEnv::new(&[]) {
+                    let mut env = match E::open(&[]) {
                         Ok(e) => e,
                         Err(e) => {
                             *err.lock().expect("not poisoned") = Some(e);
@@ -236,7 +423,7 @@ pub fn collect_aloha(
                         if i >= seeds.len() {
                             return;
                         }
-                        match rollout(&mut env, seeds[i], opts.noise, false) {
+                        match rollout::<E>(&mut env, seeds[i], opts.noise, false) {
                             Ok(r) => ok.lock().expect("not poisoned")[i] = r.success,
                             Err(e) => {
                                 *err.lock().expect("not poisoned") = Some(e);
@@ -261,7 +448,7 @@ pub fn collect_aloha(
         seeds.clone()
     };
 
-    let feats = features(&opts.cameras);
+    let feats = E::features(&opts.cameras);
     let writer = StoreWriter::create(out, feats.clone(), opts.mode, WriterOptions::default())?;
     let first_part = writer.first_part_index();
     let first_episode = writer.first_episode_index();
@@ -282,11 +469,11 @@ pub fn collect_aloha(
                 (&keep, &done, &succ, &results, &outputs, &errors);
             s.spawn(move || {
                 let run = || -> Result<()> {
-                    let mut env = AlohaEnv::new(cams)?;
+                    let mut env = E::open(cams)?;
                     let mut pw = writer.part_writer(first_part + b)?;
                     let mut stats = StatsBuilder::new(feats);
                     for &i in block {
-                        let r = rollout(&mut env, keep[i], opts.noise, true)?;
+                        let r = rollout::<E>(&mut env, keep[i], opts.noise, true)?;
                         let data = r.data.expect("recorded");
                         let e = first_episode + i as u64;
                         stats.add_episode(e, &data);
@@ -306,6 +493,7 @@ pub fn collect_aloha(
                             r.mid_state,
                             r.mode,
                             r.success,
+                            r.steps,
                         ));
                         let k = if r.success {
                             succ.fetch_add(1, Ordering::SeqCst) + 1
@@ -335,21 +523,9 @@ pub fn collect_aloha(
         return Err(e);
     }
     let meta = DatasetMeta {
-        dataset_name: "aloha-return".into(),
-        fps: Some(FPS),
-        env: serde_json::json!({
-            "sim": {
-                "task": "aloha-return",
-                "mujoco": "3.17.0",
-                "robot": "ViperX 300s (right arm of ALOHA), joint position control",
-                "control_hz": FPS,
-                "steps": STEPS,
-                "seed": opts.seed,
-                "noise": opts.noise,
-                "cameras": opts.cameras,
-                "spots": crate::aloha::SPOTS,
-            }
-        }),
+        dataset_name: E::NAME.into(),
+        fps: Some(E::FPS),
+        env: serde_json::json!({ "sim": E::describe(opts) }),
         sources: vec![],
         allow_nonfinite: false,
     };
@@ -366,16 +542,17 @@ pub fn collect_aloha(
         successes_written
     };
     let secs = t0.elapsed().as_secs_f64();
+    let frames: usize = res.iter().map(|r| r.4).sum();
     Ok(CollectReport {
-        task: "aloha-return",
+        task: E::NAME,
         episodes_run: opts.episodes,
         episodes_written: written,
         successes,
         success_rate: successes as f64 / opts.episodes.max(1) as f64,
-        frames: (written * STEPS) as u64,
+        frames: frames as u64,
         seconds: secs,
         seconds_per_episode: secs * workers as f64 / written.max(1) as f64,
-        memory: memory_stat(&x, &y, STEPS / 2),
+        memory: memory_stat(&x, &y, "halfway"),
     })
 }
 
@@ -388,12 +565,12 @@ mod tests {
         // Perfectly separable → 1.0; labels independent of x → about chance.
         let x: Vec<Vec<f32>> = (0..20).map(|i| vec![i as f32]).collect();
         let y: Vec<usize> = (0..20).map(|i| usize::from(i >= 10)).collect();
-        let m = memory_stat(&x, &y, 0);
+        let m = memory_stat(&x, &y, "t");
         assert!(
             m.nn_accuracy > 0.9 && (m.chance - 0.5).abs() < 1e-9,
             "{m:?}"
         );
         let y2: Vec<usize> = (0..20).map(|i| i % 2).collect();
-        assert!(memory_stat(&x, &y2, 0).nn_accuracy < 0.2);
+        assert!(memory_stat(&x, &y2, "t").nn_accuracy < 0.2);
     }
 }

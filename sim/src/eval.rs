@@ -1,4 +1,4 @@
-//! Closed-loop evaluation: a policy drives an [`Env`] for whole episodes; the success rate comes
+//! Closed-loop evaluation: a policy drives an [`Env`](crate::Env) for whole episodes; the success rate comes
 //! with a Wilson 95 % interval, every episode is recorded as JSON, and one rollout is saved as a
 //! PNG strip of camera frames (people would rather look than read).
 
@@ -7,36 +7,36 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use crate::aloha::{AlohaEnv, ScriptedPolicy};
-use crate::{Env, Error, Obs, Result};
+use crate::collect::Task;
+use crate::{Error, Obs, Result};
 
-/// A policy: the next action from the observation (and the step).
-pub trait Policy {
+/// A policy for environment `E`: the next action from the observation (and the step).
+pub trait Policy<E> {
     /// Called at the start of each episode, after `env.reset`.
-    fn reset(&mut self, env: &AlohaEnv, seed: u64);
+    fn reset(&mut self, env: &E, seed: u64);
     /// The action at step `t`.
-    fn act(&mut self, env: &mut AlohaEnv, obs: &Obs, t: usize) -> Vec<f32>;
+    fn act(&mut self, env: &mut E, obs: &Obs, t: usize) -> Result<Vec<f32>>;
 }
 
 /// The scripted collector's policy, closed loop.
-pub struct Scripted {
+pub struct Scripted<E: Task> {
     noise: f64,
-    inner: Option<ScriptedPolicy>,
+    inner: Option<E::Script>,
 }
 
-impl Scripted {
+impl<E: Task> Scripted<E> {
     /// With waypoint noise `noise` (m).
-    pub fn new(noise: f64) -> Scripted {
+    pub fn new(noise: f64) -> Scripted<E> {
         Scripted { noise, inner: None }
     }
 }
 
-impl Policy for Scripted {
-    fn reset(&mut self, env: &AlohaEnv, seed: u64) {
-        self.inner = Some(ScriptedPolicy::new(env, seed, self.noise));
+impl<E: Task> Policy<E> for Scripted<E> {
+    fn reset(&mut self, env: &E, seed: u64) {
+        self.inner = Some(env.script(seed, self.noise));
     }
-    fn act(&mut self, env: &mut AlohaEnv, _obs: &Obs, t: usize) -> Vec<f32> {
-        self.inner.as_mut().expect("reset first").act(env, t)
+    fn act(&mut self, env: &mut E, _obs: &Obs, t: usize) -> Result<Vec<f32>> {
+        Ok(env.script_act(self.inner.as_mut().expect("reset first"), t))
     }
 }
 
@@ -58,14 +58,14 @@ impl Replay {
     }
 }
 
-impl Policy for Replay {
-    fn reset(&mut self, _env: &AlohaEnv, _seed: u64) {
+impl<E> Policy<E> for Replay {
+    fn reset(&mut self, _env: &E, _seed: u64) {
         self.current = self.next;
         self.next += 1;
     }
-    fn act(&mut self, _env: &mut AlohaEnv, _obs: &Obs, t: usize) -> Vec<f32> {
+    fn act(&mut self, _env: &mut E, _obs: &Obs, t: usize) -> Result<Vec<f32>> {
         let ep = &self.episodes[self.current % self.episodes.len()];
-        ep[t.min(ep.len() - 1)].clone()
+        Ok(ep[t.min(ep.len() - 1)].clone())
     }
 }
 
@@ -78,14 +78,11 @@ pub struct EpisodeResult {
     pub seed: u64,
     /// Success.
     pub success: bool,
-    /// Steps run.
+    /// Steps run (an episode ends at its first success or after the task's step limit).
     pub steps: usize,
-    /// Cube start.
-    pub cube_start: [f64; 3],
-    /// Target spot.
-    pub target: [f64; 2],
-    /// Cube at the end.
-    pub cube_end: [f64; 3],
+    /// The task's facts: where the object started, the target, where it ended.
+    #[serde(flatten)]
+    pub facts: serde_json::Value,
 }
 
 /// The evaluation summary.
@@ -122,20 +119,39 @@ pub fn wilson(k: usize, n: usize) -> (f64, f64) {
     ((c - h).max(0.0), (c + h).min(1.0))
 }
 
-/// Runs `episodes` episodes (seeds `seed..`) of `policy` in `env`; writes `episodes.jsonl`,
-/// `summary.json` and `rollout.png` (frames of the first episode every `strip_every` steps)
-/// into `out`.
-#[allow(clippy::too_many_arguments)]
-pub fn evaluate(
-    env: &mut AlohaEnv,
-    policy: &mut dyn Policy,
+/// What [`evaluate`] runs and where it writes.
+#[derive(Clone, Debug)]
+pub struct EvalOptions {
+    /// Episodes.
+    pub episodes: usize,
+    /// Seed of episode 0 (episode i uses seed + i).
+    pub seed: u64,
+    /// Steps per episode at most (None: the task's limit).
+    pub max_steps: Option<usize>,
+    /// Where `episodes.jsonl`, `summary.json` and `rollout.png` go.
+    pub out: std::path::PathBuf,
+    /// Every how many steps the first episode's first camera goes into `rollout.png`.
+    pub strip_every: usize,
+}
+
+/// Runs `opts.episodes` episodes of `policy` (described as `name`) in `env`, each until its
+/// first success or the step limit (as robomimic's runners stop on success); writes
+/// `episodes.jsonl`, `summary.json` and `rollout.png` into `opts.out`. `progress` is called after
+/// each episode with (done, successes).
+pub fn evaluate<E: Task>(
+    env: &mut E,
+    policy: &mut dyn Policy<E>,
     name: &str,
-    episodes: usize,
-    seed: u64,
-    out: &Path,
-    strip_every: usize,
+    opts: &EvalOptions,
     progress: &dyn Fn(usize, usize),
 ) -> Result<EvalReport> {
+    let (episodes, seed, out, strip_every) = (
+        opts.episodes,
+        opts.seed,
+        opts.out.as_path(),
+        opts.strip_every,
+    );
+    let max_steps = opts.max_steps.unwrap_or(env.max_steps());
     let io = |e: std::io::Error| Error::Render(format!("{}: {e}", out.display()));
     std::fs::create_dir_all(out).map_err(io)?;
     let t0 = std::time::Instant::now();
@@ -147,16 +163,19 @@ pub fn evaluate(
         env.reset(s)?;
         policy.reset(env, s);
         let mut steps = 0;
-        for t in 0..env.max_steps() {
+        for t in 0..max_steps {
             let obs = env.obs()?;
             if e == 0 && t % strip_every.max(1) == 0 {
                 if let Some((_, px)) = obs.images.first() {
                     strip.push(px.clone());
                 }
             }
-            let a = policy.act(env, &obs, t);
+            let a = policy.act(env, &obs, t)?;
             env.step(&a)?;
             steps += 1;
+            if env.success() {
+                break;
+            }
         }
         let ok = env.success();
         successes += usize::from(ok);
@@ -165,9 +184,7 @@ pub fn evaluate(
             seed: s,
             success: ok,
             steps,
-            cube_start: env.start,
-            target: env.target,
-            cube_end: env.cube(),
+            facts: env.facts(),
         });
         progress(e + 1, successes);
     }
@@ -176,7 +193,8 @@ pub fn evaluate(
         writeln!(f, "{}", serde_json::to_string(r).expect("json")).map_err(io)?;
     }
     if !strip.is_empty() {
-        write_strip(&out.join("rollout.png"), &strip, crate::aloha::IMAGE).map_err(io)?;
+        let side = ((strip[0].len() / 3) as f64).sqrt() as usize;
+        write_strip(&out.join("rollout.png"), &strip, side).map_err(io)?;
     }
     let rep = EvalReport {
         task: env.task(),

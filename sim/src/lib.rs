@@ -3,8 +3,9 @@
 //!
 //! The paper's long-history datasets exist only as downloads; this crate regenerates them.
 //! MuJoCo is the C library from the PyPI `mujoco==3.17.0` wheel (through `mujoco-rs`), robot
-//! models come from the `gym-aloha` wheel (both unpacked by `scripts/setup.sh`, never
-//! committed), and scenes are composed here as MJCF that includes those files. Rendering is
+//! models come from the `gym-aloha` and `robosuite` wheels (unpacked by `scripts/setup.sh`, never
+//! committed), and scenes are composed here — as MJCF that includes those files ([`aloha`]), or
+//! with MuJoCo's model-editing API, attaching robosuite's arm, gripper, nut and arena ([`square`]). Rendering is
 //! headless EGL on Mesa, with MSAA and shadows off — small cameras render ~100× faster that way.
 //!
 //! Each task is an [`Env`]: `reset(seed)`, `step(action)`, `obs()`, `success()`, with the same
@@ -16,6 +17,7 @@ pub mod aloha;
 pub mod collect;
 pub mod eval;
 pub mod ik;
+pub mod square;
 
 use std::path::PathBuf;
 
@@ -62,6 +64,9 @@ pub enum Error {
         /// Values expected.
         want: usize,
     },
+    /// A policy could not act (a trained policy's inference failed).
+    #[error("the policy failed: {0}")]
+    Policy(String),
     /// The store could not be written.
     #[error(transparent)]
     Store(#[from] ptpdata_schemas::Error),
@@ -88,7 +93,7 @@ pub struct Obs {
 
 /// A closed-loop environment with the observation and action spaces of its collected store.
 pub trait Env {
-    /// Task name (`aloha-return`).
+    /// Task name (`aloha-return`, `square-long`).
     fn task(&self) -> &'static str;
     /// Resets to the initial state drawn from `seed`.
     fn reset(&mut self, seed: u64) -> Result<()>;

@@ -1,4 +1,4 @@
-//! `ptpdata collect` and `ptpdata eval` in MuJoCo (aloha-return).
+//! `ptpdata collect` and `ptpdata eval` in MuJoCo (aloha-return, square-long).
 
 use crate::util::*;
 
@@ -118,7 +118,8 @@ fn collect_validate_and_evaluate_aloha_return() {
     ]);
     assert_eq!(o.code, 2);
     assert!(
-        o.stderr.contains("expected `scripted` or `replay:STORE`"),
+        o.stderr
+            .contains("expected `scripted`, `replay:STORE` or a run directory"),
         "{}",
         o.stderr
     );
@@ -138,6 +139,217 @@ fn missing_assets_are_a_clear_error_and_write_nothing() {
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(
         err.contains("no-assets/aloha/scene.xml: gym-aloha's MJCF not found; run scripts/setup.sh"),
+        "{err}"
+    );
+    assert!(!store.exists() && temp_leftovers(d.path()).is_empty());
+}
+
+#[test]
+fn collect_validate_and_evaluate_square_long() {
+    let d = tmp();
+    let store = d.path().join("square");
+    let o = ptpdata(&[
+        "collect".as_ref(),
+        "square-long".as_ref(),
+        "--episodes".as_ref(),
+        "2".as_ref(),
+        "--cameras".as_ref(),
+        "agentview".as_ref(),
+        "--out".as_ref(),
+        store.as_os_str(),
+        "--json".as_ref(),
+    ])
+    .ok();
+    let rep: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    assert_eq!(rep["task"], "square-long");
+    assert_eq!(rep["episodes_written"], 2);
+    assert_eq!(rep["successes"], 2, "{rep}");
+    ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
+    let m = manifest(&store);
+    assert_eq!(m["fps"], 10.0);
+    assert_eq!(m["dataset_name"], "square-long");
+    assert_eq!(m["splits"]["success"], 2);
+    assert_eq!(m["num_frames"], rep["frames"]);
+    let feats: Vec<(String, serde_json::Value)> = m["features"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| (f["name"].as_str().unwrap().to_string(), f["shape"].clone()))
+        .collect();
+    let want = [
+        ("observation.eef_pos", serde_json::json!([3])),
+        ("observation.eef_quat", serde_json::json!([4])),
+        ("observation.gripper_qpos", serde_json::json!([2])),
+        (
+            "observation.images.agentview",
+            serde_json::json!([84, 84, 3]),
+        ),
+        ("action", serde_json::json!([10])),
+    ];
+    assert_eq!(
+        feats,
+        want.iter()
+            .map(|(n, s)| (n.to_string(), s.clone()))
+            .collect::<Vec<_>>()
+    );
+    assert_eq!(m["env"]["sim"]["task"], "square-long");
+    // Each episode's metadata says where the nut started and which peg was the target.
+    let info = ptpdata(&["info".as_ref(), store.as_os_str(), "--json".as_ref()]).ok();
+    assert!(info.stdout.contains("square-long"), "{}", info.stdout);
+
+    // Replaying the recorded actions of the same seeds reproduces the successes; the scripted
+    // policy runs closed loop on other seeds.
+    let ev = d.path().join("eval");
+    let o = ptpdata(&[
+        "eval".as_ref(),
+        "--task".as_ref(),
+        "square-long".as_ref(),
+        "--policy".as_ref(),
+        format!("replay:{}", store.display()).as_ref(),
+        "--seed".as_ref(),
+        "0".as_ref(),
+        "--episodes".as_ref(),
+        "2".as_ref(),
+        "--out".as_ref(),
+        ev.as_os_str(),
+        "--json".as_ref(),
+    ])
+    .ok();
+    let r: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    assert_eq!(r["task"], "square-long");
+    assert_eq!(r["successes"], 2, "{r}");
+    let first: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(ev.join("episodes.jsonl"))
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap(),
+    )
+    .unwrap();
+    assert!(
+        first["target_peg"].is_string() && first["nut_start"].is_array(),
+        "{first}"
+    );
+    assert!(ev.join("rollout.png").is_file());
+    let o = ptpdata(&[
+        "eval".as_ref(),
+        "--task".as_ref(),
+        "square-long".as_ref(),
+        "--policy".as_ref(),
+        "scripted".as_ref(),
+        "--episodes".as_ref(),
+        "1".as_ref(),
+        "--seed".as_ref(),
+        "42".as_ref(),
+        "--out".as_ref(),
+        ev.as_os_str(),
+    ])
+    .ok();
+    assert!(o.stdout.contains("success 1/1"), "{}", o.stdout);
+
+    // A trained stage-2 policy in closed loop: embeddings of the live frames through its cache
+    // entry's encoder (identity on the low-dim features here), self-verified samples.
+    let o = ptpdata(&[
+        "cache".as_ref(),
+        "--encoder".as_ref(),
+        "identity".as_ref(),
+        "--lowdim-keys".as_ref(),
+        "observation.eef_pos,observation.eef_quat,observation.gripper_qpos".as_ref(),
+        store.as_os_str(),
+    ])
+    .ok();
+    let key = o.stdout.trim().to_string();
+    let run = d.path().join("run");
+    ptpdata(&[
+        "train".as_ref(),
+        "decoder".as_ref(),
+        store.as_os_str(),
+        "--cache".as_ref(),
+        key.as_ref(),
+        "--n-obs".as_ref(),
+        "4".as_ref(),
+        "--horizon".as_ref(),
+        "8".as_ref(),
+        "--steps".as_ref(),
+        "20".as_ref(),
+        "--layers".as_ref(),
+        "1".as_ref(),
+        "--width".as_ref(),
+        "32".as_ref(),
+        "--heads".as_ref(),
+        "2".as_ref(),
+        "--batch".as_ref(),
+        "8".as_ref(),
+        "--threads".as_ref(),
+        "1".as_ref(),
+        "--out".as_ref(),
+        run.as_os_str(),
+    ])
+    .ok();
+    let ev2 = d.path().join("eval-trained");
+    let trained = |task: &str, extra: &[&str]| {
+        let mut args: Vec<std::ffi::OsString> = [
+            "eval",
+            "--task",
+            task,
+            "--episodes",
+            "2",
+            "--max-steps",
+            "12",
+            "--denoise-steps",
+            "3",
+            "--sampler",
+            "ddim",
+            "--samples",
+            "4",
+            "--json",
+            "--policy",
+        ]
+        .iter()
+        .map(Into::into)
+        .collect();
+        args.push(run.clone().into());
+        args.push("--out".into());
+        args.push(ev2.clone().into());
+        args.extend(extra.iter().map(Into::into));
+        let refs: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_os_str()).collect();
+        ptpdata(&refs)
+    };
+    let store_s = store.to_str().unwrap();
+    let r: serde_json::Value =
+        serde_json::from_str(&trained("square-long", &["--store", store_s]).ok().stdout).unwrap();
+    assert_eq!(r["episodes"], 2, "{r}");
+    let lines = std::fs::read_to_string(ev2.join("episodes.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 2);
+    for l in lines.lines() {
+        let e: serde_json::Value = serde_json::from_str(l).unwrap();
+        assert_eq!(e["steps"], 12, "{e}");
+    }
+    assert!(ev2.join("rollout.png").is_file());
+    let o = trained("square-long", &[]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("needs --store STORE"), "{}", o.stderr);
+    // The policy's encoder takes square-long's state features, which aloha-return's
+    // observations do not have.
+    let o = trained("aloha-return", &["--store", store_s]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("observation.eef_pos"), "{}", o.stderr);
+}
+
+#[test]
+fn missing_robosuite_assets_are_a_clear_error() {
+    let d = tmp();
+    let store = d.path().join("square");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
+        .args(["collect", "square-long", "--episodes", "1", "--out"])
+        .arg(&store)
+        .env("PTPDATA_SIM_ASSETS", d.path().join("no-assets"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("no-assets/robosuite/arenas/pegs_arena.xml: robosuite's MJCF not found; run scripts/setup.sh"),
         "{err}"
     );
     assert!(!store.exists() && temp_leftovers(d.path()).is_empty());

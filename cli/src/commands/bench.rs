@@ -35,7 +35,7 @@ pub enum BenchCommand {
     /// LeRobot v3.0 ingest (two AV1 96x96 cameras): ptpdata vs the ffmpeg command line decoding
     /// the same videos into raw RGB frames (the decode floor), frames/s and the ratio.
     Lerobot(super::bench_lerobot::LerobotBench),
-    /// Scripted MuJoCo collection (aloha-return, one 84x84 camera): seconds per episode on one
+    /// Scripted MuJoCo collection (aloha-return, square-long; one 84x84 camera): seconds per episode on one
     /// worker (target <= 5 s per 400 steps) and the speed-up on all cores.
     Collect(super::bench_collect::CollectBench),
 }

@@ -1,4 +1,5 @@
-//! `ptpdata collect aloha-return --episodes N --out STORE`: scripted demonstrations in MuJoCo.
+//! `ptpdata collect aloha-return|square-long --episodes N --out STORE`: scripted demonstrations
+//! in MuJoCo.
 
 use std::path::PathBuf;
 
@@ -6,7 +7,9 @@ use anyhow::Context;
 use clap::{Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use ptpdata_schemas::WriteMode;
-use ptpdata_sim::collect::{collect_aloha, CollectOptions};
+use ptpdata_sim::aloha::AlohaEnv;
+use ptpdata_sim::collect::{collect, CollectOptions, CollectReport};
+use ptpdata_sim::square::SquareEnv;
 
 use crate::util::print_json;
 
@@ -16,7 +19,35 @@ pub enum CollectCommand {
     /// wiggles it, then puts it back on the start spot nearer to where it began (50 Hz, 500
     /// steps; cameras top and right_wrist 84x84; 7-d state and actions).
     #[command(name = "aloha-return")]
-    AlohaReturn(Args),
+    AlohaReturn {
+        #[command(flatten)]
+        args: Args,
+        /// Cameras to render, comma-separated.
+        #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Camera::Top, Camera::RightWrist])]
+        cameras: Vec<Camera>,
+    },
+    /// Long-horizon Square: a Franka Panda picks robosuite's square nut from a random place and
+    /// puts it on the peg farther from where it started, after a detour over the middle of the
+    /// table (10 Hz, ~250 steps; cameras agentview and robot0_eye_in_hand 84x84; eef pos/quat and
+    /// gripper; 10-d actions: grip-site position, rotation 6D, gripper).
+    #[command(name = "square-long")]
+    SquareLong {
+        #[command(flatten)]
+        args: Args,
+        /// Cameras to render, comma-separated.
+        #[arg(long, value_enum, value_delimiter = ',', default_values_t = [SquareCamera::Agentview, SquareCamera::Robot0EyeInHand])]
+        cameras: Vec<SquareCamera>,
+    },
+}
+
+/// Cameras of square-long.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum SquareCamera {
+    /// The front camera looking at the robot over the table.
+    Agentview,
+    /// The camera in the hand.
+    #[value(name = "robot0_eye_in_hand")]
+    Robot0EyeInHand,
 }
 
 /// Cameras of aloha-return.
@@ -48,9 +79,6 @@ pub struct Args {
     /// Drop failed episodes (default: keep them, in split "failed"; successes in "success").
     #[arg(long)]
     pub only_success: bool,
-    /// Cameras to render, comma-separated.
-    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Camera::Top, Camera::RightWrist])]
-    pub cameras: Vec<Camera>,
     /// Replace an existing store (atomically).
     #[arg(long)]
     pub overwrite: bool,
@@ -64,7 +92,30 @@ pub struct Args {
 
 impl CollectCommand {
     pub fn run(&self) -> anyhow::Result<i32> {
-        let CollectCommand::AlohaReturn(a) = self;
+        let (a, task, cameras): (&Args, &str, Vec<String>) = match self {
+            CollectCommand::AlohaReturn { args, cameras } => (
+                args,
+                "aloha-return",
+                cameras
+                    .iter()
+                    .map(|c| match c {
+                        Camera::Top => "top".to_string(),
+                        Camera::RightWrist => "right_wrist".to_string(),
+                    })
+                    .collect(),
+            ),
+            CollectCommand::SquareLong { args, cameras } => (
+                args,
+                "square-long",
+                cameras
+                    .iter()
+                    .map(|c| match c {
+                        SquareCamera::Agentview => "agentview".to_string(),
+                        SquareCamera::Robot0EyeInHand => "robot0_eye_in_hand".to_string(),
+                    })
+                    .collect(),
+            ),
+        };
         let opts = CollectOptions {
             episodes: a.episodes,
             seed: a.seed,
@@ -73,14 +124,7 @@ impl CollectCommand {
                 .workers
                 .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
             only_success: a.only_success,
-            cameras: a
-                .cameras
-                .iter()
-                .map(|c| match c {
-                    Camera::Top => "top".to_string(),
-                    Camera::RightWrist => "right_wrist".to_string(),
-                })
-                .collect(),
+            cameras,
             mode: if a.overwrite {
                 WriteMode::Overwrite
             } else {
@@ -99,10 +143,15 @@ impl CollectCommand {
             .expect("valid template")
             .progress_chars("=> "),
         );
-        let rep = collect_aloha(&a.out, &opts, &|done, ok| {
+        let progress = |done: usize, ok: usize| {
             bar.set_position(done as u64);
             bar.set_message(format!("{ok}/{done} successful"));
-        });
+        };
+        let rep: ptpdata_sim::Result<CollectReport> = if task == "aloha-return" {
+            collect::<AlohaEnv>(&a.out, &opts, &progress)
+        } else {
+            collect::<SquareEnv>(&a.out, &opts, &progress)
+        };
         bar.finish_and_clear();
         let rep = rep.with_context(|| {
             format!(
@@ -114,7 +163,7 @@ impl CollectCommand {
             print_json(&rep)?;
         } else {
             eprintln!(
-                "collected {} aloha-return episodes ({} frames) into {} in {:.1} s ({:.2} s per episode per worker)",
+                "collected {} {task} episodes ({} frames) into {} in {:.1} s ({:.2} s per episode per worker)",
                 rep.episodes_written, rep.frames, a.out.display(), rep.seconds, rep.seconds_per_episode
             );
             eprintln!(
@@ -129,8 +178,8 @@ impl CollectCommand {
                 }
             );
             eprintln!(
-                "memory: the target guessed from the state at step {} by leave-one-out nearest neighbour: {:.1} % (chance {:.1} %, {} episodes)",
-                rep.memory.at_step,
+                "memory: the target guessed from the state {} through each episode by leave-one-out nearest neighbour: {:.1} % (chance {:.1} %, {} episodes)",
+                rep.memory.at,
                 100.0 * rep.memory.nn_accuracy,
                 100.0 * rep.memory.chance,
                 rep.memory.episodes

@@ -1,34 +1,60 @@
-//! `ptpdata eval --task aloha-return --policy scripted|replay:STORE --episodes 50`.
+//! `ptpdata eval --task aloha-return|square-long --policy scripted|replay:STORE|RUN --episodes 50`:
+//! closed-loop evaluation in MuJoCo; a trained stage-2 policy (`RUN`, with `--store`) acts through
+//! the trainer's [`Agent`] (its cache entry's encoder, self-verified sampling).
 
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use ptpdata_sim::aloha::AlohaEnv;
-use ptpdata_sim::eval::{evaluate, Policy, Replay, Scripted};
+use ptpdata_sim::collect::Task;
+use ptpdata_sim::eval::{evaluate, EvalOptions, EvalReport, Policy, Replay, Scripted};
+use ptpdata_sim::square::SquareEnv;
+use ptpdata_sim::Obs;
+use ptpdata_trainer::agent::Agent;
+use ptpdata_trainer::diffusion::SamplerKind;
+use ptpdata_trainer::policy::SampleOptions;
 
 use crate::util::print_json;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// The task.
-    #[arg(long, default_value = "aloha-return", value_parser = ["aloha-return"])]
+    #[arg(long, default_value = "aloha-return", value_parser = ["aloha-return", "square-long"])]
     pub task: String,
-    /// The policy: `scripted` (the collector's, closed loop) or `replay:STORE` (the recorded
-    /// actions of a collected store, episode by episode, open loop; pass the store's seed).
+    /// The policy: `scripted` (the collector's, closed loop), `replay:STORE` (the recorded
+    /// actions of a collected store, episode by episode, open loop; pass the store's seed), or a
+    /// run directory of `ptpdata train decoder` (with --store: the store whose cache entry it was
+    /// trained on).
     #[arg(long)]
     pub policy: String,
+    /// The store a trained policy's cache entry (and so its encoder) belongs to.
+    #[arg(long)]
+    pub store: Option<PathBuf>,
     /// Episodes.
     #[arg(long, default_value_t = 50)]
     pub episodes: usize,
     /// Seed of episode 0 (episode i uses seed + i).
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
+    /// Steps per episode at most (default: the task's limit, 500).
+    #[arg(long)]
+    pub max_steps: Option<usize>,
     /// Waypoint noise of the scripted policy (metres).
     #[arg(long, default_value_t = 0.03)]
     pub noise: f64,
-    /// Samples per step for self-verified trained policies (not used by scripted/replay).
+    /// Samples drawn per plan by a trained policy once it has executed actions (self-verification
+    /// keeps the one whose predicted past matches them best).
     #[arg(long, default_value_t = 8)]
     pub samples: usize,
+    /// Denoising steps per plan of a trained policy.
+    #[arg(long, default_value_t = 100)]
+    pub denoise_steps: usize,
+    /// ddpm or ddim (a trained policy's sampler).
+    #[arg(long, default_value = "ddpm")]
+    pub sampler: SamplerKind,
+    /// Actions a trained policy executes per plan (ldp: 1, re-planning every step).
+    #[arg(long, default_value_t = 1)]
+    pub action_steps: usize,
     /// Where per-episode JSON, summary.json and rollout.png go.
     #[arg(long, default_value = "eval")]
     pub out: PathBuf,
@@ -37,43 +63,93 @@ pub struct Args {
     pub json: bool,
 }
 
-impl Args {
-    pub fn run(&self) -> anyhow::Result<i32> {
-        let mut env = AlohaEnv::new(&["top"]).context("cannot set up the aloha-return scene")?;
-        let mut policy: Box<dyn Policy> = if self.policy == "scripted" {
-            Box::new(Scripted::new(self.noise))
-        } else if let Some(store) = self.policy.strip_prefix("replay:") {
-            let s = ptpdata_schemas::Store::open(std::path::Path::new(store))
-                .with_context(|| format!("cannot open the store {store}"))?;
-            let (ai, f) = s
-                .feature("action")
-                .with_context(|| format!("{store}: no feature \"action\" to replay"))?;
-            let dim = f.elements();
-            let mut eps = Vec::new();
-            for k in 0..s.episodes().len() {
-                let mut v = Vec::new();
-                s.read_episode_values(k, &[ai])?[0].extend_f32(&mut v);
-                eps.push(v.chunks(dim).map(|c| c.to_vec()).collect::<Vec<_>>());
-            }
-            if eps.is_empty() {
-                bail!("{store}: no episodes to replay");
-            }
-            Box::new(Replay::new(eps))
-        } else {
-            bail!(
-                "--policy {:?}: expected `scripted` or `replay:STORE` (trained policies need an image-input inference path the trainer does not have yet)",
-                self.policy
-            );
+/// A trained policy through the trainer's agent.
+struct Trained(Agent);
+
+impl<E> Policy<E> for Trained {
+    fn reset(&mut self, _env: &E, _seed: u64) {
+        self.0.reset();
+    }
+    fn act(&mut self, _env: &mut E, obs: &Obs, _t: usize) -> ptpdata_sim::Result<Vec<f32>> {
+        let images: Vec<(&str, &[u8], [usize; 3])> = obs
+            .images
+            .iter()
+            .map(|(n, px)| {
+                let side = ((px.len() / 3) as f64).sqrt() as usize;
+                (n.as_str(), px.as_slice(), [side, side, 3])
+            })
+            .collect();
+        let lowdim: Vec<(&str, &[f32])> = obs
+            .lowdim
+            .iter()
+            .map(|(n, v)| (n.as_str(), v.as_slice()))
+            .collect();
+        let frame = ptpdata_trainer::agent::LiveFrame {
+            images: &images,
+            lowdim: &lowdim,
         };
+        self.0
+            .act(&frame)
+            .map_err(|e| ptpdata_sim::Error::Policy(e.to_string()))
+    }
+}
+
+impl Args {
+    fn evaluate<E: Task>(&self) -> anyhow::Result<EvalReport> {
+        let trained = self.policy != "scripted" && !self.policy.starts_with("replay:");
+        let mut policy: Box<dyn Policy<E>> = if self.policy == "scripted" {
+            Box::new(Scripted::<E>::new(self.noise))
+        } else if let Some(store) = self.policy.strip_prefix("replay:") {
+            Box::new(replay(store)?)
+        } else {
+            let run = std::path::Path::new(&self.policy);
+            if !run.exists() {
+                bail!(
+                    "--policy {:?}: expected `scripted`, `replay:STORE` or a run directory of `ptpdata train decoder` (no such directory)",
+                    self.policy
+                );
+            }
+            let store = self.store.as_deref().with_context(|| {
+                format!(
+                    "--policy {}: a trained policy needs --store STORE, the store its cache entry (and so its encoder) belongs to",
+                    self.policy
+                )
+            })?;
+            ptpdata_trainer::tch::set_num_threads(
+                std::thread::available_parallelism().map_or(1, |n| n.get()) as i32,
+            );
+            let opts = SampleOptions {
+                samples: self.samples,
+                action_steps: self.action_steps,
+                steps: self.denoise_steps,
+                kind: self.sampler,
+                seed: self.seed,
+            };
+            let agent = Agent::open(run, store, opts, ptpdata_trainer::tch::Device::Cpu)
+                .with_context(|| format!("cannot load the policy {}", run.display()))?;
+            Box::new(Trained(agent))
+        };
+        // Scripted and replayed policies need only the strip's camera; a trained one sees all.
+        let cameras = if trained {
+            E::CAMERAS
+        } else {
+            &E::CAMERAS[..1]
+        };
+        let mut env =
+            E::open(cameras).with_context(|| format!("cannot set up the {} scene", E::NAME))?;
         let quiet = self.json;
+        let opts = EvalOptions {
+            episodes: self.episodes,
+            seed: self.seed,
+            max_steps: self.max_steps,
+            out: self.out.clone(),
+            strip_every: if E::FPS > 20.0 { 50 } else { 15 },
+        };
         let rep = evaluate(
             &mut env,
             policy.as_mut(),
             &self.policy,
-            self.episodes,
-            self.seed,
-            &self.out,
-            50,
+            &opts,
             &|done, ok| {
                 if !quiet {
                     eprint!("\reval: {done}/{} episodes, {ok} successful", self.episodes);
@@ -83,6 +159,14 @@ impl Args {
         if !quiet {
             eprintln!();
         }
+        Ok(rep)
+    }
+
+    pub fn run(&self) -> anyhow::Result<i32> {
+        let rep = match self.task.as_str() {
+            "square-long" => self.evaluate::<SquareEnv>()?,
+            _ => self.evaluate::<AlohaEnv>()?,
+        };
         if self.json {
             print_json(&rep)?;
         } else {
@@ -102,4 +186,24 @@ impl Args {
         }
         Ok(0)
     }
+}
+
+/// The recorded actions of every episode of `store`.
+fn replay(store: &str) -> anyhow::Result<Replay> {
+    let s = ptpdata_schemas::Store::open(std::path::Path::new(store))
+        .with_context(|| format!("cannot open the store {store}"))?;
+    let (ai, f) = s
+        .feature("action")
+        .with_context(|| format!("{store}: no feature \"action\" to replay"))?;
+    let dim = f.elements();
+    let mut eps = Vec::new();
+    for k in 0..s.episodes().len() {
+        let mut v = Vec::new();
+        s.read_episode_values(k, &[ai])?[0].extend_f32(&mut v);
+        eps.push(v.chunks(dim).map(|c| c.to_vec()).collect::<Vec<_>>());
+    }
+    if eps.is_empty() {
+        bail!("{store}: no episodes to replay");
+    }
+    Ok(Replay::new(eps))
 }

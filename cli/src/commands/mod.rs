@@ -46,7 +46,7 @@ enum Command {
     ///
     /// Example: ptpdata ingest image.hdf5 --out stores/square --filter-key train
     Ingest(ingest::Args),
-    /// Collect scripted demonstrations in MuJoCo into a store (aloha-return).
+    /// Collect scripted demonstrations in MuJoCo into a store (aloha-return, square-long).
     ///
     /// Example: ptpdata collect aloha-return --episodes 100 --out stores/aloha
     #[command(subcommand)]
@@ -54,7 +54,9 @@ enum Command {
     /// Run a policy in closed loop in MuJoCo: success rate with a 95 % interval, per-episode
     /// JSON, a PNG strip of one rollout.
     ///
-    /// Example: ptpdata eval --task aloha-return --policy scripted --episodes 50
+    /// Examples: ptpdata eval --task square-long --policy scripted --episodes 50;
+    /// ptpdata eval --task square-long --policy runs/ptp --store stores/square-long (a trained
+    /// stage-2 policy: live frames through its cache entry's encoder, self-verified samples)
     Eval(eval::Args),
     /// Write a store back out as a LeRobot v3.0 dataset (videos encoded) or a robomimic HDF5 file.
     ///

@@ -1,0 +1,130 @@
+//! The square-long scene in MuJoCo: robosuite's models compose and render, the scripted policy
+//! puts the nut on the farther peg, episodes are a function of their seed, and halfway through
+//! the robot is where it would be for either target.
+
+use ptpdata_sim::square::{ScriptedPolicy, SquareEnv, ACTION_DIM, CAMERAS, IMAGE, PEGS};
+use ptpdata_sim::Env;
+
+#[test]
+fn scene_loads_and_renders_non_blank_images() {
+    let mut env = SquareEnv::new(&CAMERAS).expect("scene loads");
+    env.reset(0).unwrap();
+    let p = env.eef_pos();
+    let hold: Vec<f32> = p
+        .iter()
+        .chain(&ptpdata_sim::square::rot6(&env.down))
+        .map(|&v| v as f32)
+        .chain([-1.0])
+        .collect();
+    assert_eq!(hold.len(), ACTION_DIM);
+    for _ in 0..3 {
+        env.step(&hold).unwrap();
+    }
+    let moved = env.eef_pos();
+    assert!(
+        (0..3).all(|i| (moved[i] - p[i]).abs() < 0.01),
+        "holding the pose keeps the gripper still: {p:?} → {moved:?}"
+    );
+    let obs = env.obs().unwrap();
+    let names: Vec<(&str, usize)> = obs
+        .lowdim
+        .iter()
+        .map(|(n, v)| (n.as_str(), v.len()))
+        .collect();
+    assert_eq!(
+        names,
+        [
+            ("observation.eef_pos", 3),
+            ("observation.eef_quat", 4),
+            ("observation.gripper_qpos", 2)
+        ]
+    );
+    let q = &obs.lowdim[1].1;
+    let norm: f32 = q.iter().map(|v| v * v).sum();
+    assert!((norm - 1.0).abs() < 1e-4, "unit quaternion: {q:?}");
+    assert_eq!(obs.images.len(), 2);
+    for (name, px) in &obs.images {
+        assert_eq!(px.len(), IMAGE * IMAGE * 3, "{name}");
+        let mean = px.iter().map(|&v| v as f64).sum::<f64>() / px.len() as f64;
+        let var = px.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / px.len() as f64;
+        assert!(
+            var > 25.0,
+            "{name}: nearly uniform image (mean {mean:.1}, var {var:.1})"
+        );
+    }
+    assert_ne!(obs.images[0].1, obs.images[1].1);
+    assert!(env.step(&[0.0; 7]).is_err(), "a 7-d action is refused");
+}
+
+struct Run {
+    success: bool,
+    start: [f64; 3],
+    target: usize,
+    end: [f64; 3],
+    lifted: f64,
+    mid_eef: [f64; 3],
+    steps: usize,
+}
+
+fn run(seed: u64) -> Run {
+    let mut env = SquareEnv::new(&[]).unwrap();
+    env.reset(seed).unwrap();
+    let mut pol = ScriptedPolicy::new(&env, seed, 0.03);
+    let mut lifted = 0.0f64;
+    let mut mid_eef = [0.0; 3];
+    for t in 0..pol.steps {
+        let a = pol.act(&env);
+        env.step(&a).unwrap();
+        lifted = lifted.max(env.nut()[2]);
+        if t == pol.steps / 2 {
+            mid_eef = env.eef_pos();
+        }
+    }
+    Run {
+        success: env.success(),
+        start: env.start,
+        target: env.target,
+        end: env.nut(),
+        lifted,
+        mid_eef,
+        steps: pol.steps,
+    }
+}
+
+#[test]
+fn scripted_episodes_put_the_nut_on_the_farther_peg() {
+    let mut targets = [0; 2];
+    for seed in 0..6 {
+        let r = run(seed);
+        let far = |k: usize| (r.start[0] - PEGS[k][0]).hypot(r.start[1] - PEGS[k][1]);
+        assert!(
+            far(r.target) >= far(1 - r.target),
+            "target is the farther peg"
+        );
+        assert!(
+            r.lifted > 0.95,
+            "seed {seed}: the nut is lifted: {:.3}",
+            r.lifted
+        );
+        assert!(
+            r.success,
+            "seed {seed}: nut ends at {:?} (start {:?}, target {:?})",
+            r.end, r.start, PEGS[r.target]
+        );
+        // Halfway, the gripper circles over the middle of the table, for either target.
+        assert!(
+            r.mid_eef[0].abs() < 0.2 && r.mid_eef[1].abs() < 0.12 && r.mid_eef[2] > 0.95,
+            "seed {seed}: halfway at {:?}",
+            r.mid_eef
+        );
+        assert!((200..320).contains(&r.steps), "{}", r.steps);
+        targets[r.target] += 1;
+    }
+    assert!(
+        targets[0] > 0 && targets[1] > 0,
+        "both pegs are targets: {targets:?}"
+    );
+    let (a, b) = (run(3), run(3));
+    assert_eq!(a.end, b.end, "same seed, same episode");
+    assert_ne!(run(4).start, a.start, "another seed, another nut position");
+}
