@@ -19,9 +19,9 @@
 use std::sync::Arc;
 
 use mujoco_rs::prelude::*;
-use mujoco_rs::renderer::MjRenderer;
 
 use crate::ik::{from_axes, Mat3, SiteIk};
+use crate::scene::Cameras;
 use crate::{assets_dir, Env, Error, Obs, Result};
 
 const TASK: &str = "aloha-return";
@@ -54,19 +54,16 @@ const MAX_JOINT_STEP: f64 = 0.05;
 /// The composed MJCF (includes gym-aloha's files by absolute path).
 pub fn scene_xml() -> Result<String> {
     let dir = assets_dir().join("aloha");
-    for f in [
-        "scene.xml",
-        "vx300s_dependencies.xml",
-        "vx300s_left.xml",
-        "vx300s_right.xml",
-    ] {
-        if !dir.join(f).is_file() {
-            return Err(Error::Assets {
-                path: dir.join(f),
-                what: "gym-aloha's MJCF".into(),
-            });
-        }
-    }
+    crate::scene::require(
+        &dir,
+        &[
+            "scene.xml",
+            "vx300s_dependencies.xml",
+            "vx300s_left.xml",
+            "vx300s_right.xml",
+        ],
+        "gym-aloha's MJCF",
+    )?;
     let d = dir.display();
     let mut actuators = String::new();
     for side in ["left", "right"] {
@@ -138,8 +135,7 @@ impl Rng {
 pub struct AlohaEnv {
     data: MjData<Arc<MjModel>>,
     scratch: MjData<Arc<MjModel>>,
-    renderer: Option<MjRenderer>,
-    cameras: Vec<(String, usize)>,
+    cameras: Cameras,
     ik: SiteIk,
     ctrl: Vec<usize>,
     finger_ctrl: [usize; 2],
@@ -158,11 +154,7 @@ pub struct AlohaEnv {
 }
 
 fn id(model: &MjModel, kind: MjtObjBase, k: &'static str, name: &str) -> Result<usize> {
-    model.name_to_id(kind, name).ok_or_else(|| Error::Missing {
-        task: TASK,
-        kind: k,
-        name: name.to_string(),
-    })
+    crate::scene::id(TASK, model, kind, k, name)
 }
 
 impl AlohaEnv {
@@ -215,26 +207,7 @@ impl AlohaEnv {
                 "right_right_finger",
             )?,
         ];
-        let mut cams = Vec::new();
-        for c in cameras {
-            cams.push((
-                c.to_string(),
-                id(&model, MjtObjBase::mjOBJ_CAMERA, "camera", c)?,
-            ));
-        }
-        let renderer = if cams.is_empty() {
-            None
-        } else {
-            Some(
-                MjRenderer::builder()
-                    .width(IMAGE as u32)
-                    .height(IMAGE as u32)
-                    .rgb(true)
-                    .depth(false)
-                    .build(&model)
-                    .map_err(|e| Error::Render(e.to_string()))?,
-            )
-        };
+        let cameras = Cameras::new(TASK, &model, cameras, IMAGE, false)?;
         let mut home = Vec::new();
         for side in ["left", "right"] {
             let pose = [0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.024, -0.024];
@@ -274,8 +247,7 @@ impl AlohaEnv {
             cube_body,
             data,
             scratch,
-            renderer,
-            cameras: cams,
+            cameras,
             home,
             t: 0,
             start: [0.0; 3],
@@ -401,19 +373,7 @@ impl Env for AlohaEnv {
 
     fn obs(&mut self) -> Result<Obs> {
         let state = self.state();
-        let mut images = Vec::new();
-        if let Some(r) = &mut self.renderer {
-            for (name, cam) in &self.cameras {
-                r.set_camera(MjvCamera::new_fixed(*cam));
-                r.sync_data(&mut self.data)
-                    .map_err(|e| Error::Render(e.to_string()))?;
-                r.render().map_err(|e| Error::Render(e.to_string()))?;
-                let px = r
-                    .rgb_flat()
-                    .ok_or_else(|| Error::Render("no RGB buffer".into()))?;
-                images.push((format!("observation.images.{name}"), px.to_vec()));
-            }
-        }
+        let images = self.cameras.render(&mut self.data)?;
         Ok(Obs {
             lowdim: vec![("observation.state".into(), state)],
             images,

@@ -17,6 +17,7 @@ pub mod aloha;
 pub mod collect;
 pub mod eval;
 pub mod ik;
+mod scene;
 pub mod square;
 
 use std::path::PathBuf;

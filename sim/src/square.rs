@@ -28,10 +28,10 @@
 use std::sync::Arc;
 
 use mujoco_rs::prelude::*;
-use mujoco_rs::renderer::MjRenderer;
 
 use crate::aloha::Rng;
 use crate::ik::{Mat3, SiteIk};
+use crate::scene::Cameras;
 use crate::{assets_dir, Env, Error, Obs, Result};
 
 const TASK: &str = "square-long";
@@ -85,19 +85,16 @@ fn edit(e: impl std::fmt::Display) -> Error {
 /// The composed model: robosuite's arena, nut, Panda and gripper.
 pub fn model() -> Result<MjModel> {
     let dir = assets_dir().join("robosuite");
-    for f in [
-        "arenas/pegs_arena.xml",
-        "objects/square-nut.xml",
-        "robots/panda/robot.xml",
-        "grippers/panda_gripper.xml",
-    ] {
-        if !dir.join(f).is_file() {
-            return Err(Error::Assets {
-                path: dir.join(f),
-                what: "robosuite's MJCF".into(),
-            });
-        }
-    }
+    crate::scene::require(
+        &dir,
+        &[
+            "arenas/pegs_arena.xml",
+            "objects/square-nut.xml",
+            "robots/panda/robot.xml",
+            "grippers/panda_gripper.xml",
+        ],
+        "robosuite's MJCF",
+    )?;
     let d = dir.display();
     let top = format!(
         r#"<mujoco model="ptpdata square-long">
@@ -164,11 +161,7 @@ pub fn model() -> Result<MjModel> {
 }
 
 fn id(model: &MjModel, kind: MjtObjBase, k: &'static str, name: &str) -> Result<usize> {
-    model.name_to_id(kind, name).ok_or_else(|| Error::Missing {
-        task: TASK,
-        kind: k,
-        name: name.to_string(),
-    })
+    crate::scene::id(TASK, model, kind, k, name)
 }
 
 /// Rotation about world z by `yaw`, applied to `r`.
@@ -217,8 +210,7 @@ pub fn mat_quat(m: &Mat3) -> [f64; 4] {
 pub struct SquareEnv {
     data: MjData<Arc<MjModel>>,
     scratch: MjData<Arc<MjModel>>,
-    renderer: Option<MjRenderer>,
-    cameras: Vec<(String, usize)>,
+    cameras: Cameras,
     ik: SiteIk,
     ctrl: Vec<usize>,
     finger_ctrl: [usize; 2],
@@ -227,6 +219,8 @@ pub struct SquareEnv {
     nut_body: usize,
     handle_site: usize,
     mass: Vec<f64>,
+    /// The arm motors' torque limits.
+    torque: Vec<[f64; 2]>,
     /// Joint targets of the last control step (for the in-step interpolation).
     q_target: Vec<f64>,
     last_quat: [f64; 4],
@@ -291,36 +285,17 @@ impl SquareEnv {
         let nut_joint = id(&model, MjtObjBase::mjOBJ_JOINT, "joint", "nut_joint")?;
         let nut_body = id(&model, MjtObjBase::mjOBJ_BODY, "body", "nut")?;
         let handle_site = id(&model, MjtObjBase::mjOBJ_SITE, "site", "nut_handle_site")?;
-        let mut cams = Vec::new();
-        for c in cameras {
-            cams.push((
-                c.to_string(),
-                id(&model, MjtObjBase::mjOBJ_CAMERA, "camera", c)?,
-            ));
-        }
-        let mut renderer = if cams.is_empty() {
-            None
-        } else {
-            Some(
-                MjRenderer::builder()
-                    .width(IMAGE as u32)
-                    .height(IMAGE as u32)
-                    .rgb(true)
-                    .depth(false)
-                    .build(&model)
-                    .map_err(|e| Error::Render(e.to_string()))?,
-            )
-        };
-        if let Some(r) = renderer.as_mut() {
-            // robosuite's sites (grip-site markers, the nut's handle dot) are debug drawings.
-            r.opts_mut().sitegroup = [0; 6];
-        }
+        // robosuite's sites (grip-site markers, the nut's handle dot) are debug drawings.
+        let cameras = Cameras::new(TASK, &model, cameras, IMAGE, true)?;
         let nv = model.ffi().nv as usize;
+        let torque = ctrl
+            .iter()
+            .map(|&c| model.actuator_ctrlrange()[c])
+            .collect();
         let mut env = SquareEnv {
             data: MjData::new(model.clone()),
             scratch: MjData::new(model.clone()),
-            renderer,
-            cameras: cams,
+            cameras,
             ik: SiteIk {
                 site,
                 qpos,
@@ -334,6 +309,7 @@ impl SquareEnv {
             nut_body,
             handle_site,
             mass: vec![0.0; nv * nv],
+            torque,
             q_target: HOME.to_vec(),
             last_quat: [1.0, 0.0, 0.0, 0.0],
             t: 0,
@@ -503,18 +479,15 @@ impl Env for SquareEnv {
         self.data.ctrl_mut()[self.finger_ctrl[0]] = g;
         self.data.ctrl_mut()[self.finger_ctrl[1]] = -g;
         let nv = self.mass.len().isqrt();
-        let lim = self.data.model().actuator_ctrlrange().to_vec();
         for s in 0..SUBSTEPS {
             // Joint targets move linearly from the last control step's to this one's.
             let f = (s + 1) as f64 / SUBSTEPS as f64;
             self.data.full_m(&mut self.mass).expect("buffer is nv × nv");
-            let err: Vec<f64> = (0..7)
-                .map(|k| {
-                    let qd = q0[k] + f * (q1[k] - q0[k]);
-                    KP * (qd - self.data.qpos()[self.ik.qpos[k]])
-                        - KD * self.data.qvel()[self.ik.dofs[k]]
-                })
-                .collect();
+            let err: [f64; 7] = std::array::from_fn(|k| {
+                let qd = q0[k] + f * (q1[k] - q0[k]);
+                KP * (qd - self.data.qpos()[self.ik.qpos[k]])
+                    - KD * self.data.qvel()[self.ik.dofs[k]]
+            });
             for k in 0..7 {
                 let dk = self.ik.dofs[k];
                 let mut tau = self.data.qfrc_bias()[dk];
@@ -522,7 +495,7 @@ impl Env for SquareEnv {
                     tau += self.mass[dk * nv + self.ik.dofs[j]] * e;
                 }
                 let c = self.ctrl[k];
-                self.data.ctrl_mut()[c] = tau.clamp(lim[c][0], lim[c][1]);
+                self.data.ctrl_mut()[c] = tau.clamp(self.torque[k][0], self.torque[k][1]);
             }
             self.data.step();
         }
@@ -532,19 +505,7 @@ impl Env for SquareEnv {
 
     fn obs(&mut self) -> Result<Obs> {
         let [p, q, g] = self.lowdim();
-        let mut images = Vec::new();
-        if let Some(r) = &mut self.renderer {
-            for (name, cam) in &self.cameras {
-                r.set_camera(MjvCamera::new_fixed(*cam));
-                r.sync_data(&mut self.data)
-                    .map_err(|e| Error::Render(e.to_string()))?;
-                r.render().map_err(|e| Error::Render(e.to_string()))?;
-                let px = r
-                    .rgb_flat()
-                    .ok_or_else(|| Error::Render("no RGB buffer".into()))?;
-                images.push((format!("observation.images.{name}"), px.to_vec()));
-            }
-        }
+        let images = self.cameras.render(&mut self.data)?;
         Ok(Obs {
             lowdim: vec![
                 ("observation.eef_pos".into(), p),

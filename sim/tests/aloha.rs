@@ -1,6 +1,8 @@
 //! The aloha-return scene in MuJoCo: it loads, renders, the scripted policy does the task, and
 //! episodes are a function of their seed.
 
+mod common;
+
 use ptpdata_sim::aloha::{AlohaEnv, ScriptedPolicy, IMAGE};
 use ptpdata_sim::Env;
 
@@ -17,13 +19,7 @@ fn scene_loads_and_renders_non_blank_images() {
     assert_eq!(obs.lowdim[0].1.len(), 7);
     assert_eq!(obs.images.len(), 2);
     for (name, px) in &obs.images {
-        assert_eq!(px.len(), IMAGE * IMAGE * 3, "{name}");
-        let mean = px.iter().map(|&v| v as f64).sum::<f64>() / px.len() as f64;
-        let var = px.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / px.len() as f64;
-        assert!(
-            var > 25.0,
-            "{name}: nearly uniform image (mean {mean:.1}, var {var:.1})"
-        );
+        common::assert_rendered(name, px, IMAGE);
     }
     // The two cameras see different things.
     assert_ne!(obs.images[0].1, obs.images[1].1);

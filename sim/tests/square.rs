@@ -2,6 +2,8 @@
 //! puts the nut on the farther peg, episodes are a function of their seed, and halfway through
 //! the robot is where it would be for either target.
 
+mod common;
+
 use ptpdata_sim::square::{ScriptedPolicy, SquareEnv, ACTION_DIM, CAMERAS, IMAGE, PEGS};
 use ptpdata_sim::Env;
 
@@ -44,13 +46,7 @@ fn scene_loads_and_renders_non_blank_images() {
     assert!((norm - 1.0).abs() < 1e-4, "unit quaternion: {q:?}");
     assert_eq!(obs.images.len(), 2);
     for (name, px) in &obs.images {
-        assert_eq!(px.len(), IMAGE * IMAGE * 3, "{name}");
-        let mean = px.iter().map(|&v| v as f64).sum::<f64>() / px.len() as f64;
-        let var = px.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / px.len() as f64;
-        assert!(
-            var > 25.0,
-            "{name}: nearly uniform image (mean {mean:.1}, var {var:.1})"
-        );
+        common::assert_rendered(name, px, IMAGE);
     }
     assert_ne!(obs.images[0].1, obs.images[1].1);
     assert!(env.step(&[0.0; 7]).is_err(), "a 7-d action is refused");

@@ -127,21 +127,32 @@ fn collect_validate_and_evaluate_aloha_return() {
 
 #[test]
 fn missing_assets_are_a_clear_error_and_write_nothing() {
-    let d = tmp();
-    let store = d.path().join("aloha");
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
-        .args(["collect", "aloha-return", "--episodes", "1", "--out"])
-        .arg(&store)
-        .env("PTPDATA_SIM_ASSETS", d.path().join("no-assets"))
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(
-        err.contains("no-assets/aloha/scene.xml: gym-aloha's MJCF not found; run scripts/setup.sh"),
-        "{err}"
-    );
-    assert!(!store.exists() && temp_leftovers(d.path()).is_empty());
+    for (task, missing) in [
+        (
+            "aloha-return",
+            "no-assets/aloha/scene.xml: gym-aloha's MJCF",
+        ),
+        (
+            "square-long",
+            "no-assets/robosuite/arenas/pegs_arena.xml: robosuite's MJCF",
+        ),
+    ] {
+        let d = tmp();
+        let store = d.path().join("store");
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
+            .args(["collect", task, "--episodes", "1", "--out"])
+            .arg(&store)
+            .env("PTPDATA_SIM_ASSETS", d.path().join("no-assets"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(
+            err.contains(&format!("{missing} not found; run scripts/setup.sh")),
+            "{err}"
+        );
+        assert!(!store.exists() && temp_leftovers(d.path()).is_empty());
+    }
 }
 
 #[test]
@@ -334,23 +345,4 @@ fn collect_validate_and_evaluate_square_long() {
     let o = trained("aloha-return", &["--store", store_s]);
     assert_eq!(o.code, 2);
     assert!(o.stderr.contains("observation.eef_pos"), "{}", o.stderr);
-}
-
-#[test]
-fn missing_robosuite_assets_are_a_clear_error() {
-    let d = tmp();
-    let store = d.path().join("square");
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
-        .args(["collect", "square-long", "--episodes", "1", "--out"])
-        .arg(&store)
-        .env("PTPDATA_SIM_ASSETS", d.path().join("no-assets"))
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(
-        err.contains("no-assets/robosuite/arenas/pegs_arena.xml: robosuite's MJCF not found; run scripts/setup.sh"),
-        "{err}"
-    );
-    assert!(!store.exists() && temp_leftovers(d.path()).is_empty());
 }
