@@ -8,7 +8,8 @@
 //! frame is written.
 //!
 //! Memory statistic: for every episode the robot state halfway through (at aloha-return's meeting
-//! point, in square-long's hover circle) and the episode's target are kept; a leave-one-out nearest-neighbour classifier then guesses
+//! point, in square-long's hover circle; also at a few other points, for the profile) and the
+//! episode's target are kept; a leave-one-out nearest-neighbour classifier then guesses
 //! each episode's target from that state alone. Near the majority-class rate means the state
 //! does not tell the target — the policy has to remember where the cube (the nut) came from.
 //!
@@ -49,8 +50,6 @@ pub trait Task: Env + Sized {
     fn script(&self, seed: u64, noise: f64) -> Self::Script;
     /// Control steps the script runs.
     fn script_steps(script: &Self::Script) -> usize;
-    /// The step at which the memory statistic looks at the state.
-    fn script_mid(script: &Self::Script) -> usize;
     /// The script's action at step `t`.
     fn script_act(&mut self, script: &mut Self::Script, t: usize) -> Vec<f32>;
     /// The low-dim observations, concatenated, without rendering.
@@ -93,6 +92,10 @@ pub struct MemoryStat {
     pub chance: f64,
     /// Episodes used.
     pub episodes: usize,
+    /// (fraction of the episode, 1-NN accuracy there) at each of [`PROBES`]: early and late the
+    /// state does tell the target (the robot is at the object's start, or at the target) —
+    /// which shows the classifier can find it when it is there to be found.
+    pub profile: Vec<(f64, f64)>,
 }
 
 /// What a collection did.
@@ -118,15 +121,19 @@ pub struct CollectReport {
     pub memory: MemoryStat,
 }
 
-/// What collection keeps of each written episode: (index, mid-episode state, target mode,
+/// What collection keeps of each written episode: (index, states at the [`PROBES`], target mode,
 /// success, steps).
-type Kept = (usize, Vec<f32>, usize, bool, usize);
+type Kept = (usize, Vec<Vec<f32>>, usize, bool, usize);
 
-/// One scripted episode: frames (if `record`), success, mid-episode state, target mode.
+/// Where in each episode (fraction of its steps) the memory statistic looks at the state; the
+/// headline number is the one halfway.
+pub const PROBES: [f64; 5] = [0.1, 0.25, 0.5, 0.75, 0.9];
+
+/// One scripted episode: frames (if `record`), success, states at the [`PROBES`], target mode.
 struct Rollout {
     data: Option<EpisodeData>,
     success: bool,
-    mid_state: Vec<f32>,
+    probes: Vec<Vec<f32>>,
     mode: usize,
     meta: serde_json::Value,
     steps: usize,
@@ -156,16 +163,16 @@ fn rollout<E: Task>(env: &mut E, seed: u64, noise: f64, record: bool) -> Result<
     env.reset(seed)?;
     let mut script = env.script(seed, noise);
     let steps = E::script_steps(&script);
-    let mid = E::script_mid(&script);
+    let at: Vec<usize> = PROBES.iter().map(|f| (f * steps as f64) as usize).collect();
     let mut lowdim: Vec<Vec<f32>> = Vec::new();
     let mut images: Vec<Vec<u8>> = Vec::new();
     let mut actions = Vec::new();
-    let mut mid_state = Vec::new();
+    let mut probes = vec![Vec::new(); at.len()];
     for t in 0..steps {
         let obs = if record { Some(env.obs()?) } else { None };
         let a = env.script_act(&mut script, t);
-        if t == mid {
-            mid_state = match &obs {
+        if let Some(k) = at.iter().position(|&p| p == t) {
+            probes[k] = match &obs {
                 Some(o) => o
                     .lowdim
                     .iter()
@@ -205,7 +212,7 @@ fn rollout<E: Task>(env: &mut E, seed: u64, noise: f64, record: bool) -> Result<
     Ok(Rollout {
         data,
         success,
-        mid_state,
+        probes,
         mode: env.target_mode(),
         meta,
         steps,
@@ -241,9 +248,6 @@ impl Task for AlohaEnv {
     }
     fn script_steps(_: &Self::Script) -> usize {
         crate::aloha::STEPS
-    }
-    fn script_mid(_: &Self::Script) -> usize {
-        crate::aloha::STEPS / 2
     }
     fn script_act(&mut self, script: &mut Self::Script, t: usize) -> Vec<f32> {
         script.act(self, t)
@@ -320,9 +324,6 @@ impl Task for SquareEnv {
     fn script_steps(script: &Self::Script) -> usize {
         script.steps
     }
-    fn script_mid(script: &Self::Script) -> usize {
-        script.steps / 2
-    }
     fn script_act(&mut self, script: &mut Self::Script, _t: usize) -> Vec<f32> {
         script.act(self)
     }
@@ -390,6 +391,7 @@ pub fn memory_stat(x: &[Vec<f32>], labels: &[usize], at: &'static str) -> Memory
             f64::NAN
         },
         episodes: n,
+        profile: Vec::new(),
     }
 }
 
@@ -488,13 +490,10 @@ pub fn collect<E: Task>(
                             },
                             data,
                         )?;
-                        results.lock().expect("not poisoned").push((
-                            i,
-                            r.mid_state,
-                            r.mode,
-                            r.success,
-                            r.steps,
-                        ));
+                        results
+                            .lock()
+                            .expect("not poisoned")
+                            .push((i, r.probes, r.mode, r.success, r.steps));
                         let k = if r.success {
                             succ.fetch_add(1, Ordering::SeqCst) + 1
                         } else {
@@ -532,8 +531,20 @@ pub fn collect<E: Task>(
     writer.commit(outputs.into_inner().expect("not poisoned"), meta)?;
     let mut res = results.into_inner().expect("not poisoned");
     res.sort_by_key(|r| r.0);
-    let x: Vec<Vec<f32>> = res.iter().map(|r| r.1.clone()).collect();
     let y: Vec<usize> = res.iter().map(|r| r.2).collect();
+    let profile: Vec<(f64, f64)> = PROBES
+        .iter()
+        .enumerate()
+        .map(|(k, &f)| {
+            let x: Vec<Vec<f32>> = res.iter().map(|r| r.1[k].clone()).collect();
+            (f, memory_stat(&x, &y, "").nn_accuracy)
+        })
+        .collect();
+    let half = PROBES
+        .iter()
+        .position(|&f| f == 0.5)
+        .expect("0.5 is a probe");
+    let x: Vec<Vec<f32>> = res.iter().map(|r| r.1[half].clone()).collect();
     let written = res.len();
     let successes_written = res.iter().filter(|r| r.3).count();
     let successes = if opts.only_success {
@@ -552,7 +563,10 @@ pub fn collect<E: Task>(
         frames: frames as u64,
         seconds: secs,
         seconds_per_episode: secs * workers as f64 / written.max(1) as f64,
-        memory: memory_stat(&x, &y, "halfway"),
+        memory: MemoryStat {
+            profile,
+            ..memory_stat(&x, &y, "halfway")
+        },
     })
 }
 

@@ -16,6 +16,11 @@ pub trait Policy<E> {
     fn reset(&mut self, env: &E, seed: u64);
     /// The action at step `t`.
     fn act(&mut self, env: &mut E, obs: &Obs, t: usize) -> Result<Vec<f32>>;
+    /// What the policy has to say about the episode just run (a JSON object merged into its
+    /// line of `episodes.jsonl`; `null` for nothing).
+    fn episode_info(&mut self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
 }
 
 /// The scripted collector's policy, closed loop.
@@ -80,7 +85,8 @@ pub struct EpisodeResult {
     pub success: bool,
     /// Steps run (an episode ends at its first success or after the task's step limit).
     pub steps: usize,
-    /// The task's facts: where the object started, the target, where it ended.
+    /// The task's facts (where the object started, the target, where it ended) and the
+    /// policy's (a trained one: its plans and verification scores).
     #[serde(flatten)]
     pub facts: serde_json::Value,
 }
@@ -179,12 +185,18 @@ pub fn evaluate<E: Task>(
         }
         let ok = env.success();
         successes += usize::from(ok);
+        let mut facts = env.facts();
+        if let (Some(f), serde_json::Value::Object(info)) =
+            (facts.as_object_mut(), policy.episode_info())
+        {
+            f.extend(info);
+        }
         results.push(EpisodeResult {
             episode: e,
             seed: s,
             success: ok,
             steps,
-            facts: env.facts(),
+            facts,
         });
         progress(e + 1, successes);
     }

@@ -173,6 +173,11 @@ fn collect_validate_and_evaluate_square_long() {
     .ok();
     let rep: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
     assert_eq!(rep["task"], "square-long");
+    assert_eq!(
+        rep["memory"]["profile"].as_array().map(Vec::len),
+        Some(5),
+        "{rep}"
+    );
     assert_eq!(rep["episodes_written"], 2);
     assert_eq!(rep["successes"], 2, "{rep}");
     ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
@@ -335,6 +340,14 @@ fn collect_validate_and_evaluate_square_long() {
     for l in lines.lines() {
         let e: serde_json::Value = serde_json::from_str(l).unwrap();
         assert_eq!(e["steps"], 12, "{e}");
+        // every plan after the first step was verified; the chosen sample scores no worse than
+        // the samples' mean
+        assert_eq!(e["verified_plans"], 11, "{e}");
+        let (c, m) = (
+            e["mean_chosen_score"].as_f64().unwrap(),
+            e["mean_sample_score"].as_f64().unwrap(),
+        );
+        assert!(c <= m + 1e-9, "{e}");
     }
     assert!(ev2.join("rollout.png").is_file());
     let o = trained("square-long", &[]);

@@ -72,6 +72,11 @@ impl Agent {
         })
     }
 
+    /// Plans made since the agent was opened.
+    pub fn plans(&self) -> u64 {
+        self.plans
+    }
+
     /// The policy.
     pub fn policy(&self) -> &Policy {
         &self.policy

@@ -184,6 +184,16 @@ impl CollectCommand {
                 100.0 * rep.memory.chance,
                 rep.memory.episodes
             );
+            let profile: Vec<String> = rep
+                .memory
+                .profile
+                .iter()
+                .map(|(f, a)| format!("{:.0} % in: {:.0} %", 100.0 * f, 100.0 * a))
+                .collect();
+            eprintln!(
+                "        through the episode (the state does tell early and late): {}",
+                profile.join(", ")
+            );
         }
         Ok(0)
     }

@@ -63,12 +63,29 @@ pub struct Args {
     pub json: bool,
 }
 
-/// A trained policy through the trainer's agent.
-struct Trained(Agent);
+/// A trained policy through the trainer's agent, and what its plans scored this episode.
+struct Trained {
+    agent: Agent,
+    seen: u64,
+    /// Per verified plan: (the chosen sample's score, the mean score of all samples).
+    scores: Vec<(f32, f32)>,
+}
 
 impl<E> Policy<E> for Trained {
     fn reset(&mut self, _env: &E, _seed: u64) {
-        self.0.reset();
+        self.agent.reset();
+        self.scores.clear();
+    }
+
+    fn episode_info(&mut self) -> serde_json::Value {
+        let n = self.scores.len().max(1) as f64;
+        let chosen = self.scores.iter().map(|s| s.0 as f64).sum::<f64>() / n;
+        let mean = self.scores.iter().map(|s| s.1 as f64).sum::<f64>() / n;
+        serde_json::json!({
+            "verified_plans": self.scores.len(),
+            "mean_chosen_score": chosen,
+            "mean_sample_score": mean,
+        })
     }
     fn act(&mut self, _env: &mut E, obs: &Obs, _t: usize) -> ptpdata_sim::Result<Vec<f32>> {
         let images: Vec<(&str, &[u8], [usize; 3])> = obs
@@ -88,9 +105,18 @@ impl<E> Policy<E> for Trained {
             images: &images,
             lowdim: &lowdim,
         };
-        self.0
+        let a = self
+            .agent
             .act(&frame)
-            .map_err(|e| ptpdata_sim::Error::Policy(e.to_string()))
+            .map_err(|e| ptpdata_sim::Error::Policy(e.to_string()))?;
+        if self.agent.plans() != self.seen {
+            self.seen = self.agent.plans();
+            if let Some(p) = self.agent.last.as_ref().filter(|p| p.samples > 1) {
+                let mean = p.scores.iter().sum::<f32>() / p.scores.len() as f32;
+                self.scores.push((p.scores[p.chosen], mean));
+            }
+        }
+        Ok(a)
     }
 }
 
@@ -127,7 +153,11 @@ impl Args {
             };
             let agent = Agent::open(run, store, opts, ptpdata_trainer::tch::Device::Cpu)
                 .with_context(|| format!("cannot load the policy {}", run.display()))?;
-            Box::new(Trained(agent))
+            Box::new(Trained {
+                agent,
+                seen: 0,
+                scores: Vec::new(),
+            })
         };
         // Scripted and replayed policies need only the strip's camera; a trained one sees all.
         let cameras = if trained {
