@@ -350,6 +350,98 @@ fn collect_validate_and_evaluate_square_long() {
         assert!(c <= m + 1e-9, "{e}");
     }
     assert!(ev2.join("rollout.png").is_file());
+    // The same loop through a stage-1 image encoder trained on the collected frames: live
+    // renders go through its crop and TorchScript module. Stage 1 takes the collectors'
+    // `observation.*` low-dim features by default.
+    let stage1 = d.path().join("stage1");
+    ptpdata(&[
+        "train".as_ref(),
+        "encoder".as_ref(),
+        store.as_os_str(),
+        "--n-obs".as_ref(),
+        "2".as_ref(),
+        "--horizon".as_ref(),
+        "8".as_ref(),
+        "--steps".as_ref(),
+        "2".as_ref(),
+        "--batch".as_ref(),
+        "4".as_ref(),
+        "--backbone".as_ref(),
+        "small-cnn".as_ref(),
+        "--threads".as_ref(),
+        "1".as_ref(),
+        "--out".as_ref(),
+        stage1.as_os_str(),
+    ])
+    .ok();
+    let spec: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(stage1.join("checkpoint/encoder.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        spec["lowdim"],
+        serde_json::json!([
+            "observation.eef_pos",
+            "observation.eef_quat",
+            "observation.gripper_qpos"
+        ])
+    );
+    let o = ptpdata(&[
+        "cache".as_ref(),
+        "--encoder".as_ref(),
+        stage1.as_os_str(),
+        store.as_os_str(),
+    ])
+    .ok();
+    let key = o.stdout.trim().lines().last().unwrap().to_string();
+    let run2 = d.path().join("run-images");
+    ptpdata(&[
+        "train".as_ref(),
+        "decoder".as_ref(),
+        store.as_os_str(),
+        "--cache".as_ref(),
+        key.as_ref(),
+        "--n-obs".as_ref(),
+        "2".as_ref(),
+        "--horizon".as_ref(),
+        "4".as_ref(),
+        "--steps".as_ref(),
+        "3".as_ref(),
+        "--layers".as_ref(),
+        "1".as_ref(),
+        "--width".as_ref(),
+        "32".as_ref(),
+        "--heads".as_ref(),
+        "2".as_ref(),
+        "--batch".as_ref(),
+        "4".as_ref(),
+        "--out".as_ref(),
+        run2.as_os_str(),
+    ])
+    .ok();
+    let ev3 = d.path().join("eval-images");
+    let o = ptpdata(&[
+        "eval".as_ref(),
+        "--task".as_ref(),
+        "square-long".as_ref(),
+        "--policy".as_ref(),
+        run2.as_os_str(),
+        "--store".as_ref(),
+        store.as_os_str(),
+        "--episodes".as_ref(),
+        "1".as_ref(),
+        "--max-steps".as_ref(),
+        "3".as_ref(),
+        "--denoise-steps".as_ref(),
+        "2".as_ref(),
+        "--samples".as_ref(),
+        "2".as_ref(),
+        "--out".as_ref(),
+        ev3.as_os_str(),
+    ])
+    .ok();
+    assert!(o.stdout.contains("success 0/1"), "{}", o.stdout);
+
     let o = trained("square-long", &[]);
     assert_eq!(o.code, 2);
     assert!(o.stderr.contains("needs --store STORE"), "{}", o.stderr);

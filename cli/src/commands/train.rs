@@ -118,7 +118,7 @@ pub struct ImageArgs {
     /// Camera features (default: every image feature).
     #[arg(long, value_delimiter = ',')]
     image_keys: Option<Vec<String>>,
-    /// Low-dim observations concatenated after the camera features (default: every `obs.*`
+    /// Low-dim observations concatenated after the camera features (default: every `obs.*` or `observation.*`
     /// low-dim feature).
     #[arg(long, value_delimiter = ',')]
     lowdim_keys: Option<Vec<String>>,
@@ -382,7 +382,13 @@ pub fn image_model(
     let lowdim_keys = lowdim_keys.unwrap_or_else(|| {
         feats
             .iter()
-            .filter(|f| !f.is_image() && f.kind == FeatureKind::State && f.name.starts_with("obs."))
+            .filter(|f| {
+                // robomimic's `obs.*`, LeRobot's and the collectors' `observation.*` (not the
+                // raw simulator `states`)
+                !f.is_image()
+                    && f.kind == FeatureKind::State
+                    && (f.name.starts_with("obs.") || f.name.starts_with("observation."))
+            })
             .map(|f| f.name.clone())
             .collect()
     });
