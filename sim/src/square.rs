@@ -622,7 +622,8 @@ pub struct ScriptedPolicy {
     trim: [f64; 2],
     /// Steps in the plan.
     pub steps: usize,
-    /// Step at which the hover circle is half done (the memory statistic's step).
+    /// Step at which the hover circle is half done (near `steps / 2`, where the memory statistic
+    /// looks).
     pub mid: usize,
 }
 
