@@ -622,9 +622,6 @@ pub struct ScriptedPolicy {
     trim: [f64; 2],
     /// Steps in the plan.
     pub steps: usize,
-    /// Step at which the hover circle is half done (near `steps / 2`, where the memory statistic
-    /// looks).
-    pub mid: usize,
 }
 
 impl ScriptedPolicy {
@@ -660,8 +657,6 @@ impl ScriptedPolicy {
             seg(6, Goal::NutOver(TABLE_TOP + 0.035), -1.0, None),
             seg(dur(15.0), Goal::Lift(lift), -1.0, None),
         ];
-        let before: usize = plan[..6].iter().map(|s| s.steps).sum();
-        let mid = before + plan[6].steps / 2;
         let steps = plan.iter().map(|s| s.steps).sum();
         let p = env.eef_pos();
         ScriptedPolicy {
@@ -675,7 +670,6 @@ impl ScriptedPolicy {
             yaw_goal: 0.0,
             trim: [0.0; 2],
             steps,
-            mid,
         }
     }
 

@@ -2,6 +2,27 @@
 
 use crate::util::*;
 
+/// `ptpdata eval --json` replaying the first two episodes of `store` (collected from seed 0) in
+/// `task`, into `out`; the summary.
+fn replay_two(store: &std::path::Path, task: &str, out: &std::path::Path) -> serde_json::Value {
+    let o = ptpdata(&[
+        "eval".as_ref(),
+        "--task".as_ref(),
+        task.as_ref(),
+        "--policy".as_ref(),
+        format!("replay:{}", store.display()).as_ref(),
+        "--seed".as_ref(),
+        "0".as_ref(),
+        "--episodes".as_ref(),
+        "2".as_ref(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--json".as_ref(),
+    ])
+    .ok();
+    serde_json::from_str(&o.stdout).unwrap()
+}
+
 #[test]
 fn collect_validate_and_evaluate_aloha_return() {
     let d = tmp();
@@ -72,20 +93,7 @@ fn collect_validate_and_evaluate_aloha_return() {
     // Replaying the recorded actions of the same seeds reproduces the successes (open loop);
     // the scripted policy runs closed loop on other seeds.
     let ev = d.path().join("eval");
-    let o = ptpdata(&[
-        "eval".as_ref(),
-        "--policy".as_ref(),
-        format!("replay:{}", store.display()).as_ref(),
-        "--seed".as_ref(),
-        "0".as_ref(),
-        "--episodes".as_ref(),
-        "2".as_ref(),
-        "--out".as_ref(),
-        ev.as_os_str(),
-        "--json".as_ref(),
-    ])
-    .ok();
-    let r: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let r = replay_two(&store, "aloha-return", &ev);
     assert_eq!(r["successes"], 2, "{r}");
     assert!(
         ev.join("episodes.jsonl").is_file()
@@ -216,22 +224,7 @@ fn collect_validate_and_evaluate_square_long() {
     // Replaying the recorded actions of the same seeds reproduces the successes; the scripted
     // policy runs closed loop on other seeds.
     let ev = d.path().join("eval");
-    let o = ptpdata(&[
-        "eval".as_ref(),
-        "--task".as_ref(),
-        "square-long".as_ref(),
-        "--policy".as_ref(),
-        format!("replay:{}", store.display()).as_ref(),
-        "--seed".as_ref(),
-        "0".as_ref(),
-        "--episodes".as_ref(),
-        "2".as_ref(),
-        "--out".as_ref(),
-        ev.as_os_str(),
-        "--json".as_ref(),
-    ])
-    .ok();
-    let r: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let r = replay_two(&store, "square-long", &ev);
     assert_eq!(r["task"], "square-long");
     assert_eq!(r["successes"], 2, "{r}");
     let first: serde_json::Value = serde_json::from_str(
