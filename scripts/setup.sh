@@ -42,11 +42,50 @@ if ! command -v cargo >/dev/null 2>&1; then
   exit 2
 fi
 
+# Free MiB on the filesystem of the checkout. Each download below first asks for the room it needs
+# (pip's temporary copy, the wheel, what is unpacked): a disk that fills half way through a 500 MiB
+# download otherwise shows up only as an OSError deep in a pip traceback.
+need_space() { # MIB WHAT
+  local have; have=$(df -Pm . | awk 'NR==2 {print $4}')
+  if [ "$have" -lt "$1" ]; then
+    echo "setup: $2 needs about $1 MiB free on the disk holding $PWD; $have MiB are free." >&2
+    echo "setup: free some space (a stale target/ is the usual culprit) and re-run scripts/setup.sh" >&2
+    exit 2
+  fi
+}
+# Downloads exact wheels from PyPI into DIR, without pip's cache (it would keep a second copy of the
+# 500 MiB torch wheel), and checks each against its sha256. Platform wheels are taken for CPython
+# 3.11 on x86-64 manylinux whatever the local Python is; pure-Python wheels match too.
+#   fetch_wheels DIR NAME==VERSION SHA256 [NAME==VERSION SHA256 ...]
+fetch_wheels() {
+  local dir=$1; shift; mkdir -p "$dir"
+  while [ $# -gt 0 ]; do
+    local spec=$1 want=$2; shift 2
+    .venv/bin/python -m pip download -q --disable-pip-version-check --no-cache-dir --no-deps \
+      --only-binary=:all: --python-version 3.11 --implementation cp --abi cp311 \
+      --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
+      --platform manylinux_2_25_x86_64 --platform manylinux_2_17_x86_64 \
+      --platform manylinux2014_x86_64 -d "$dir" "$spec" >&2
+    local whl; whl=$(wheel "$dir" "$spec")
+    if [ "$(sha256sum "$whl" | cut -d' ' -f1)" != "$want" ]; then
+      echo "setup: checksum mismatch for $whl (expected sha256 $want); removed it, not unpacked" >&2
+      rm -f "$whl"
+      exit 2
+    fi
+  done
+}
+# The path of NAME==VERSION's wheel in DIR (wheel file names spell '-' in a name as '_').
+wheel() { # DIR NAME==VERSION
+  local name=${2%%==*} version=${2##*==}
+  ls "$1/${name//-/_}-$version"-*.whl
+}
+
 stamp=".venv/.ptpdata-$(printf '%s ' "${PY_PACKAGES[@]}" | sha256sum | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
   echo "setup: creating .venv with ${PY_PACKAGES[*]}" >&2
   [ -x .venv/bin/python ] || python3 -m venv .venv
-  .venv/bin/python -m pip install -q --disable-pip-version-check "${PY_PACKAGES[@]}" >&2
+  need_space 600 "the .venv packages"
+  .venv/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "${PY_PACKAGES[@]}" >&2
   rm -f .venv/.ptpdata-*; touch "$stamp"
 fi
 
@@ -55,23 +94,14 @@ fi
 LIBTORCH_DIR=".cache/libtorch"
 if [ ! -f "$LIBTORCH_DIR/build-version" ]; then
   echo "setup: fetching libtorch 2.11.0 (CPU libraries from the PyPI wheels, ~520 MiB download)" >&2
-  dl=".cache/wheels"; mkdir -p "$dl"
-  for spec in "torch==2.11.0" "nvidia-cuda-runtime==13.0.96" "nvidia-cuda-cupti==13.0.85"; do
-    .venv/bin/python -m pip download -q --disable-pip-version-check --no-deps --only-binary=:all: \
-      --python-version 3.11 --implementation cp --abi cp311 \
-      --platform manylinux_2_28_x86_64 --platform manylinux_2_25_x86_64 \
-      --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
-      -d "$dl" "$spec" >&2
-  done
-  sha() { sha256sum "$1" | cut -d' ' -f1; }
-  check() { # file expected-sha256
-    [ "$(sha "$1")" = "$2" ] || { echo "setup: checksum mismatch for $1" >&2; exit 2; }
-  }
-  torch_whl=$(ls "$dl"/torch-2.11.0-*.whl); rt_whl=$(ls "$dl"/nvidia_cuda_runtime-13.0.96-*.whl)
-  cupti_whl=$(ls "$dl"/nvidia_cuda_cupti-13.0.85-*.whl)
-  check "$torch_whl" 7aa2f9bbc6d4595ba72138026b2074be1233186150e9292865e04b7a63b8c67a
-  check "$rt_whl" 7f82250d7782aa23b6cfe765ecc7db554bd3c2870c43f3d1821f1d18aebf0548
-  check "$cupti_whl" 4eb01c08e859bf924d222250d2e8f8b8ff6d3db4721288cf35d14252a4d933c8
+  need_space 1600 "libtorch"
+  dl=".cache/wheels"
+  fetch_wheels "$dl" \
+    torch==2.11.0 7aa2f9bbc6d4595ba72138026b2074be1233186150e9292865e04b7a63b8c67a \
+    nvidia-cuda-runtime==13.0.96 7f82250d7782aa23b6cfe765ecc7db554bd3c2870c43f3d1821f1d18aebf0548 \
+    nvidia-cuda-cupti==13.0.85 4eb01c08e859bf924d222250d2e8f8b8ff6d3db4721288cf35d14252a4d933c8
+  torch_whl=$(wheel "$dl" torch==2.11.0); rt_whl=$(wheel "$dl" nvidia-cuda-runtime==13.0.96)
+  cupti_whl=$(wheel "$dl" nvidia-cuda-cupti==13.0.85)
   tmp="$LIBTORCH_DIR.tmp.$$"; rm -rf "$tmp"; mkdir -p "$tmp/unz" "$tmp/lib"
   .venv/bin/python - "$torch_whl" "$rt_whl" "$cupti_whl" "$tmp" <<'PY' >&2
 import os, shutil, sys, zipfile
@@ -111,16 +141,12 @@ fi
 MUJOCO_DIR=".cache/mujoco"
 if [ ! -f "$MUJOCO_DIR/version-3.17.0" ]; then
   echo "setup: fetching MuJoCo 3.17.0 and the gym-aloha assets (PyPI wheels, ~27 MiB)" >&2
-  dl=".cache/wheels-mujoco"; mkdir -p "$dl"
-  .venv/bin/python -m pip download -q --disable-pip-version-check --no-deps --only-binary=:all: \
-    --python-version 3.11 --implementation cp --abi cp311 \
-    --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
-    -d "$dl" "mujoco==3.17.0" >&2
-  .venv/bin/python -m pip download -q --disable-pip-version-check --no-deps -d "$dl" "gym-aloha==0.1.5" >&2
-  sha() { sha256sum "$1" | cut -d' ' -f1; }
-  mj_whl=$(ls "$dl"/mujoco-3.17.0-*.whl); al_whl=$(ls "$dl"/gym_aloha-0.1.5-*.whl)
-  [ "$(sha "$mj_whl")" = d66928d86a2d1b601bbaa4dc11db50214d17d5301bb8afd84721313b67ff0874 ] || { echo "setup: checksum mismatch for $mj_whl" >&2; exit 2; }
-  [ "$(sha "$al_whl")" = 1794dd9a1146268a9b56f4a4931bcba69ca27714c2ac9ac146e471801bf0c7b3 ] || { echo "setup: checksum mismatch for $al_whl" >&2; exit 2; }
+  need_space 150 "MuJoCo"
+  dl=".cache/wheels-mujoco"
+  fetch_wheels "$dl" \
+    mujoco==3.17.0 d66928d86a2d1b601bbaa4dc11db50214d17d5301bb8afd84721313b67ff0874 \
+    gym-aloha==0.1.5 1794dd9a1146268a9b56f4a4931bcba69ca27714c2ac9ac146e471801bf0c7b3
+  mj_whl=$(wheel "$dl" mujoco==3.17.0); al_whl=$(wheel "$dl" gym-aloha==0.1.5)
   tmp="$MUJOCO_DIR.tmp.$$"; rm -rf "$tmp"; mkdir -p "$tmp/lib" "$tmp/assets/aloha"
   .venv/bin/python - "$mj_whl" "$al_whl" "$tmp" <<'PY' >&2
 import os, shutil, sys, zipfile
@@ -146,10 +172,10 @@ fi
 RS_DIR="$MUJOCO_DIR/assets/robosuite"
 if [ ! -f "$RS_DIR/version-1.5.1" ]; then
   echo "setup: fetching robosuite 1.5.1's Panda, gripper, nut and peg models (PyPI wheel, ~150 MiB)" >&2
-  dl=".cache/wheels-robosuite"; mkdir -p "$dl"
-  .venv/bin/python -m pip download -q --disable-pip-version-check --no-deps -d "$dl" "robosuite==1.5.1" >&2
-  rs_whl=$(ls "$dl"/robosuite-1.5.1-*.whl)
-  [ "$(sha256sum "$rs_whl" | cut -d' ' -f1)" = 39810a9e9f193455fcb13a9b4846424abef77481ac3091892c2077c88dcdc153 ] || { echo "setup: checksum mismatch for $rs_whl" >&2; exit 2; }
+  need_space 350 "robosuite's models"
+  dl=".cache/wheels-robosuite"
+  fetch_wheels "$dl" robosuite==1.5.1 39810a9e9f193455fcb13a9b4846424abef77481ac3091892c2077c88dcdc153
+  rs_whl=$(wheel "$dl" robosuite==1.5.1)
   tmp="$RS_DIR.tmp.$$"; rm -rf "$tmp"; mkdir -p "$tmp"
   .venv/bin/python - "$rs_whl" "$tmp" <<'PY' >&2
 import os, re, shutil, sys, zipfile
