@@ -76,6 +76,27 @@ fn train_args<'a>(
     a
 }
 
+/// `ptpdata predict RUN --store STORE` at episode 2, step 10, as JSON.
+fn predict(run: &Path, store: &Path, samples: &str, steps: &str) -> serde_json::Value {
+    let o = ptpdata(&[
+        os("predict"),
+        run.as_os_str(),
+        os("--store"),
+        store.as_os_str(),
+        os("--episode"),
+        os("2"),
+        os("--t"),
+        os("10"),
+        os("--samples"),
+        os(samples),
+        os("--steps"),
+        os(steps),
+        os("--json"),
+    ])
+    .ok();
+    serde_json::from_str(&o.stdout).unwrap()
+}
+
 #[test]
 fn pipeline_resume_after_kill_and_bad_input() {
     let d = tmp();
@@ -145,26 +166,7 @@ fn pipeline_resume_after_kill_and_bad_input() {
     }
 
     // predict with the trained policy: N samples scored against the executed past
-    let p: serde_json::Value = serde_json::from_str(
-        &ptpdata(&[
-            os("predict"),
-            split.as_os_str(),
-            os("--store"),
-            store.as_os_str(),
-            os("--episode"),
-            os("2"),
-            os("--t"),
-            os("10"),
-            os("--samples"),
-            os("5"),
-            os("--steps"),
-            os("10"),
-            os("--json"),
-        ])
-        .ok()
-        .stdout,
-    )
-    .unwrap();
+    let p = predict(&split, &store, "5", "10");
     assert_eq!(p["scores"].as_array().unwrap().len(), 5);
     assert_eq!(p["actions"].as_array().unwrap().len(), 1);
     assert_eq!(
@@ -209,6 +211,35 @@ fn pipeline_resume_after_kill_and_bad_input() {
         "no libtorch backtrace: {}",
         o.stderr
     );
+    // a strided history (--subsample 4: 8 observations spanning 29 steps): recorded in the
+    // checkpoint, followed by predict, and a dense resume of it refused
+    let strided = d.path().join("strided");
+    ptpdata(&train_args(
+        &store,
+        &key,
+        &strided,
+        &["--steps", "3", "--subsample", "4"],
+    ))
+    .ok();
+    let cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(strided.join("checkpoint/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(cfg["subsample"], 4);
+    let p = predict(&strided, &store, "3", "5");
+    assert_eq!(p["scores"].as_array().unwrap().len(), 3);
+    let o = ptpdata(&train_args(
+        &store,
+        &key,
+        &strided,
+        &["--steps", "5", "--resume"],
+    ));
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("history stride (subsample) 4") && o.stderr.contains("have 1"),
+        "{}",
+        o.stderr
+    );
+
     // the end-to-end baseline (encoder in the loop at n_obs 8) and caching a stage-1 run by its
     // directory
     let e2e = d.path().join("e2e");

@@ -2,12 +2,13 @@
 //! REFERENCE §3).
 //!
 //! Each step the live frame is embedded by the encoder of the cache entry the policy was trained
-//! on ([`LiveEncoder`]: same checkpoint, preprocessing and dtype), appended to the observation
-//! history (`n_obs` frames; before there are that many, the first frame is repeated, as the
-//! sampler pads windows at an episode's start), and [`Policy::predict`] draws the samples, scores
-//! each by its predicted past against the actions really executed (the last `n_obs - 1`), and
-//! returns the best one's next actions. The agent executes `action_steps` of them before it
-//! plans again (ldp: 1, re-planning every step) and keeps what it executed as the next past.
+//! on ([`LiveEncoder`]: same checkpoint, preprocessing and dtype) and kept in a [`History`], which
+//! hands the policy exactly what a training window held at this step: `n_obs` embeddings
+//! `subsample` steps apart ending now (the first frame repeated before the episode began, as the
+//! sampler pads windows at an episode's start) and the executed actions at the past positions.
+//! [`Policy::predict`] draws the samples, scores each by its predicted past against those
+//! executed actions, and returns the best one's next actions. The agent executes `action_steps`
+//! of them before it plans again (ldp: 1, re-planning every step).
 //!
 //! The agent knows nothing of simulators: it takes frames by store feature name and gives
 //! actions in the store's units, so any closed loop (MuJoCo here, a robot elsewhere) can drive it.
@@ -30,8 +31,7 @@ pub struct Agent {
     policy: Policy,
     encoder: LiveEncoder,
     opts: SampleOptions,
-    history: VecDeque<Vec<f32>>,
-    past: VecDeque<Vec<f32>>,
+    history: History,
     queue: VecDeque<Vec<f32>>,
     plans: u64,
     /// The last prediction (which sample won, the verification scores).
@@ -60,12 +60,12 @@ impl Agent {
                 c.obs_dim
             )));
         }
+        let history = History::new(c.n_obs, policy.config.subsample)?;
         Ok(Agent {
             policy,
             encoder,
             opts,
-            history: VecDeque::new(),
-            past: VecDeque::new(),
+            history,
             queue: VecDeque::new(),
             plans: 0,
             last: None,
@@ -85,32 +85,22 @@ impl Agent {
     /// Forgets the episode (call at every reset).
     pub fn reset(&mut self) {
         self.history.clear();
-        self.past.clear();
         self.queue.clear();
         self.last = None;
     }
 
     /// The action for this frame (store units).
     pub fn act(&mut self, frame: &LiveFrame) -> Result<Vec<f32>> {
-        let c = self.policy.config.decoder.clone();
-        let e = self.encoder.encode(frame)?;
-        if self.history.is_empty() {
-            self.history.extend(std::iter::repeat_n(e, c.n_obs));
-        } else {
-            self.history.push_back(e);
-            while self.history.len() > c.n_obs {
-                self.history.pop_front();
-            }
-        }
+        self.history.push_frame(self.encoder.encode(frame)?);
         if self.queue.is_empty() {
-            let obs: Vec<f32> = self.history.iter().flatten().copied().collect();
-            let past: Vec<f32> = self.past.iter().flatten().copied().collect();
             let opts = SampleOptions {
                 seed: self.opts.seed.wrapping_add(self.plans),
                 ..self.opts
             };
             self.plans += 1;
-            let p = self.policy.predict(&obs, &past, &opts)?;
+            let p = self
+                .policy
+                .predict(&self.history.obs(), &self.history.past(), &opts)?;
             self.queue.extend(p.actions.iter().cloned());
             self.last = Some(p);
         }
@@ -118,10 +108,87 @@ impl Agent {
             .queue
             .pop_front()
             .expect("a plan has at least one action");
-        self.past.push_back(a.clone());
-        while self.past.len() > c.n_obs.saturating_sub(1) {
-            self.past.pop_front();
-        }
+        self.history.push_action(a.clone());
         Ok(a)
+    }
+}
+
+/// The episode so far as a policy trained on windows of `n_obs` observations `stride` steps apart
+/// sees it (the sampler's `WindowSpec { n_obs, subsample: stride, .. }` at the current step):
+/// the last `(n_obs - 1) * stride + 1` embeddings and the last `(n_obs - 1) * stride` executed
+/// actions, of which [`obs`](History::obs) and [`past`](History::past) pick the window's
+/// positions.
+#[derive(Clone, Debug)]
+pub struct History {
+    n_obs: usize,
+    stride: usize,
+    frames: VecDeque<Vec<f32>>,
+    actions: VecDeque<Vec<f32>>,
+}
+
+impl History {
+    /// An empty history; `n_obs` and `stride` must be at least 1.
+    pub fn new(n_obs: usize, stride: usize) -> Result<History> {
+        if n_obs == 0 || stride == 0 {
+            return Err(Error::Input(format!(
+                "a history needs n_obs and subsample of at least 1 (got {n_obs} and {stride})"
+            )));
+        }
+        Ok(History {
+            n_obs,
+            stride,
+            frames: VecDeque::new(),
+            actions: VecDeque::new(),
+        })
+    }
+
+    /// Forgets the episode.
+    pub fn clear(&mut self) {
+        self.frames.clear();
+        self.actions.clear();
+    }
+
+    /// The current step's observation embedding (call once per step, before [`obs`](Self::obs)).
+    pub fn push_frame(&mut self, embedding: Vec<f32>) {
+        self.frames.push_back(embedding);
+        while self.frames.len() > (self.n_obs - 1) * self.stride + 1 {
+            self.frames.pop_front();
+        }
+    }
+
+    /// The action executed at the current step (call after planning, before the next frame).
+    pub fn push_action(&mut self, action: Vec<f32>) {
+        self.actions.push_back(action);
+        while self.actions.len() > (self.n_obs - 1) * self.stride {
+            self.actions.pop_front();
+        }
+    }
+
+    /// `n_obs` embeddings, oldest first, `stride` steps apart and ending at the current step;
+    /// positions before the episode's first frame repeat it. Empty before the first frame.
+    pub fn obs(&self) -> Vec<f32> {
+        let Some(last) = self.frames.len().checked_sub(1) else {
+            return Vec::new();
+        };
+        (0..self.n_obs)
+            .rev()
+            .flat_map(|j| {
+                self.frames[last - (j * self.stride).min(last)]
+                    .iter()
+                    .copied()
+            })
+            .collect()
+    }
+
+    /// The executed actions at the window's past positions (`stride`, `2 * stride`, … steps
+    /// back, up to `n_obs - 1` of them) that lie inside the episode, oldest first.
+    pub fn past(&self) -> Vec<f32> {
+        let n = self.actions.len();
+        (1..self.n_obs)
+            .rev()
+            .map(|j| j * self.stride)
+            .filter(|&back| back <= n)
+            .flat_map(|back| self.actions[n - back].iter().copied())
+            .collect()
     }
 }

@@ -70,6 +70,11 @@ pub struct PolicyConfig {
     pub diffusion_steps: usize,
     /// Loss tokens it was trained with.
     pub ptp: Ptp,
+    /// History stride of the windows it was trained on (ldp's `subsample`): its observation
+    /// tokens and past actions lie `subsample` steps apart, ending at the current step; the
+    /// future is dense. Checkpoints written before the stride was recorded were dense.
+    #[serde(default = "dense")]
+    pub subsample: usize,
     /// Action feature of the store.
     pub action_key: String,
     /// Cache entry whose embeddings it reads (stage 2).
@@ -81,6 +86,10 @@ pub struct PolicyConfig {
     /// The encoder of a policy trained with images in the loop (stage 1 / end-to-end).
     #[serde(default)]
     pub image: Option<crate::train::ImageModel>,
+}
+
+fn dense() -> usize {
+    1
 }
 
 /// Weights (the EMA average) in a checkpoint directory.

@@ -360,6 +360,7 @@ impl DecoderTrainer {
             normalizer: data.normalizer.clone(),
             diffusion_steps: self.opts.diffusion_steps,
             ptp: self.opts.ptp,
+            subsample: data.train.spec().subsample,
             action_key: data.action_key.clone(),
             cache_key: data.cache_key.clone(),
             store_content_hash: data.store_content_hash.clone(),
@@ -536,6 +537,13 @@ pub fn train_model(
 ) -> Result<TrainReport> {
     let started = Instant::now();
     let ckpt = out.join(CHECKPOINT_DIR);
+    let spec = *data.train.spec();
+    if (spec.n_obs, spec.horizon) != (cfg.n_obs, cfg.horizon) {
+        return Err(Error::Input(format!(
+            "the sampler's windows have n_obs {} horizon {}, the decoder takes n_obs {} horizon {}",
+            spec.n_obs, spec.horizon, cfg.n_obs, cfg.horizon
+        )));
+    }
     if resume && ckpt.join(CONFIG).exists() {
         let p = ckpt.join(CONFIG);
         let bytes = std::fs::read(&p).map_err(|e| Error::io(&p, e))?;
@@ -549,6 +557,15 @@ pub fn train_model(
                 c.n_obs, c.horizon, c.obs_dim, c.action_dim, c.layers, c.heads, c.width, c.dropout
             )
         };
+        if old.subsample != spec.subsample {
+            return Err(Error::Input(format!(
+                "cannot resume {}: it was trained on windows with history stride (subsample) {}, \
+                 this run's windows have {}",
+                out.display(),
+                old.subsample,
+                spec.subsample
+            )));
+        }
         if old.decoder != cfg || old.image != image {
             return Err(Error::Input(format!(
                 "cannot resume {}: it was trained with [{}]{}, this run asks for [{}]{} — resume \

@@ -6,8 +6,9 @@ use std::path::Path;
 use ptpdata_cache_store::{
     build, cached_sampler, open_encoder, Access, BuildOptions, CacheEntry, EncoderSpec,
 };
-use ptpdata_sampler::{Sampler, Selection, WindowSpec};
+use ptpdata_sampler::{Batch, Sampler, Selection, WindowSpec};
 use ptpdata_schemas::*;
+use ptpdata_trainer::agent::{Agent, History, LiveFrame};
 use ptpdata_trainer::diffusion::SamplerKind;
 use ptpdata_trainer::policy::{Normalizer, Policy, SampleOptions};
 use ptpdata_trainer::ptp::Ptp;
@@ -202,6 +203,141 @@ fn loss_falls_and_checkpoint_reloads_to_identical_predictions() {
     );
     let first = loaded.predict(&obs, &[], &so).unwrap();
     assert_eq!(first.samples, 1, "no executed past yet: one sample");
+}
+
+/// What the closed-loop agent hands the policy at every step of an episode is what the sampler's
+/// training window at that step holds — the observations and the executed past inside the
+/// episode — for dense and strided (subsample) histories; a strided run records its stride, will
+/// not resume on other windows, and the agent acts through it.
+#[test]
+fn live_history_is_the_training_window_dense_and_strided() {
+    let f = fixture();
+    let one = WindowSpec {
+        n_obs: 1,
+        horizon: 1,
+        subsample: 1,
+        pad_before: 0,
+        pad_after: 0,
+    };
+    let dense = cached_sampler(
+        &f.store,
+        &f.entry,
+        one,
+        "actions",
+        &Selection::All,
+        Access::Mmap,
+    )
+    .unwrap();
+    let mut b = Batch::default();
+    let mut steps = std::collections::BTreeMap::new(); // t -> (embedding, action) of episode 3
+    for i in 0..dense.len() {
+        let info = dense.window_info(i);
+        if info.episode_index == 3 {
+            dense.fill_batch(&[i], &mut b);
+            steps.insert(info.t, (b.obs[0].clone(), b.actions.clone()));
+        }
+    }
+    assert_eq!(steps.len(), 40);
+    let strided = |stride: usize| WindowSpec {
+        n_obs: 4,
+        horizon: 8,
+        subsample: stride,
+        pad_before: 4 * stride - 1,
+        pad_after: 4,
+    };
+    for stride in [1, 3] {
+        let s = cached_sampler(
+            &f.store,
+            &f.entry,
+            strided(stride),
+            "actions",
+            &Selection::All,
+            Access::Mmap,
+        )
+        .unwrap();
+        let windows: std::collections::HashMap<i64, usize> = (0..s.len())
+            .map(|i| (s.window_info(i), i))
+            .filter(|(info, _)| info.episode_index == 3)
+            .map(|(info, i)| (info.t, i))
+            .collect();
+        assert_eq!(
+            windows.len(),
+            40,
+            "pad_before n_obs * stride - 1: a window at every step"
+        );
+        let mut h = History::new(4, stride).unwrap();
+        let mut short_past = 0;
+        for (&t, (obs, action)) in &steps {
+            h.push_frame(obs.clone());
+            if let Some(&w) = windows.get(&t) {
+                s.fill_batch(&[w], &mut b);
+                assert_eq!(h.obs(), b.obs[0], "stride {stride} t {t}: observations");
+                let pad = &s.window_info(w).action_is_pad;
+                let past: Vec<f32> = (0..3)
+                    .filter(|&i| !pad[i])
+                    .flat_map(|i| b.actions[i * 2..(i + 1) * 2].to_vec())
+                    .collect();
+                assert_eq!(h.past(), past, "stride {stride} t {t}: executed past");
+                short_past += usize::from(past.len() < 6);
+            }
+            h.push_action(action.clone());
+        }
+        // the past fills up after n_obs - 1 strides
+        assert_eq!(short_past, 3 * stride, "stride {stride}");
+    }
+    assert!(History::new(4, 0).is_err());
+
+    let train = cached_sampler(
+        &f.store,
+        &f.entry,
+        strided(3),
+        "actions",
+        &Selection::All,
+        Access::Mmap,
+    )
+    .unwrap();
+    let out = f.store.root().join("run-strided");
+    let o = TrainOptions {
+        val_every: 0,
+        ..opts(2)
+    };
+    let d = data(&f, &train, None);
+    train_decoder(&d, cfg(), o.clone(), Device::Cpu, &out, false, &mut |_| {}).unwrap();
+    assert_eq!(Policy::load(&out, Device::Cpu).unwrap().config.subsample, 3);
+    let dense4 = sampler(&f, Selection::All);
+    let more = TrainOptions { steps: 4, ..o };
+    let e = train_decoder(
+        &data(&f, &dense4, None),
+        cfg(),
+        more,
+        Device::Cpu,
+        &out,
+        true,
+        &mut |_| {},
+    )
+    .expect_err("resume on dense windows refused");
+    assert!(e.to_string().contains("subsample) 3"), "{e}");
+
+    let so = SampleOptions {
+        samples: 2,
+        steps: 3,
+        ..SampleOptions::default()
+    };
+    let mut agent = Agent::open(&out, f.store.root(), so, Device::Cpu).unwrap();
+    for t in 0..8 {
+        let state = &steps[&t].0;
+        let frame = LiveFrame {
+            images: &[],
+            lowdim: &[("obs.state", state)],
+        };
+        assert_eq!(agent.act(&frame).unwrap().len(), 2);
+    }
+    assert_eq!(agent.plans(), 8);
+    assert_eq!(
+        agent.last.as_ref().unwrap().samples,
+        2,
+        "verified against the past"
+    );
 }
 
 #[test]

@@ -74,8 +74,8 @@ impl Args {
         let spec = WindowSpec {
             n_obs: d.n_obs,
             horizon: d.horizon,
-            subsample: 1,
-            pad_before: d.n_obs - 1,
+            subsample: c.subsample,
+            pad_before: (d.n_obs * c.subsample).saturating_sub(1),
             pad_after: d.horizon.saturating_sub(d.n_obs),
         };
         let sampler = cached_sampler(

@@ -51,6 +51,11 @@ pub struct Common {
     /// Action tokens per window.
     #[arg(long)]
     pub horizon: Option<usize>,
+    /// History stride (ldp's subsample): the n_obs observations and the past actions lie this
+    /// many steps apart, ending at the current step, so the history spans (n_obs - 1) * subsample
+    /// + 1 steps; the future stays dense. Recorded in the checkpoint; eval and predict follow it.
+    #[arg(long, default_value_t = 1)]
+    pub subsample: usize,
     /// Loss tokens: none (a_t and the future), full (all), or K past tokens.
     #[arg(long)]
     pub ptp: Option<Ptp>,
@@ -194,8 +199,9 @@ impl Common {
         WindowSpec {
             n_obs,
             horizon,
-            subsample: 1,
-            pad_before: n_obs - 1,
+            subsample: self.subsample,
+            // windows anchored at every step from the episode's first on
+            pad_before: (n_obs * self.subsample).saturating_sub(1),
             pad_after: horizon.saturating_sub(n_obs),
         }
     }
