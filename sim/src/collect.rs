@@ -52,8 +52,6 @@ pub trait Task: Env + Sized {
     fn script_steps(script: &Self::Script) -> usize;
     /// The script's action at step `t`.
     fn script_act(&mut self, script: &mut Self::Script, t: usize) -> Vec<f32>;
-    /// The low-dim observations, concatenated, without rendering.
-    fn lowdim_state(&mut self) -> Vec<f32>;
     /// Which of the two targets this episode has (0 or 1).
     fn target_mode(&self) -> usize;
     /// Facts about the episode so far (start, target, where the object is), for its metadata.
@@ -96,7 +94,30 @@ pub struct MemoryStat {
     /// state does tell the target (the robot is at the object's start, or at the target) —
     /// which shows the classifier can find it when it is there to be found.
     pub profile: Vec<(f64, f64)>,
+    /// The same guess halfway from a policy's history instead of the one state: at each of
+    /// [`HISTORY_STRIDES`], [`HISTORY_N_OBS`] states that far apart ending halfway (the windows
+    /// of `train --subsample`; before the episode's start its first state repeats). Shows how far
+    /// back a policy must see for the task.
+    pub history: Vec<HistoryStat>,
 }
+
+/// The memory statistic from an observation history.
+#[derive(Clone, Debug, Serialize)]
+pub struct HistoryStat {
+    /// States in the history.
+    pub n_obs: usize,
+    /// Steps between them.
+    pub stride: usize,
+    /// Steps the history spans, `(n_obs - 1) * stride + 1`.
+    pub span: usize,
+    /// Leave-one-out 1-NN accuracy of guessing the target from the concatenated states.
+    pub nn_accuracy: f64,
+}
+
+/// History length of [`MemoryStat::history`] (the paper's long context).
+pub const HISTORY_N_OBS: usize = 16;
+/// Strides of [`MemoryStat::history`]: dense, and what `--subsample` might be (ldp's ALOHA: 20).
+pub const HISTORY_STRIDES: [usize; 4] = [1, 4, 8, 20];
 
 /// What a collection did.
 #[derive(Clone, Debug, Serialize)]
@@ -121,19 +142,20 @@ pub struct CollectReport {
     pub memory: MemoryStat,
 }
 
-/// What collection keeps of each written episode: (index, states at the [`PROBES`], target mode,
-/// success, steps).
+/// What collection keeps of each written episode: (index, low-dim state at every step, target
+/// mode, success, steps).
 type Kept = (usize, Vec<Vec<f32>>, usize, bool, usize);
 
 /// Where in each episode (fraction of its steps) the memory statistic looks at the state; the
 /// headline number is the one halfway.
 pub const PROBES: [f64; 5] = [0.1, 0.25, 0.5, 0.75, 0.9];
 
-/// One scripted episode: frames (if `record`), success, states at the [`PROBES`], target mode.
+/// One scripted episode: frames and the low-dim state at every step (if `record`), success,
+/// target mode.
 struct Rollout {
     data: Option<EpisodeData>,
     success: bool,
-    probes: Vec<Vec<f32>>,
+    states: Vec<Vec<f32>>,
     mode: usize,
     meta: serde_json::Value,
     steps: usize,
@@ -163,25 +185,20 @@ fn rollout<E: Task>(env: &mut E, seed: u64, noise: f64, record: bool) -> Result<
     env.reset(seed)?;
     let mut script = env.script(seed, noise);
     let steps = E::script_steps(&script);
-    let at: Vec<usize> = PROBES.iter().map(|f| (f * steps as f64) as usize).collect();
     let mut lowdim: Vec<Vec<f32>> = Vec::new();
     let mut images: Vec<Vec<u8>> = Vec::new();
     let mut actions = Vec::new();
-    let mut probes = vec![Vec::new(); at.len()];
+    let mut states = Vec::new();
     for t in 0..steps {
         let obs = if record { Some(env.obs()?) } else { None };
         let a = env.script_act(&mut script, t);
-        if let Some(k) = at.iter().position(|&p| p == t) {
-            probes[k] = match &obs {
-                Some(o) => o
-                    .lowdim
+        if let Some(o) = obs {
+            states.push(
+                o.lowdim
                     .iter()
                     .flat_map(|(_, v)| v.iter().copied())
                     .collect(),
-                None => env.lowdim_state(),
-            };
-        }
-        if let Some(o) = obs {
+            );
             lowdim.resize_with(o.lowdim.len(), Vec::new);
             for (k, (_, v)) in o.lowdim.into_iter().enumerate() {
                 lowdim[k].extend_from_slice(&v);
@@ -212,7 +229,7 @@ fn rollout<E: Task>(env: &mut E, seed: u64, noise: f64, record: bool) -> Result<
     Ok(Rollout {
         data,
         success,
-        probes,
+        states,
         mode: env.target_mode(),
         meta,
         steps,
@@ -251,9 +268,6 @@ impl Task for AlohaEnv {
     }
     fn script_act(&mut self, script: &mut Self::Script, t: usize) -> Vec<f32> {
         script.act(self, t)
-    }
-    fn lowdim_state(&mut self) -> Vec<f32> {
-        self.state()
     }
     fn target_mode(&self) -> usize {
         usize::from(self.target[1] > 0.5)
@@ -327,9 +341,6 @@ impl Task for SquareEnv {
     fn script_act(&mut self, script: &mut Self::Script, _t: usize) -> Vec<f32> {
         script.act(self)
     }
-    fn lowdim_state(&mut self) -> Vec<f32> {
-        self.lowdim().concat()
-    }
     fn target_mode(&self) -> usize {
         self.target
     }
@@ -392,7 +403,17 @@ pub fn memory_stat(x: &[Vec<f32>], labels: &[usize], at: &'static str) -> Memory
         },
         episodes: n,
         profile: Vec::new(),
+        history: Vec::new(),
     }
+}
+
+/// `n_obs` states `stride` steps apart ending at step `t`, concatenated oldest first; positions
+/// before the episode's start take its first state (as the sampler pads windows).
+pub fn history_features(states: &[Vec<f32>], t: usize, n_obs: usize, stride: usize) -> Vec<f32> {
+    (0..n_obs)
+        .rev()
+        .flat_map(|j| states[t.saturating_sub(j * stride)].iter().copied())
+        .collect()
 }
 
 /// Collects `opts.episodes` scripted episodes of task `E` into the store at `out`; `progress` is
@@ -493,7 +514,7 @@ pub fn collect<E: Task>(
                         results
                             .lock()
                             .expect("not poisoned")
-                            .push((i, r.probes, r.mode, r.success, r.steps));
+                            .push((i, r.states, r.mode, r.success, r.steps));
                         let k = if r.success {
                             succ.fetch_add(1, Ordering::SeqCst) + 1
                         } else {
@@ -532,19 +553,30 @@ pub fn collect<E: Task>(
     let mut res = results.into_inner().expect("not poisoned");
     res.sort_by_key(|r| r.0);
     let y: Vec<usize> = res.iter().map(|r| r.2).collect();
+    let at = |f: f64, r: &Kept| ((f * r.4 as f64) as usize).min(r.4.saturating_sub(1));
     let profile: Vec<(f64, f64)> = PROBES
         .iter()
-        .enumerate()
-        .map(|(k, &f)| {
-            let x: Vec<Vec<f32>> = res.iter().map(|r| r.1[k].clone()).collect();
+        .map(|&f| {
+            let x: Vec<Vec<f32>> = res.iter().map(|r| r.1[at(f, r)].clone()).collect();
             (f, memory_stat(&x, &y, "").nn_accuracy)
         })
         .collect();
-    let half = PROBES
+    let history = HISTORY_STRIDES
         .iter()
-        .position(|&f| f == 0.5)
-        .expect("0.5 is a probe");
-    let x: Vec<Vec<f32>> = res.iter().map(|r| r.1[half].clone()).collect();
+        .map(|&stride| {
+            let x: Vec<Vec<f32>> = res
+                .iter()
+                .map(|r| history_features(&r.1, at(0.5, r), HISTORY_N_OBS, stride))
+                .collect();
+            HistoryStat {
+                n_obs: HISTORY_N_OBS,
+                stride,
+                span: (HISTORY_N_OBS - 1) * stride + 1,
+                nn_accuracy: memory_stat(&x, &y, "").nn_accuracy,
+            }
+        })
+        .collect();
+    let x: Vec<Vec<f32>> = res.iter().map(|r| r.1[at(0.5, r)].clone()).collect();
     let written = res.len();
     let successes_written = res.iter().filter(|r| r.3).count();
     let successes = if opts.only_success {
@@ -565,6 +597,7 @@ pub fn collect<E: Task>(
         seconds_per_episode: secs * workers as f64 / written.max(1) as f64,
         memory: MemoryStat {
             profile,
+            history,
             ..memory_stat(&x, &y, "halfway")
         },
     })
@@ -586,5 +619,18 @@ mod tests {
         );
         let y2: Vec<usize> = (0..20).map(|i| i % 2).collect();
         assert!(memory_stat(&x, &y2, "t").nn_accuracy < 0.2);
+    }
+
+    #[test]
+    fn history_features_stride_back_and_pad_with_the_first_state() {
+        let states: Vec<Vec<f32>> = (0..10).map(|t| vec![t as f32, -(t as f32)]).collect();
+        assert_eq!(
+            history_features(&states, 7, 3, 3),
+            [1.0, -1.0, 4.0, -4.0, 7.0, -7.0]
+        );
+        assert_eq!(
+            history_features(&states, 2, 3, 2),
+            [0.0, 0.0, 0.0, 0.0, 2.0, -2.0]
+        );
     }
 }

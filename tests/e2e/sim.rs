@@ -186,6 +186,13 @@ fn collect_validate_and_evaluate_square_long() {
         Some(5),
         "{rep}"
     );
+    let spans: Vec<u64> = rep["memory"]["history"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|h| h["span"].as_u64().unwrap())
+        .collect();
+    assert_eq!(spans, [16, 61, 121, 301], "16 states 1, 4, 8, 20 apart");
     assert_eq!(rep["episodes_written"], 2);
     assert_eq!(rep["successes"], 2, "{rep}");
     ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();

@@ -194,6 +194,26 @@ impl CollectCommand {
                 "        through the episode (the state does tell early and late): {}",
                 profile.join(", ")
             );
+            let history: Vec<String> = rep
+                .memory
+                .history
+                .iter()
+                .map(|h| {
+                    format!(
+                        "{} apart (spans {} steps): {:.0} %",
+                        h.stride,
+                        h.span,
+                        100.0 * h.nn_accuracy
+                    )
+                })
+                .collect();
+            if let Some(h) = rep.memory.history.first() {
+                eprintln!(
+                    "        from {} states ending halfway (train --subsample), {}",
+                    h.n_obs,
+                    history.join(", ")
+                );
+            }
         }
         Ok(0)
     }
