@@ -166,25 +166,14 @@ impl AlohaEnv {
             task: TASK,
             message: e.to_string(),
         })?);
-        let mut qpos = Vec::new();
-        let mut dofs = Vec::new();
-        let mut limits = Vec::new();
-        let mut ctrl = Vec::new();
-        for j in JOINTS {
-            let name = format!("vx300s_right/{j}");
-            let jid = id(&model, MjtObjBase::mjOBJ_JOINT, "joint", &name)?;
-            qpos.push(model.jnt_qposadr()[jid] as usize);
-            dofs.push(model.jnt_dofadr()[jid] as usize);
-            let r = model.jnt_range()[jid];
-            limits.push((r[0], r[1]));
-            ctrl.push(id(
-                &model,
-                MjtObjBase::mjOBJ_ACTUATOR,
-                "actuator",
-                &format!("right_{j}"),
-            )?);
-        }
-        let site = id(&model, MjtObjBase::mjOBJ_SITE, "site", "cali_right_site1")?;
+        let (ik, ctrl) = crate::scene::arm(
+            TASK,
+            &model,
+            JOINTS
+                .iter()
+                .map(|j| (format!("vx300s_right/{j}"), format!("right_{j}"))),
+            "cali_right_site1",
+        )?;
         let finger = id(
             &model,
             MjtObjBase::mjOBJ_JOINT,
@@ -234,12 +223,7 @@ impl AlohaEnv {
         let data = MjData::new(model.clone());
         let scratch = MjData::new(model.clone());
         Ok(AlohaEnv {
-            ik: SiteIk {
-                site,
-                qpos,
-                dofs,
-                limits,
-            },
+            ik,
             ctrl,
             finger_ctrl,
             finger_qpos: model.jnt_qposadr()[finger] as usize,

@@ -6,6 +6,7 @@ use std::path::Path;
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 
+use crate::ik::SiteIk;
 use crate::{Error, Result};
 
 /// Fails with [`Error::Assets`] naming the first of `files` (under `dir`) that is missing.
@@ -32,6 +33,38 @@ pub(crate) fn id(
         kind: k,
         name: name.to_string(),
     })
+}
+
+/// An arm driven through IK: each `(joint, actuator)` pair resolved once — the joints' qpos and
+/// dof addresses and ranges for [`SiteIk`] on `site`, and the actuators' ids in the same order.
+pub(crate) fn arm(
+    task: &'static str,
+    model: &MjModel,
+    joints: impl IntoIterator<Item = (String, String)>,
+    site: &str,
+) -> Result<(SiteIk, Vec<usize>)> {
+    let mut ik = SiteIk {
+        site: id(task, model, MjtObjBase::mjOBJ_SITE, "site", site)?,
+        qpos: Vec::new(),
+        dofs: Vec::new(),
+        limits: Vec::new(),
+    };
+    let mut ctrl = Vec::new();
+    for (joint, actuator) in joints {
+        let jid = id(task, model, MjtObjBase::mjOBJ_JOINT, "joint", &joint)?;
+        ik.qpos.push(model.jnt_qposadr()[jid] as usize);
+        ik.dofs.push(model.jnt_dofadr()[jid] as usize);
+        let r = model.jnt_range()[jid];
+        ik.limits.push((r[0], r[1]));
+        ctrl.push(id(
+            task,
+            model,
+            MjtObjBase::mjOBJ_ACTUATOR,
+            "actuator",
+            &actuator,
+        )?);
+    }
+    Ok((ik, ctrl))
 }
 
 /// Named fixed cameras rendered offscreen at `side × side` (none: no EGL context at all).

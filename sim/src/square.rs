@@ -242,29 +242,12 @@ impl SquareEnv {
     /// environment).
     pub fn new(cameras: &[&str]) -> Result<SquareEnv> {
         let model = Arc::new(model()?);
-        let mut qpos = Vec::new();
-        let mut dofs = Vec::new();
-        let mut limits = Vec::new();
-        let mut ctrl = Vec::new();
-        for j in 1..=7 {
-            let jid = id(
-                &model,
-                MjtObjBase::mjOBJ_JOINT,
-                "joint",
-                &format!("robot0_joint{j}"),
-            )?;
-            qpos.push(model.jnt_qposadr()[jid] as usize);
-            dofs.push(model.jnt_dofadr()[jid] as usize);
-            let r = model.jnt_range()[jid];
-            limits.push((r[0], r[1]));
-            ctrl.push(id(
-                &model,
-                MjtObjBase::mjOBJ_ACTUATOR,
-                "actuator",
-                &format!("robot0_torq_j{j}"),
-            )?);
-        }
-        let site = id(&model, MjtObjBase::mjOBJ_SITE, "site", "gripper0_grip_site")?;
+        let (ik, ctrl) = crate::scene::arm(
+            TASK,
+            &model,
+            (1..=7).map(|j| (format!("robot0_joint{j}"), format!("robot0_torq_j{j}"))),
+            "gripper0_grip_site",
+        )?;
         let mut finger_qpos = [0; 2];
         let mut finger_ctrl = [0; 2];
         for k in 0..2 {
@@ -296,12 +279,7 @@ impl SquareEnv {
             data: MjData::new(model.clone()),
             scratch: MjData::new(model.clone()),
             cameras,
-            ik: SiteIk {
-                site,
-                qpos,
-                dofs,
-                limits,
-            },
+            ik,
             ctrl,
             finger_ctrl,
             finger_qpos,
@@ -321,7 +299,7 @@ impl SquareEnv {
         };
         env.reset(0)?;
         // The home grip-site frame, made exactly pointing down (z axis to −z world).
-        let m = env.data.site_xmat()[site];
+        let m = env.data.site_xmat()[env.ik.site];
         let x = [m[0], m[3], 0.0];
         let n = x[0].hypot(x[1]);
         let x = [x[0] / n, x[1] / n, 0.0];

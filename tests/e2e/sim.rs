@@ -1,6 +1,7 @@
 //! `ptpdata collect` and `ptpdata eval` in MuJoCo (aloha-return, square-long).
 
 use crate::util::*;
+use std::path::Path;
 
 /// `ptpdata eval --json` replaying the first two episodes of `store` (collected from seed 0) in
 /// `task`, into `out`; the summary.
@@ -276,32 +277,7 @@ fn collect_validate_and_evaluate_square_long() {
     .ok();
     let key = o.stdout.trim().to_string();
     let run = d.path().join("run");
-    ptpdata(&[
-        "train".as_ref(),
-        "decoder".as_ref(),
-        store.as_os_str(),
-        "--cache".as_ref(),
-        key.as_ref(),
-        "--n-obs".as_ref(),
-        "4".as_ref(),
-        "--horizon".as_ref(),
-        "8".as_ref(),
-        "--steps".as_ref(),
-        "20".as_ref(),
-        "--layers".as_ref(),
-        "1".as_ref(),
-        "--width".as_ref(),
-        "32".as_ref(),
-        "--heads".as_ref(),
-        "2".as_ref(),
-        "--batch".as_ref(),
-        "8".as_ref(),
-        "--threads".as_ref(),
-        "1".as_ref(),
-        "--out".as_ref(),
-        run.as_os_str(),
-    ])
-    .ok();
+    train_small_decoder(&store, &key, &run, "4", "8", "20", "8");
     let ev2 = d.path().join("eval-trained");
     let trained = |task: &str, extra: &[&str]| {
         let mut args: Vec<std::ffi::OsString> = [
@@ -395,30 +371,7 @@ fn collect_validate_and_evaluate_square_long() {
     .ok();
     let key = o.stdout.trim().lines().last().unwrap().to_string();
     let run2 = d.path().join("run-images");
-    ptpdata(&[
-        "train".as_ref(),
-        "decoder".as_ref(),
-        store.as_os_str(),
-        "--cache".as_ref(),
-        key.as_ref(),
-        "--n-obs".as_ref(),
-        "2".as_ref(),
-        "--horizon".as_ref(),
-        "4".as_ref(),
-        "--steps".as_ref(),
-        "3".as_ref(),
-        "--layers".as_ref(),
-        "1".as_ref(),
-        "--width".as_ref(),
-        "32".as_ref(),
-        "--heads".as_ref(),
-        "2".as_ref(),
-        "--batch".as_ref(),
-        "4".as_ref(),
-        "--out".as_ref(),
-        run2.as_os_str(),
-    ])
-    .ok();
+    train_small_decoder(&store, &key, &run2, "2", "4", "3", "4");
     let ev3 = d.path().join("eval-images");
     let o = ptpdata(&[
         "eval".as_ref(),
@@ -450,4 +403,42 @@ fn collect_validate_and_evaluate_square_long() {
     let o = trained("aloha-return", &["--store", store_s]);
     assert_eq!(o.code, 2);
     assert!(o.stderr.contains("observation.eef_pos"), "{}", o.stderr);
+}
+
+/// `ptpdata train decoder` with a one-layer, 32-wide model on one thread (quick, not good).
+fn train_small_decoder(
+    store: &Path,
+    key: &str,
+    out: &Path,
+    n_obs: &str,
+    horizon: &str,
+    steps: &str,
+    batch: &str,
+) {
+    ptpdata(&[
+        "train".as_ref(),
+        "decoder".as_ref(),
+        store.as_os_str(),
+        "--cache".as_ref(),
+        key.as_ref(),
+        "--n-obs".as_ref(),
+        n_obs.as_ref(),
+        "--horizon".as_ref(),
+        horizon.as_ref(),
+        "--steps".as_ref(),
+        steps.as_ref(),
+        "--layers".as_ref(),
+        "1".as_ref(),
+        "--width".as_ref(),
+        "32".as_ref(),
+        "--heads".as_ref(),
+        "2".as_ref(),
+        "--batch".as_ref(),
+        batch.as_ref(),
+        "--threads".as_ref(),
+        "1".as_ref(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ])
+    .ok();
 }
