@@ -405,6 +405,15 @@ fn bad_ptp_and_nan_loss_stop_with_a_message() {
     let train = sampler(&f, Selection::All);
     let d = data(&f, &train, None);
     let out = f.store.root().join("run");
+    // a decoder of another shape than the windows: refused before anything is written
+    let wide = DecoderConfig { n_obs: 6, ..cfg() };
+    let e = train_decoder(&d, wide, opts(10), Device::Cpu, &out, false, &mut |_| {}).unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("the sampler's windows have n_obs 4 horizon 8, the decoder takes n_obs 6"),
+        "{e}"
+    );
+    assert!(!out.exists());
     train_decoder(&d, cfg(), opts(10), Device::Cpu, &out, false, &mut |_| {}).unwrap();
     // continue with an absurd learning rate until the loss overflows
     let e = train_decoder(
