@@ -394,7 +394,10 @@ pub fn build(
         return hit(started.elapsed().as_secs_f64());
     }
 
-    // 2. lock, staging
+    // 2. locks, staging. The store's own lock, shared: a writer replacing the store (ingest
+    // --append, --overwrite) waits for the build instead of moving the directory away under it;
+    // and the store must still be the version that was opened.
+    let _store_lock = store_lock(store)?;
     let lock_file = lock_path(root, &key);
     let Some(_lock) = KeyLock::try_take(&lock_file)? else {
         return Err(Error::Busy {
@@ -407,6 +410,97 @@ pub fn build(
         return hit(started.elapsed().as_secs_f64());
     }
     let staging = staging_dir(root, &key);
+    // An error leaves nothing behind (no staging directory, no lock file, no "building" entry in
+    // `cache list`); only a killed build leaves its staging directory, to be resumed.
+    let res = build_staged(
+        store,
+        encoder,
+        opts,
+        progress,
+        &plan,
+        &pool,
+        &spec_info(&key, &info, &pre, dim),
+        d,
+        &staging,
+        &final_dir,
+        &lock_file,
+        started,
+    );
+    if res.is_err() {
+        let _ = fs::remove_dir_all(&staging);
+        let _ = fs::remove_file(&lock_file);
+    }
+    res
+}
+
+/// What the staged part of a build needs to know about the entry.
+struct EntryInfo {
+    key: String,
+    info: EncoderInfo,
+    pre: Preprocessing,
+    dim: usize,
+}
+
+fn spec_info(key: &str, info: &EncoderInfo, pre: &Preprocessing, dim: usize) -> EntryInfo {
+    EntryInfo {
+        key: key.to_string(),
+        info: info.clone(),
+        pre: pre.clone(),
+        dim,
+    }
+}
+
+/// The store's shared lock, after checking that the store on disk is still the version `store`
+/// was opened at.
+fn store_lock(store: &Store) -> Result<ptpdata_schemas::fsutil::PathLock> {
+    use ptpdata_schemas::fsutil::{resolve_target, PathLock};
+    let root = resolve_target(store.root()).map_err(|e| Error::io(store.root(), e))?;
+    let lock = match PathLock::shared(&root, std::time::Duration::ZERO)
+        .map_err(|e| Error::io(&PathLock::lock_path(&root), e))?
+    {
+        Ok(l) => l,
+        Err(busy) => {
+            return Err(Error::Store(ptpdata_schemas::Error::Busy {
+                path: root,
+                lock: busy.lock,
+                holder: busy.holder,
+                waited_s: 0.0,
+            }))
+        }
+    };
+    let now = Store::open(&root)?;
+    if now.manifest().content_hash != store.manifest().content_hash {
+        return Err(Error::Store(ptpdata_schemas::Error::Changed {
+            path: root,
+            what: "a new version of the store was committed".into(),
+        }));
+    }
+    Ok(lock)
+}
+
+/// The build from the staging directory on, under the key's lock.
+#[allow(clippy::too_many_arguments)]
+fn build_staged(
+    store: &Store,
+    encoder: &mut dyn Encoder,
+    opts: &BuildOptions,
+    progress: &mut dyn FnMut(Progress),
+    plan: &Plan,
+    pool: &rayon::ThreadPool,
+    entry: &EntryInfo,
+    d: usize,
+    staging: &Path,
+    final_dir: &Path,
+    lock_file: &Path,
+    started: Instant,
+) -> Result<BuildReport> {
+    let (key, info, pre, dim) = (
+        entry.key.clone(),
+        entry.info.clone(),
+        entry.pre.clone(),
+        entry.dim,
+    );
+    let root = store.root();
     let shards_dir = staging.join(SHARDS_DIR);
     fs::create_dir_all(&shards_dir).map_err(|e| Error::io(&shards_dir, e))?;
     let groups = row_groups(store);
@@ -431,7 +525,7 @@ pub fn build(
     }
 
     // 3. resume / reuse / encode
-    let donors: HashMap<(String, u32, u64, u64), PathBuf> = complete_entries(root)?
+    let donors: HashMap<(String, u32, u64, u64), (PathBuf, String)> = complete_entries(root)?
         .into_iter()
         .filter(|e| {
             e.manifest.encoder.checkpoint_blake3 == info.checkpoint_blake3
@@ -445,7 +539,7 @@ pub fn build(
                 .map(|s| {
                     (
                         (s.part_blake3.clone(), s.row_group, s.first_episode, s.rows),
-                        e.dir.join(&s.path),
+                        (e.dir.join(&s.path), s.blake3.clone()),
                     )
                 })
                 .collect::<Vec<_>>()
@@ -456,11 +550,19 @@ pub fn build(
     for g in &groups {
         let dst = staging.join(g.shard_path());
         if dst.is_file() {
-            resumed += g.rows;
-            continue;
+            if staged_shard_ok(store, staging, g, dim)? {
+                resumed += g.rows;
+                continue;
+            }
+            // Damaged or truncated: encode it again.
+            fs::remove_file(&dst).map_err(|e| Error::io(&dst, e))?;
+            let _ = fs::remove_file(staged_hash_path(staging, g));
         }
         let donor = donors.get(&(g.part_blake3.clone(), g.row_group, g.first_episode, g.rows));
-        if let Some(src) = donor.filter(|s| s.is_file()) {
+        // A donor shard is linked only if it still has the bytes its entry recorded.
+        let donor = donor
+            .filter(|(src, want)| src.is_file() && hash_file(src).is_ok_and(|(h, _)| &h == want));
+        if let Some((src, want)) = donor {
             if fs::hard_link(src, &dst).is_err() {
                 let tmp = dst.with_extension("parquet.tmp");
                 fs::copy(src, &tmp).map_err(|e| Error::io(src, e))?;
@@ -469,6 +571,7 @@ pub fn build(
                     .map_err(|e| Error::io(&tmp, e))?;
                 fs::rename(&tmp, &dst).map_err(|e| Error::io(&dst, e))?;
             }
+            record_staged_hash(staging, g, want)?;
             reused += g.rows;
             continue;
         }
@@ -479,7 +582,7 @@ pub fn build(
     // 4. encode
     let total: u64 = todo.iter().map(|g| g.rows).sum();
     let forward_seconds = encode_groups(
-        store, encoder, &plan, &pool, &todo, &staging, dim, d, opts, total, progress,
+        store, encoder, plan, pool, &todo, staging, dim, d, opts, total, progress,
     )?;
 
     // 5. finalise
@@ -487,6 +590,16 @@ pub fn build(
     for g in &groups {
         let p = staging.join(g.shard_path());
         let (blake3, bytes) = hash_file(&p).map_err(|e| Error::io(&p, e))?;
+        let staged = fs::read_to_string(staged_hash_path(staging, g)).unwrap_or_default();
+        if staged.trim() != blake3 {
+            return Err(Error::Corrupt {
+                file: p,
+                what: format!(
+                    "changed on disk during the build (blake3 {blake3}, written as {})",
+                    staged.trim()
+                ),
+            });
+        }
         shards.push(ShardEntry {
             path: g.shard_path(),
             part: g.part,
@@ -500,7 +613,7 @@ pub fn build(
             blake3,
         });
     }
-    let raw = write_raw(&staging, &shards, dim, opts.dtype)?;
+    let raw = write_raw(staging, &shards, dim, opts.dtype)?;
     let m = store.manifest();
     let manifest = CacheManifest {
         format: CACHE_FORMAT.into(),
@@ -535,19 +648,21 @@ pub fn build(
         ptpdata_version: env!("CARGO_PKG_VERSION").into(),
     };
     let _ = fs::remove_file(&sinfo_path);
+    let sdir = staging.join(STAGED_HASHES_DIR);
+    fs::remove_dir_all(&sdir).map_err(|e| Error::io(&sdir, e))?;
     let mpath = staging.join(MANIFEST);
     write_synced(&mpath, &serde_json::to_vec_pretty(&manifest)?)
         .map_err(|e| Error::io(&mpath, e))?;
-    fsync_dir(&staging).map_err(|e| Error::io(&staging, e))?;
-    fs::rename(&staging, &final_dir).map_err(|e| Error::io(&final_dir, e))?;
+    fsync_dir(staging).map_err(|e| Error::io(staging, e))?;
+    fs::rename(staging, final_dir).map_err(|e| Error::io(final_dir, e))?;
     let cdir = cache_dir(root);
     fsync_dir(&cdir).map_err(|e| Error::io(&cdir, e))?;
-    let _ = fs::remove_file(&lock_file);
-    let entry = CacheEntry::read(&final_dir)?;
+    let _ = fs::remove_file(lock_file);
+    let entry = CacheEntry::read(final_dir)?;
     Ok(BuildReport {
         key,
         outcome: BuildOutcome::Built,
-        dir: final_dir,
+        dir: final_dir.to_path_buf(),
         embedding_dim: dim,
         frames: manifest.frames,
         encoded_frames: total,
@@ -761,10 +876,67 @@ fn write_shards(
         let dst = staging.join(g.shard_path());
         let tmp = dst.with_extension("parquet.tmp");
         write_shard(&tmp, &episode_index, &frame_index, values, dim)?;
+        let (h, _) = hash_file(&tmp).map_err(|e| Error::io(&tmp, e))?;
         fs::rename(&tmp, &dst).map_err(|e| Error::io(&dst, e))?;
+        record_staged_hash(staging, &g, &h)?;
     }
     let d = staging.join(SHARDS_DIR);
     fsync_dir(&d).map_err(|e| Error::io(&d, e))
+}
+
+/// Folder of a staging directory holding the blake3 of each shard as it was written
+/// (`NAME.blake3`), so that a resumed build can tell a good staged shard from a damaged one.
+const STAGED_HASHES_DIR: &str = "staged";
+
+fn staged_hash_path(staging: &Path, g: &RowGroup) -> PathBuf {
+    let name = g.shard_path();
+    let name = &name[SHARDS_DIR.len() + 1..];
+    staging
+        .join(STAGED_HASHES_DIR)
+        .join(format!("{name}.blake3"))
+}
+
+fn record_staged_hash(staging: &Path, g: &RowGroup, blake3: &str) -> Result<()> {
+    let p = staged_hash_path(staging, g);
+    let d = staging.join(STAGED_HASHES_DIR);
+    fs::create_dir_all(&d).map_err(|e| Error::io(&d, e))?;
+    write_synced(&p, blake3.as_bytes()).map_err(|e| Error::io(&p, e))
+}
+
+/// Whether a shard an interrupted build left in `staging` can be reused: its bytes hash to what
+/// was recorded when it was written, or (killed between the rename and that record) it decodes to
+/// exactly the row group's episodes and frames at the entry's width.
+fn staged_shard_ok(store: &Store, staging: &Path, g: &RowGroup, dim: usize) -> Result<bool> {
+    let p = staging.join(g.shard_path());
+    let (h, _) = hash_file(&p).map_err(|e| Error::io(&p, e))?;
+    match fs::read_to_string(staged_hash_path(staging, g)) {
+        Ok(want) => Ok(want.trim() == h),
+        Err(_) => {
+            let Ok(sh) = read_shard(&p, dim) else {
+                return Ok(false);
+            };
+            let eps = &store.episodes()[g.first_episode as usize..][..g.episodes as usize];
+            let mut want = Vec::with_capacity(g.rows as usize);
+            for e in eps {
+                want.extend((0..e.length as i64).map(|t| (e.episode_index as i64, t)));
+            }
+            let got: Vec<(i64, i64)> = sh
+                .episode_index
+                .iter()
+                .copied()
+                .zip(sh.frame_index.iter().copied())
+                .collect();
+            let n = match &sh.values {
+                ShardValues::F32(v) => v.len(),
+                ShardValues::F16(v) => v.len(),
+            };
+            if got != want || n != want.len() * dim {
+                return Ok(false);
+            }
+            record_staged_hash(staging, g, &h)?;
+            Ok(true)
+        }
+    }
 }
 
 /// Writes `embeddings.bin` from the shards, in row order.

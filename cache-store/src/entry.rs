@@ -270,13 +270,23 @@ impl KeyLock {
     }
 }
 
+/// Whether some process holds the `flock` on `path` (without creating the file).
+fn lock_held(path: &Path) -> bool {
+    use std::os::fd::AsRawFd;
+    let Ok(f) = fs::OpenOptions::new().read(true).open(path) else {
+        return false;
+    };
+    // SAFETY: flock on a file descriptor we own; a shared lock taken here is dropped with `f`.
+    unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_SH | libc::LOCK_NB) != 0 }
+}
+
 /// One row of `cache list`.
 #[derive(Clone, Debug, Serialize)]
 pub struct EntryListing {
     /// The key.
     pub key: String,
-    /// `complete`, `stale` (built for other store contents) or `building` (a staging directory:
-    /// being built, or interrupted and resumable).
+    /// `complete`, `stale` (built for other store contents), `building` (a staging directory whose
+    /// build is running) or `interrupted` (a killed build's staging directory, resumable).
     pub status: String,
     /// Encoder kind.
     pub encoder_kind: String,
@@ -327,9 +337,12 @@ pub fn list(store: &Store) -> Result<Vec<EntryListing>> {
                 bytes += s.metadata().map(|m| m.len()).unwrap_or(0);
             }
         }
+        // A staging directory whose lock nobody holds is a killed build, resumable by the next
+        // `ptpdata cache` with the same encoder.
+        let building = lock_held(&lock_path(store.root(), &key));
         out.push(EntryListing {
+            status: if building { "building" } else { "interrupted" }.into(),
             key,
-            status: "building".into(),
             encoder_kind: info
                 .as_ref()
                 .map(|i| i.encoder.kind.clone())

@@ -227,13 +227,41 @@ impl CachedFrames {
                 // SAFETY: the entry is immutable once complete (nothing writes to it; gc renames
                 // the directory away before deleting), so the mapping does not change under us.
                 let map = unsafe { memmap2::Mmap::map(&f) }.map_err(|e| Error::io(&p, e))?;
+                // Checked once per open: a flipped bit would otherwise be served as a changed
+                // embedding. blake3 over the mapped bytes runs at several GB/s on the pool.
+                let mut h = blake3::Hasher::new();
+                h.update_rayon(&map);
+                let got = h.finalize().to_hex().to_string();
+                if got != m.raw.blake3 {
+                    return Err(Error::Corrupt {
+                        file: p,
+                        what: format!(
+                            "blake3 {}… differs from the manifest's {}…: the file was damaged after the build (rebuild it: `ptpdata cache gc --keep` the others, then `ptpdata cache` again)",
+                            &got[..12],
+                            m.raw.blake3.get(..12).unwrap_or(&m.raw.blake3)
+                        ),
+                    });
+                }
                 Data::Mmap(map)
             }
             Access::InMemory => {
                 let mut f32s = Vec::new();
                 let mut f16s = Vec::new();
                 for s in &m.shards {
-                    match read_shard(&entry.dir.join(&s.path), dim)?.values {
+                    let p = entry.dir.join(&s.path);
+                    let (got, _) =
+                        ptpdata_schemas::fsutil::hash_file(&p).map_err(|e| Error::io(&p, e))?;
+                    if got != s.blake3 {
+                        return Err(Error::Corrupt {
+                            file: p,
+                            what: format!(
+                                "blake3 {}… differs from the manifest's {}…: the shard was damaged after the build",
+                                &got[..12],
+                                s.blake3.get(..12).unwrap_or(&s.blake3)
+                            ),
+                        });
+                    }
+                    match read_shard(&p, dim)?.values {
                         ShardValues::F32(v) => f32s.extend_from_slice(&v),
                         ShardValues::F16(v) => f16s.extend_from_slice(&v),
                     }

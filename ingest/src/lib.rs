@@ -405,9 +405,11 @@ pub fn ingest(
         return Err(errors.remove(0).1);
     }
     let meta = DatasetMeta {
+        // An append keeps the store's name unless a new one is asked for.
         dataset_name: opts
             .dataset_name
             .clone()
+            .or_else(|| writer.base_dataset_name().map(String::from))
             .unwrap_or(plan.dataset_name.clone()),
         fps: plan.fps,
         env: plan.env.clone(),

@@ -122,10 +122,19 @@ pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRecord>> {
         file: EPISODES_FILE.into(),
         what: what.to_string(),
     };
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)?.build()?;
+    let pq = |e: parquet::errors::ParquetError| Error::Corrupt {
+        file: EPISODES_FILE.into(),
+        what: e.to_string(),
+    };
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| b.build())
+        .map_err(pq)?;
     let mut out = Vec::new();
     for batch in reader {
-        let b = batch?;
+        let b = batch.map_err(|e| Error::Corrupt {
+            file: EPISODES_FILE.into(),
+            what: e.to_string(),
+        })?;
         let col = |name: &str| {
             b.column_by_name(name)
                 .ok_or_else(|| bad(&format!("no column {name:?}")))

@@ -5,12 +5,18 @@
 //! when the writer is dropped without committing, so an error or a panic leaves nothing behind; a
 //! `kill -9` can leave a `.NAME.tmp-*` directory, which the next writer for the same target
 //! removes.
+//!
+//! Writers of one target exclude each other through [`PathLock`] (`flock` on `.NAME.lock` beside
+//! it, released by the kernel when the process dies), and the final move never replaces what it
+//! did not read: [`rename_noreplace`] for a new target, and for a replacement the caller checks
+//! the target against what it saw at the start (compare-and-swap) before [`swap_into_place`].
 
 use std::ffi::CString;
 use std::fs::{self, File};
-use std::io::{self, Read, Write};
+use std::io::{self, Write};
 use std::os::unix::ffi::OsStrExt;
 use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
 /// A `Write` that hashes and counts everything passing through, so that data files never need a
 /// second read to be hashed.
@@ -53,20 +59,12 @@ impl<W: Write> Write for HashingWriter<W> {
     }
 }
 
-/// blake3 (hex) and size of a file.
+/// blake3 (hex) and size of a file. Large files are memory-mapped and hashed on the rayon pool
+/// (several GB/s), which is what makes checking every frame part on first read affordable.
 pub fn hash_file(path: &Path) -> io::Result<(String, u64)> {
-    let mut f = File::open(path)?;
     let mut h = blake3::Hasher::new();
-    let mut buf = vec![0u8; 1 << 20];
-    let mut n = 0u64;
-    loop {
-        let k = f.read(&mut buf)?;
-        if k == 0 {
-            break;
-        }
-        h.update(&buf[..k]);
-        n += k as u64;
-    }
+    let n = File::open(path)?.metadata()?.len();
+    h.update_mmap_rayon(path)?;
     Ok((h.finalize().to_hex().to_string(), n))
 }
 
@@ -205,4 +203,140 @@ pub fn swap_into_place(src: &Path, dst: &Path) -> io::Result<()> {
         }
     }
     fsync_dir(&parent_of(dst))
+}
+
+/// Moves `src` to `dst` only if nothing is at `dst` (`renameat2(RENAME_NOREPLACE)`): a directory
+/// made at the target while the writer ran is never replaced, even an empty one. Fails with
+/// `ErrorKind::AlreadyExists` when `dst` exists. File systems without `RENAME_NOREPLACE` fall back
+/// to a check followed by `rename`.
+pub fn rename_noreplace(src: &Path, dst: &Path) -> io::Result<()> {
+    let a = CString::new(src.as_os_str().as_bytes())?;
+    let b = CString::new(dst.as_os_str().as_bytes())?;
+    // SAFETY: both are valid NUL-terminated paths; the syscall only reads them.
+    let rc = unsafe {
+        libc::renameat2(
+            libc::AT_FDCWD,
+            a.as_ptr(),
+            libc::AT_FDCWD,
+            b.as_ptr(),
+            libc::RENAME_NOREPLACE,
+        )
+    };
+    if rc != 0 {
+        let err = io::Error::last_os_error();
+        if !matches!(err.raw_os_error(), Some(libc::EINVAL) | Some(libc::ENOSYS)) {
+            return Err(err);
+        }
+        if fs::symlink_metadata(dst).is_ok() {
+            return Err(io::Error::from(io::ErrorKind::AlreadyExists));
+        }
+        fs::rename(src, dst)?;
+    }
+    fsync_dir(&parent_of(dst))
+}
+
+/// The directory a write to `target` really replaces: a symlink's target (so that appending
+/// through a link updates the store it points to and leaves the link alone), else `target`.
+pub fn resolve_target(target: &Path) -> io::Result<PathBuf> {
+    match fs::symlink_metadata(target) {
+        Ok(m) if m.file_type().is_symlink() => fs::canonicalize(target).map_err(|e| {
+            io::Error::new(
+                e.kind(),
+                format!(
+                    "is a symbolic link to {}, which cannot be resolved ({e})",
+                    fs::read_link(target)
+                        .map(|p| p.display().to_string())
+                        .unwrap_or_else(|_| "?".into())
+                ),
+            )
+        }),
+        _ => Ok(target.to_path_buf()),
+    }
+}
+
+/// An advisory lock on a store (or other target) path: `flock` on the file `.NAME.lock` beside
+/// it. Writers take it exclusively for the whole write; readers that add files inside the target
+/// (cache builds) take it shared, so the target is not swapped away under them. The kernel drops
+/// the lock when the process dies, so a killed writer never blocks the next one; the lock file
+/// itself stays (empty but for the last exclusive holder's PID) and is harmless.
+pub struct PathLock {
+    _file: File,
+    path: PathBuf,
+}
+
+/// Who holds a lock that could not be taken in time.
+#[derive(Debug)]
+pub struct LockBusy {
+    /// The lock file.
+    pub lock: PathBuf,
+    /// The PID the last exclusive holder wrote into it, if any.
+    pub holder: Option<u32>,
+    /// How long we waited.
+    pub waited: Duration,
+}
+
+impl PathLock {
+    /// The lock file of `target`.
+    pub fn lock_path(target: &Path) -> PathBuf {
+        let name = target
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "store".into());
+        parent_of(target).join(format!(".{name}.lock"))
+    }
+
+    /// Takes the exclusive lock of `target`, waiting up to `wait` for other holders.
+    pub fn exclusive(target: &Path, wait: Duration) -> io::Result<Result<PathLock, LockBusy>> {
+        let mut r = Self::take(target, libc::LOCK_EX, wait)?;
+        if let Ok(l) = &mut r {
+            // Name the holder for whoever has to wait on us.
+            let _ = l._file.set_len(0);
+            let _ = (&l._file).write_all(std::process::id().to_string().as_bytes());
+        }
+        Ok(r)
+    }
+
+    /// Takes the shared lock of `target`, waiting up to `wait` for an exclusive holder.
+    pub fn shared(target: &Path, wait: Duration) -> io::Result<Result<PathLock, LockBusy>> {
+        Self::take(target, libc::LOCK_SH, wait)
+    }
+
+    /// The lock file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn take(target: &Path, op: i32, wait: Duration) -> io::Result<Result<PathLock, LockBusy>> {
+        use std::os::fd::AsRawFd;
+        let path = Self::lock_path(target);
+        fs::create_dir_all(parent_of(target))?;
+        let file = fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .read(true)
+            .write(true)
+            .open(&path)?;
+        let t0 = Instant::now();
+        loop {
+            // SAFETY: flock on a file descriptor we own.
+            if unsafe { libc::flock(file.as_raw_fd(), op | libc::LOCK_NB) } == 0 {
+                return Ok(Ok(PathLock { _file: file, path }));
+            }
+            let err = io::Error::last_os_error();
+            if err.raw_os_error() != Some(libc::EWOULDBLOCK) {
+                return Err(err);
+            }
+            if t0.elapsed() >= wait {
+                let holder = fs::read_to_string(&path)
+                    .ok()
+                    .and_then(|s| s.trim().parse().ok());
+                return Ok(Err(LockBusy {
+                    lock: path,
+                    holder,
+                    waited: t0.elapsed(),
+                }));
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
 }

@@ -68,6 +68,27 @@ pub enum Error {
     /// The target exists and the write mode does not allow touching it.
     #[error("{} already exists; pass --overwrite to replace it or --append to add episodes", .0.display())]
     Exists(PathBuf),
+    /// Another process holds the target's write lock and did not let go in time.
+    #[error("{} is being written by another process{} (lock file {}); gave up after {waited_s:.0} s — run again when it has finished, or wait longer with --lock-wait", path.display(), holder.map(|p| format!(" (PID {p})")).unwrap_or_default(), lock.display())]
+    Busy {
+        /// The target.
+        path: PathBuf,
+        /// Its lock file.
+        lock: PathBuf,
+        /// The PID recorded by the holder, if any.
+        holder: Option<u32>,
+        /// Seconds waited.
+        waited_s: f64,
+    },
+    /// The target changed between the start of a write and its commit (a writer that does not
+    /// take the lock, or a directory made by hand); the write is not committed.
+    #[error("{}: {what} while this write ran; nothing was committed (run it again)", path.display())]
+    Changed {
+        /// The target.
+        path: PathBuf,
+        /// What changed.
+        what: String,
+    },
     /// Appending data whose features differ from the store's.
     #[error("cannot append: the store has features [{store}] but the new data has [{new}]")]
     FeatureMismatch {

@@ -1,5 +1,18 @@
 //! Reading a store: [`Store`] opens the manifest and the episode table, then reads frames by
 //! episode (one row group of one part) or column by column over all parts.
+//!
+//! What a reader verifies, and when (docs/reliability.md has the table):
+//! - at [`Store::open`]: the manifest parses and names this format; `episodes.parquet` has the
+//!   blake3 the manifest lists, and its rows form a consistent index (episode `i` at row `i`,
+//!   contiguous row ranges of the stated lengths, parts and row groups in order, totals equal to
+//!   the manifest's); anything else is [`Error::Corrupt`] naming the file;
+//! - at the first read of each frame part through this `Store` (and its clones): the part's
+//!   blake3 against the manifest, once — hashing is a few percent of decoding the same bytes, and
+//!   a bit flip in a part otherwise decodes to silently different values;
+//! - at [`Store::stats`]: `stats.json`'s blake3.
+//!
+//! Row ranges always come from the checked episode index, never from the frame parts' own
+//! `episode_index` column.
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -30,12 +43,25 @@ pub struct Store {
     /// Parsed footers (with page index) of the frame parts, by part number.
     part_meta:
         std::sync::Arc<std::sync::Mutex<std::collections::HashMap<u32, ArrowReaderMetadata>>>,
+    /// Frame parts whose blake3 was checked against the manifest.
+    verified: std::sync::Arc<std::sync::Mutex<std::collections::HashSet<u32>>>,
 }
 
 impl Store {
     /// Opens the store at `root`. Fails with [`Error::NotAStore`] when there is no committed
     /// manifest.
     pub fn open(root: &Path) -> Result<Store> {
+        Self::open_with(root, true)
+    }
+
+    /// Opens the store without checking `episodes.parquet` against the manifest or the episode
+    /// index for consistency: for `validate`, which checks both itself and reports every problem
+    /// instead of stopping at the first. Frame parts and `stats.json` are still checked on read.
+    pub fn open_unverified(root: &Path) -> Result<Store> {
+        Self::open_with(root, false)
+    }
+
+    fn open_with(root: &Path, verify: bool) -> Result<Store> {
         if !root.is_dir() {
             return Err(Error::NotAStore {
                 path: root.to_path_buf(),
@@ -69,7 +95,13 @@ impl Store {
                 ),
             });
         }
+        if verify {
+            check_file(root, &manifest, EPISODES_FILE)?;
+        }
         let episodes = read_episodes(root)?;
+        if verify {
+            check_index(&manifest, &episodes)?;
+        }
         let mut offset_in_group = Vec::with_capacity(episodes.len());
         let mut last = (u32::MAX, u32::MAX);
         let mut off = 0usize;
@@ -87,6 +119,7 @@ impl Store {
             episodes,
             offset_in_group,
             part_meta: Default::default(),
+            verified: Default::default(),
         })
     }
 
@@ -114,10 +147,11 @@ impl Store {
             .find(|(_, f)| f.name == name)
     }
 
-    /// Reads `stats.json`.
+    /// Reads `stats.json` (checked against its blake3 in the manifest).
     pub fn stats(&self) -> Result<StoreStats> {
         let p = self.root.join(STATS_FILE);
         let b = std::fs::read(&p).map_err(|e| Error::io(&p, e))?;
+        check_bytes(&self.manifest, STATS_FILE, &b)?;
         serde_json::from_slice(&b).map_err(|e| Error::Corrupt {
             file: STATS_FILE.into(),
             what: e.to_string(),
@@ -183,12 +217,26 @@ impl Store {
         let off = self.offset_in_group[index];
         let len = e.length as usize;
         let selection = RowSelection::from(vec![RowSelector::skip(off), RowSelector::select(len)]);
+        let corrupt = |what: String| Error::Corrupt {
+            file: rel.clone(),
+            what,
+        };
+        if e.row_group as usize >= builder.metadata().num_row_groups() {
+            return Err(corrupt(format!(
+                "episode {index} is recorded in row group {}, but the part has {}",
+                e.row_group,
+                builder.metadata().num_row_groups()
+            )));
+        }
         let reader = builder
             .with_row_groups(vec![e.row_group as usize])
             .with_row_selection(selection)
             .with_batch_size(len.max(1))
-            .build()?;
-        let batches: Vec<RecordBatch> = reader.collect::<std::result::Result<_, _>>()?;
+            .build()
+            .map_err(|err| corrupt(err.to_string()))?;
+        let batches: Vec<RecordBatch> = reader
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|err| corrupt(err.to_string()))?;
         let schema = batches
             .first()
             .map(|b| b.schema())
@@ -210,7 +258,19 @@ impl Store {
         Ok(all)
     }
 
-    /// The footer and page index of a part, read once and cached.
+    /// Checks part `part` against the manifest's blake3, once per `Store` (and its clones).
+    pub fn verify_part(&self, part: u32) -> Result<()> {
+        if self.verified.lock().is_ok_and(|v| v.contains(&part)) {
+            return Ok(());
+        }
+        check_file(&self.root, &self.manifest, &part_path(part as usize))?;
+        if let Ok(mut v) = self.verified.lock() {
+            v.insert(part);
+        }
+        Ok(())
+    }
+
+    /// The footer and page index of a part, read once and cached (after the part's hash check).
     fn part_metadata(&self, part: u32, file: &File) -> Result<ArrowReaderMetadata> {
         if let Some(m) = self
             .part_meta
@@ -220,8 +280,12 @@ impl Store {
         {
             return Ok(m);
         }
+        self.verify_part(part)?;
         let opts = ArrowReaderOptions::new().with_page_index_policy(PageIndexPolicy::Optional);
-        let m = ArrowReaderMetadata::load(file, opts)?;
+        let m = ArrowReaderMetadata::load(file, opts).map_err(|e| Error::Corrupt {
+            file: part_path(part as usize),
+            what: e.to_string(),
+        })?;
         if let Ok(mut c) = self.part_meta.lock() {
             c.insert(part, m.clone());
         }
@@ -242,13 +306,25 @@ impl Store {
         parts.dedup();
         for p in parts {
             let path = self.root.join(part_path(p as usize));
+            self.verify_part(p)?;
             let file = File::open(&path).map_err(|e| Error::io(&path, e))?;
-            let b = ParquetRecordBatchReaderBuilder::try_new(file)?;
+            let b = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::Corrupt {
+                file: part_path(p as usize),
+                what: e.to_string(),
+            })?;
             // By root position (the three index columns, then the features): feature names
             // contain dots, which ProjectionMask::columns would read as path separators.
             let mask = ProjectionMask::roots(b.parquet_schema(), features.iter().map(|&i| 3 + i));
-            for batch in b.with_projection(mask).build()? {
-                let batch = batch?;
+            let corrupt = |what: String| Error::Corrupt {
+                file: part_path(p as usize),
+                what,
+            };
+            for batch in b
+                .with_projection(mask)
+                .build()
+                .map_err(|e| corrupt(e.to_string()))?
+            {
+                let batch = batch.map_err(|e| corrupt(e.to_string()))?;
                 for &i in features {
                     let feat = &self.manifest.features[i];
                     let col = batch
@@ -263,6 +339,102 @@ impl Store {
         }
         Ok(())
     }
+}
+
+/// The manifest's entry for `rel`, or [`Error::Corrupt`].
+fn listed<'a>(manifest: &'a Manifest, rel: &str) -> Result<&'a FileEntry> {
+    manifest
+        .files
+        .iter()
+        .find(|f| f.path == rel)
+        .ok_or_else(|| Error::Corrupt {
+            file: MANIFEST_FILE.into(),
+            what: format!("does not list {rel}"),
+        })
+}
+
+/// Checks the file `rel` of the store at `root` against its size and blake3 in the manifest.
+fn check_file(root: &Path, manifest: &Manifest, rel: &str) -> Result<()> {
+    let want = listed(manifest, rel)?;
+    let path = root.join(rel);
+    let (h, n) = crate::fsutil::hash_file(&path).map_err(|e| Error::io(&path, e))?;
+    if n != want.bytes || h != want.blake3 {
+        return Err(Error::Corrupt {
+            file: rel.into(),
+            what: format!(
+                "contents changed since the store was written ({n} bytes, blake3 {}…; the manifest says {} bytes, {}…); the store is damaged — re-ingest it, or run `ptpdata validate` for the whole picture",
+                &h[..12],
+                want.bytes,
+                want.blake3.get(..12).unwrap_or(&want.blake3)
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// [`check_file`] for bytes already read.
+fn check_bytes(manifest: &Manifest, rel: &str, bytes: &[u8]) -> Result<()> {
+    let want = listed(manifest, rel)?;
+    let h = blake3::hash(bytes).to_hex().to_string();
+    if bytes.len() as u64 != want.bytes || h != want.blake3 {
+        return Err(Error::Corrupt {
+            file: rel.into(),
+            what: format!(
+                "contents changed since the store was written ({} bytes, blake3 {}…; the manifest says {} bytes, {}…)",
+                bytes.len(),
+                &h[..12],
+                want.bytes,
+                want.blake3.get(..12).unwrap_or(&want.blake3)
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// The episode table must be an index the readers can trust: episode `i` in row `i`, row ranges
+/// contiguous from 0 with `to - from == length`, parts and row groups non-decreasing, and totals
+/// equal to the manifest's.
+fn check_index(manifest: &Manifest, episodes: &[EpisodeRecord]) -> Result<()> {
+    let bad = |what: String| Error::Corrupt {
+        file: EPISODES_FILE.into(),
+        what,
+    };
+    let mut row = 0u64;
+    let mut last = (0u32, 0u32);
+    for (i, e) in episodes.iter().enumerate() {
+        if e.episode_index != i as u64 {
+            return Err(bad(format!(
+                "row {i} holds episode_index {}, expected {i}",
+                e.episode_index
+            )));
+        }
+        if e.from_row != row || e.to_row.checked_sub(e.from_row) != Some(e.length) {
+            return Err(bad(format!(
+                "episode {i}: rows [{}, {}) with length {}, expected [{row}, {})",
+                e.from_row,
+                e.to_row,
+                e.length,
+                row.saturating_add(e.length)
+            )));
+        }
+        if (e.part, e.row_group) < last {
+            return Err(bad(format!(
+                "episode {i}: part {} row group {} comes before the previous episode's ({}, {})",
+                e.part, e.row_group, last.0, last.1
+            )));
+        }
+        last = (e.part, e.row_group);
+        row = e.to_row;
+    }
+    if episodes.len() as u64 != manifest.num_episodes || row != manifest.num_frames {
+        return Err(bad(format!(
+            "{} episodes / {row} frames, but the manifest says {} / {}",
+            episodes.len(),
+            manifest.num_episodes,
+            manifest.num_frames
+        )));
+    }
+    Ok(())
 }
 
 fn arrow_select_concat(

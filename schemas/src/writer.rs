@@ -26,7 +26,9 @@ use parquet::schema::types::ColumnPath;
 
 use crate::episodes::{write_episodes, EpisodeRecord};
 use crate::feature::Feature;
-use crate::fsutil::{fsync_dir, swap_into_place, write_synced, TempDir};
+use crate::fsutil::{
+    fsync_dir, rename_noreplace, resolve_target, swap_into_place, write_synced, PathLock, TempDir,
+};
 use crate::manifest::*;
 use crate::reader::Store;
 use crate::stats::StatsBuilder;
@@ -64,7 +66,13 @@ pub struct WriterOptions {
     pub part_bytes: usize,
     /// zstd level of all Parquet files.
     pub zstd_level: i32,
+    /// How long to wait for another writer of the same target to finish before giving up with
+    /// [`Error::Busy`].
+    pub lock_wait: std::time::Duration,
 }
+
+/// Default of [`WriterOptions::lock_wait`]: long enough for a concurrent append to finish.
+pub const DEFAULT_LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(600);
 
 impl Default for WriterOptions {
     fn default() -> Self {
@@ -72,6 +80,7 @@ impl Default for WriterOptions {
             row_group_bytes: DEFAULT_ROW_GROUP_BYTES,
             part_bytes: DEFAULT_PART_BYTES,
             zstd_level: DEFAULT_ZSTD_LEVEL,
+            lock_wait: DEFAULT_LOCK_WAIT,
         }
     }
 }
@@ -148,7 +157,48 @@ struct Base {
     stats: StatsBuilder,
 }
 
+/// What was at the target when a write started; compared again at commit (compare-and-swap).
+#[derive(Clone, Debug, PartialEq, Eq)]
+enum TargetState {
+    Absent,
+    EmptyDir,
+    /// A store, by the blake3 of its manifest's bytes.
+    Store(String),
+    /// Anything else (a non-empty directory without a manifest, a file).
+    Other,
+}
+
+impl TargetState {
+    fn observe(target: &Path) -> TargetState {
+        match fs::symlink_metadata(target) {
+            Err(_) => TargetState::Absent,
+            Ok(m) if !m.is_dir() => TargetState::Other,
+            Ok(_) => match fs::read(target.join(MANIFEST_FILE)) {
+                Ok(b) => TargetState::Store(blake3::hash(&b).to_hex().to_string()),
+                Err(_) => match fs::read_dir(target).map(|mut d| d.next().is_none()) {
+                    Ok(true) => TargetState::EmptyDir,
+                    _ => TargetState::Other,
+                },
+            },
+        }
+    }
+
+    fn describe(&self) -> &'static str {
+        match self {
+            TargetState::Absent => "nothing",
+            TargetState::EmptyDir => "an empty directory",
+            TargetState::Store(_) => "a store",
+            TargetState::Other => "a directory that is not a store",
+        }
+    }
+}
+
 /// Builds a new store version in a temporary directory and commits it atomically.
+///
+/// Holds the target's exclusive [`PathLock`] from [`StoreWriter::create`] to the end of
+/// [`StoreWriter::commit`], so two writers of one store run one after the other (the second one
+/// appends to the first one's version); the commit also checks that the target is still what the
+/// writer read, so a writer that does not lock (or a directory made by hand) is never overwritten.
 pub struct StoreWriter {
     target: PathBuf,
     tmp: TempDir,
@@ -156,26 +206,39 @@ pub struct StoreWriter {
     features: Vec<Feature>,
     options: WriterOptions,
     base: Option<Base>,
+    seen: TargetState,
+    _lock: PathLock,
 }
 
 impl StoreWriter {
-    /// Prepares a write of `features` to `target`.
+    /// Prepares a write of `features` to `target` (a symlink is followed: the store it points to
+    /// is written, the link stays).
     pub fn create(
         target: &Path,
         features: Vec<Feature>,
         mode: WriteMode,
         options: WriterOptions,
     ) -> Result<Self> {
-        let exists = target.exists();
+        let target = &resolve_target(target).map_err(|e| Error::io(target, e))?;
+        let lock = match PathLock::exclusive(target, options.lock_wait)
+            .map_err(|e| Error::io(&PathLock::lock_path(target), e))?
+        {
+            Ok(l) => l,
+            Err(busy) => {
+                return Err(Error::Busy {
+                    path: target.to_path_buf(),
+                    lock: busy.lock,
+                    holder: busy.holder,
+                    waited_s: busy.waited.as_secs_f64(),
+                })
+            }
+        };
+        let seen = TargetState::observe(target);
+        let exists = seen != TargetState::Absent;
         if exists && mode == WriteMode::CreateNew {
             return Err(Error::Exists(target.to_path_buf()));
         }
-        if exists
-            && !target.join(MANIFEST_FILE).exists()
-            && fs::read_dir(target)
-                .map(|mut d| d.next().is_some())
-                .unwrap_or(true)
-        {
+        if seen == TargetState::Other {
             return Err(Error::NotAStore {
                 path: target.to_path_buf(),
                 why: "it exists, is not empty, and has no manifest.json; refusing to replace it"
@@ -188,7 +251,7 @@ impl StoreWriter {
             carry_caches(target, tmp.path())?;
         }
         let mut base = None;
-        if mode == WriteMode::Append && exists {
+        if mode == WriteMode::Append && matches!(seen, TargetState::Store(_)) {
             let old = Store::open(target)?;
             if old.manifest().features != features {
                 return Err(Error::FeatureMismatch {
@@ -223,7 +286,15 @@ impl StoreWriter {
             features,
             options,
             base,
+            seen,
+            _lock: lock,
         })
+    }
+
+    /// The dataset name of the store being appended to, if any: an append keeps it unless a new
+    /// name is asked for.
+    pub fn base_dataset_name(&self) -> Option<&str> {
+        self.base.as_ref().map(|b| b.manifest.dataset_name.as_str())
     }
 
     /// The features being written.
@@ -347,9 +418,40 @@ impl StoreWriter {
             .map_err(|e| Error::io(&mpath, e))?;
         fsync_dir(&root).map_err(|e| Error::io(&root, e))?;
         let _ = self.mode;
+        // Compare-and-swap: the lock keeps other ptpdata writers out, but not a writer that does
+        // not lock or a directory made by hand; replace only what was read at the start.
+        let now = TargetState::observe(&self.target);
+        if now != self.seen {
+            return Err(Error::Changed {
+                path: self.target.clone(),
+                what: if matches!(
+                    (&now, &self.seen),
+                    (TargetState::Store(_), TargetState::Store(_))
+                ) {
+                    "another version of the store was committed".into()
+                } else {
+                    format!(
+                        "{} appeared where {} was",
+                        now.describe(),
+                        self.seen.describe()
+                    )
+                },
+            });
+        }
         let tmp = self.tmp.keep();
-        if let Err(e) = swap_into_place(&tmp, &self.target) {
+        let moved = if self.seen == TargetState::Absent {
+            rename_noreplace(&tmp, &self.target)
+        } else {
+            swap_into_place(&tmp, &self.target)
+        };
+        if let Err(e) = moved {
             let _ = fs::remove_dir_all(&tmp);
+            if e.kind() == std::io::ErrorKind::AlreadyExists {
+                return Err(Error::Changed {
+                    path: self.target.clone(),
+                    what: "something appeared at the target".into(),
+                });
+            }
             return Err(Error::io(&self.target, e));
         }
         Ok(manifest)

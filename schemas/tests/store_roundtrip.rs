@@ -164,10 +164,14 @@ fn dropped_writer_leaves_nothing_and_refuses_existing() {
         // dropped without commit
     }
     assert!(!root.exists());
+    let left: Vec<String> = std::fs::read_dir(d.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     assert_eq!(
-        std::fs::read_dir(d.path()).unwrap().count(),
-        0,
-        "no temporary directory left"
+        left,
+        vec![".s.lock".to_string()],
+        "no temporary directory left (only the writers' lock file)"
     );
     write(
         &root,
@@ -212,4 +216,219 @@ fn mismatched_episode_data_is_an_error_not_a_panic() {
     let mut bad = episode(0, 3);
     bad.columns[0] = Values::Float64(vec![0.0; 6]);
     assert!(pw.write_episode(EpisodeInfo::default(), bad).is_err());
+}
+
+fn no_wait() -> WriterOptions {
+    WriterOptions {
+        lock_wait: std::time::Duration::ZERO,
+        ..WriterOptions::default()
+    }
+}
+
+fn commit_one(w: StoreWriter, len: usize) -> Result<Manifest> {
+    let first = w.first_episode_index();
+    let mut pw = w.part_writer(w.first_part_index()).unwrap();
+    let mut stats = StatsBuilder::new(w.features());
+    let data = episode(first, len);
+    stats.add_episode(first, &data);
+    pw.write_episode(
+        EpisodeInfo {
+            episode_index: first,
+            source_name: format!("ep{first}"),
+            splits: vec![],
+            metadata: "{}".into(),
+        },
+        data,
+    )
+    .unwrap();
+    let out = pw.finish(stats).unwrap();
+    w.commit(vec![out], DatasetMeta::default())
+}
+
+#[test]
+fn writers_of_one_store_exclude_each_other() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("s");
+    let w1 = StoreWriter::create(&root, features(), WriteMode::CreateNew, no_wait()).unwrap();
+    // a second writer of the same target, fresh or appending, cannot start while w1 runs
+    for mode in [
+        WriteMode::CreateNew,
+        WriteMode::Append,
+        WriteMode::Overwrite,
+    ] {
+        match StoreWriter::create(&root, features(), mode, no_wait()) {
+            Err(Error::Busy { holder, lock, .. }) => {
+                assert_eq!(holder, Some(std::process::id()));
+                assert!(lock.ends_with(".s.lock"), "{}", lock.display());
+            }
+            other => panic!("{mode:?}: expected Busy, got {:?}", other.map(|_| ())),
+        }
+    }
+    commit_one(w1, 3).unwrap();
+    // after it, a fresh write is refused and an append builds on its version
+    assert!(matches!(
+        StoreWriter::create(&root, features(), WriteMode::CreateNew, no_wait()),
+        Err(Error::Exists(_))
+    ));
+    let w = StoreWriter::create(&root, features(), WriteMode::Append, no_wait()).unwrap();
+    assert_eq!(commit_one(w, 2).unwrap().version, 2);
+    // a waiting writer proceeds once the holder is done
+    let w1 = StoreWriter::create(&root, features(), WriteMode::Append, no_wait()).unwrap();
+    let r2 = root.clone();
+    let waiter = std::thread::spawn(move || {
+        let w = StoreWriter::create(
+            &r2,
+            features(),
+            WriteMode::Append,
+            WriterOptions {
+                lock_wait: std::time::Duration::from_secs(30),
+                ..WriterOptions::default()
+            },
+        )
+        .unwrap();
+        commit_one(w, 4).unwrap().version
+    });
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    assert_eq!(commit_one(w1, 5).unwrap().version, 3);
+    assert_eq!(waiter.join().unwrap(), 4);
+    let s = Store::open(&root).unwrap();
+    let lens: Vec<u64> = s.episodes().iter().map(|e| e.length).collect();
+    assert_eq!(lens, vec![3, 2, 5, 4], "no append was lost");
+}
+
+#[test]
+fn commit_never_replaces_what_it_did_not_read() {
+    let d = tempfile::tempdir().unwrap();
+    // a directory made at the target while a fresh write runs (empty, or with a file) survives
+    for with_file in [false, true] {
+        let root = d.path().join(format!("new-{with_file}"));
+        let w = StoreWriter::create(&root, features(), WriteMode::CreateNew, no_wait()).unwrap();
+        std::fs::create_dir(&root).unwrap();
+        if with_file {
+            std::fs::write(root.join("notes.txt"), b"mine").unwrap();
+        }
+        match commit_one(w, 3) {
+            Err(Error::Changed { what, .. }) => assert!(what.contains("appeared"), "{what}"),
+            other => panic!("expected Changed, got {:?}", other.map(|_| ())),
+        }
+        assert!(!root.join("manifest.json").exists());
+        if with_file {
+            assert_eq!(std::fs::read(root.join("notes.txt")).unwrap(), b"mine");
+        }
+    }
+    // a store rewritten by a writer that did not lock is not overwritten by an append
+    let root = d.path().join("s");
+    write(
+        &root,
+        &[2],
+        1,
+        WriteMode::CreateNew,
+        WriterOptions::default(),
+    );
+    let w = StoreWriter::create(&root, features(), WriteMode::Append, no_wait()).unwrap();
+    let mpath = root.join("manifest.json");
+    let mut m = std::fs::read(&mpath).unwrap();
+    m.push(b'\n');
+    std::fs::write(&mpath, &m).unwrap();
+    assert!(matches!(commit_one(w, 3), Err(Error::Changed { .. })));
+    assert_eq!(std::fs::read(&mpath).unwrap(), m, "the other version stays");
+    let left: Vec<String> = std::fs::read_dir(d.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".tmp-"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+#[test]
+fn appending_through_a_symlink_updates_the_store_and_keeps_the_link() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("real");
+    write(
+        &root,
+        &[2],
+        1,
+        WriteMode::CreateNew,
+        WriterOptions::default(),
+    );
+    let link = d.path().join("link");
+    std::os::unix::fs::symlink(&root, &link).unwrap();
+    let w = StoreWriter::create(&link, features(), WriteMode::Append, no_wait()).unwrap();
+    assert_eq!(commit_one(w, 3).unwrap().version, 2);
+    assert!(std::fs::symlink_metadata(&link)
+        .unwrap()
+        .file_type()
+        .is_symlink());
+    assert_eq!(Store::open(&root).unwrap().manifest().version, 2);
+    assert_eq!(Store::open(&link).unwrap().manifest().num_episodes, 2);
+}
+
+#[test]
+fn readers_refuse_damaged_files_and_inconsistent_indexes() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("s");
+    write(
+        &root,
+        &[3, 4, 2],
+        2,
+        WriteMode::CreateNew,
+        WriterOptions::default(),
+    );
+    let pristine = d.path().join("pristine");
+    copy_tree(&root, &pristine);
+    let reset = || {
+        let _ = std::fs::remove_dir_all(&root);
+        copy_tree(&pristine, &root);
+    };
+    let flip = |rel: &str| {
+        let p = root.join(rel);
+        let mut b = std::fs::read(&p).unwrap();
+        let mid = b.len() / 2;
+        b[mid] ^= 0x01;
+        std::fs::write(&p, b).unwrap();
+    };
+    // a bit flip in a frame part: reads of its episodes fail, naming the file; other parts read
+    flip("frames/part-00001.parquet");
+    let s = Store::open(&root).unwrap();
+    assert!(s.read_episode(0).is_ok());
+    match s.read_episode(2) {
+        Err(Error::Corrupt { file, what }) => {
+            assert_eq!(file, "frames/part-00001.parquet");
+            assert!(what.contains("blake3"), "{what}");
+        }
+        other => panic!("expected Corrupt, got {:?}", other.map(|b| b.num_rows())),
+    }
+    assert!(s.for_each_column_values(&[0], |_, _| {}).is_err());
+    reset();
+    // stats.json edited
+    let sp = root.join("stats.json");
+    let t = std::fs::read_to_string(&sp)
+        .unwrap()
+        .replacen("\"count\": 9", "\"count\": 8", 1);
+    std::fs::write(&sp, t).unwrap();
+    assert!(matches!(
+        Store::open(&root).unwrap().stats(),
+        Err(Error::Corrupt { file, .. }) if file == "stats.json"
+    ));
+    reset();
+    // episodes.parquet damaged
+    flip("episodes.parquet");
+    assert!(matches!(
+        Store::open(&root),
+        Err(Error::Corrupt { file, .. }) if file == "episodes.parquet"
+    ));
+    reset();
+}
+
+fn copy_tree(src: &std::path::Path, dst: &std::path::Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let e = e.unwrap();
+        let to = dst.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_tree(&e.path(), &to);
+        } else {
+            std::fs::copy(e.path(), to).unwrap();
+        }
+    }
 }

@@ -224,7 +224,28 @@ fn kill_9_mid_build_resumes_and_completes() {
     let l = cache_json(&["list".as_ref(), store.as_os_str()]);
     let l = l.as_array().unwrap();
     assert_eq!(l.len(), 1);
-    assert_eq!(l[0]["status"], "building");
+    assert_eq!(l[0]["status"], "interrupted", "no process holds its lock");
+    // damage the staged shards: one bit flip, one truncation; the resume must rebuild both
+    let staging = std::fs::read_dir(&cache)
+        .unwrap()
+        .flatten()
+        .find(|e| e.file_name().to_string_lossy().starts_with(".building-"))
+        .unwrap()
+        .path();
+    let mut shards: Vec<PathBuf> = std::fs::read_dir(staging.join("shards"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "parquet"))
+        .collect();
+    shards.sort();
+    let mut b = std::fs::read(&shards[0]).unwrap();
+    let mid = b.len() / 2;
+    b[mid] ^= 0x10;
+    std::fs::write(&shards[0], &b).unwrap();
+    let flipped = b;
+    let b = std::fs::read(&shards[1]).unwrap();
+    std::fs::write(&shards[1], &b[..b.len() / 2]).unwrap();
     let o = ptpdata(&[
         "cache".as_ref(),
         "verify".as_ref(),
@@ -236,7 +257,13 @@ fn kill_9_mid_build_resumes_and_completes() {
     let r = cache_json(&["--encoder".as_ref(), ckpt.as_os_str(), store.as_os_str()]);
     assert_eq!(r["outcome"], "built");
     let resumed = r["resumed_frames"].as_u64().unwrap();
-    assert!(resumed > 0, "{r}");
+    let entry = PathBuf::from(r["dir"].as_str().unwrap());
+    let rebuilt = std::fs::read(entry.join("shards").join(shards[0].file_name().unwrap())).unwrap();
+    assert_ne!(
+        rebuilt, flipped,
+        "the damaged staged shard was encoded again"
+    );
+    assert!(r["encoded_frames"].as_u64().unwrap() > 0, "{r}");
     assert_eq!(
         resumed + r["encoded_frames"].as_u64().unwrap(),
         manifest(&store)["num_frames"].as_u64().unwrap()
@@ -320,6 +347,42 @@ fn bad_encoders_fail_with_exit_2_and_write_nothing() {
 }
 
 #[test]
+fn a_failed_build_leaves_no_staging_lock_or_listing() {
+    let d = tmp();
+    let (_, store) = demo_store(d.path(), 3);
+    // the last part is damaged: the probe (episode 0) passes, the build fails on reaching it
+    let part = store.join("frames/part-00002.parquet");
+    let mut b = std::fs::read(&part).unwrap();
+    let mid = b.len() / 2;
+    b[mid] ^= 0x01;
+    std::fs::write(&part, b).unwrap();
+    let o = ptpdata(&[
+        "cache".as_ref(),
+        "-q".as_ref(),
+        "--encoder".as_ref(),
+        "identity".as_ref(),
+        store.as_os_str(),
+        "--lowdim-keys".as_ref(),
+        "obs.robot0_eef_pos".as_ref(),
+    ]);
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(
+        o.stderr.contains("frames/part-00002.parquet"),
+        "{}",
+        o.stderr
+    );
+    let left: Vec<String> = std::fs::read_dir(store.join("cache"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
+    let l = cache_json(&["list".as_ref(), store.as_os_str()]);
+    assert_eq!(l.as_array().unwrap().len(), 0, "{l}");
+}
+
+#[test]
 fn sample_reads_the_cache() {
     let d = tmp();
     let (_, store) = demo_store(d.path(), 3);
@@ -385,4 +448,27 @@ fn sample_reads_the_cache() {
             .collect();
         assert_eq!(got, cat);
     }
+    // a damaged embeddings.bin is refused, not served
+    let raw = store.join("cache").join(key).join("embeddings.bin");
+    let mut b = std::fs::read(&raw).unwrap();
+    b[12] ^= 0x40;
+    std::fs::write(&raw, b).unwrap();
+    let o = ptpdata(&[
+        "sample".as_ref(),
+        store.as_os_str(),
+        "--cache".as_ref(),
+        key[..6].as_ref(),
+        "--n-obs".as_ref(),
+        "4".as_ref(),
+        "--horizon".as_ref(),
+        "8".as_ref(),
+        "--show".as_ref(),
+        "1".as_ref(),
+    ]);
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(
+        o.stderr.contains("embeddings.bin") && o.stderr.contains("blake3"),
+        "{}",
+        o.stderr
+    );
 }

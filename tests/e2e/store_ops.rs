@@ -260,3 +260,205 @@ fn kill_9_mid_ingest_leaves_no_store_and_a_rerun_completes() {
         "the ingest finished before it could be killed; make the input larger"
     );
 }
+
+/// `ptpdata demo --no-train` in `dir`: a generated robomimic file of `episodes` demos.
+fn demo_file(dir: &std::path::Path, episodes: usize) -> std::path::PathBuf {
+    let demo = dir.join("demo");
+    ptpdata(&[
+        "demo".as_ref(),
+        "--out".as_ref(),
+        demo.as_os_str(),
+        "--episodes".as_ref(),
+        episodes.to_string().as_ref(),
+        "--json".as_ref(),
+        "--no-train".as_ref(),
+    ])
+    .ok();
+    demo.join("demo.hdf5")
+}
+
+fn spawn_ingest(
+    src: &std::path::Path,
+    out: &std::path::Path,
+    extra: &[&str],
+) -> std::process::Child {
+    std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
+        .arg("ingest")
+        .arg(src)
+        .arg("--out")
+        .arg(out)
+        .args(["-q", "--json", "--threads", "1"])
+        .args(extra)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+#[test]
+fn concurrent_writers_of_one_store_lose_nothing() {
+    let d = tmp();
+    let src = demo_file(d.path(), 40);
+    let store = d.path().join("s");
+    ingest(&src, &store, &["--name", "mine"]).ok();
+    // four appends started together: all land, one version each, no episode lost
+    let kids: Vec<_> = (0..4)
+        .map(|_| spawn_ingest(&src, &store, &["--append"]))
+        .collect();
+    let mut versions = Vec::new();
+    for k in kids {
+        let o = k.wait_with_output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        versions.push(j["version"].as_u64().unwrap());
+    }
+    versions.sort();
+    assert_eq!(versions, vec![2, 3, 4, 5]);
+    let m = manifest(&store);
+    assert_eq!(m["num_episodes"], 200);
+    assert_eq!(m["version"], 5);
+    assert_eq!(
+        m["dataset_name"], "mine",
+        "an append keeps the store's name"
+    );
+    ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
+
+    // two fresh ingests to one new path: one wins, the other says it exists
+    let fresh = d.path().join("fresh");
+    let kids: Vec<_> = (0..2).map(|_| spawn_ingest(&src, &fresh, &[])).collect();
+    let outs: Vec<_> = kids
+        .into_iter()
+        .map(|k| k.wait_with_output().unwrap())
+        .collect();
+    let ok = outs.iter().filter(|o| o.status.success()).count();
+    assert_eq!(ok, 1, "exactly one fresh ingest may win");
+    let lost = outs.iter().find(|o| !o.status.success()).unwrap();
+    assert_eq!(lost.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&lost.stderr).contains("already exists"),
+        "{}",
+        String::from_utf8_lossy(&lost.stderr)
+    );
+    assert_eq!(manifest(&fresh)["version"], 1);
+
+    // a writer that cannot get the lock in time gives up with a clear message
+    let lock = std::fs::File::create(d.path().join(".s.lock")).unwrap();
+    use std::os::fd::AsRawFd;
+    // SAFETY: flock on a descriptor this test owns.
+    assert_eq!(unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX) }, 0);
+    let before = manifest(&store);
+    let o = ingest(&src, &store, &["--append", "--lock-wait", "0.3"]);
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("being written by another process") && o.stderr.contains(".s.lock"),
+        "{}",
+        o.stderr
+    );
+    assert_eq!(manifest(&store), before);
+    drop(lock);
+    assert!(temp_leftovers(d.path()).is_empty());
+}
+
+#[test]
+fn append_through_a_symlink_keeps_the_link() {
+    let d = tmp();
+    let lift = testdata("robosuite/lift-1.4.1.hdf5");
+    let real = d.path().join("real");
+    ingest(&lift, &real, &[]).ok();
+    let link = d.path().join("link");
+    std::os::unix::fs::symlink(&real, &link).unwrap();
+    ingest(&lift, &link, &["--append"]).ok();
+    assert!(std::fs::symlink_metadata(&link)
+        .unwrap()
+        .file_type()
+        .is_symlink());
+    assert_eq!(manifest(&real)["version"], 2);
+    assert_eq!(manifest(&link)["num_episodes"], 6);
+}
+
+/// Flips one bit in the middle of `p`.
+fn flip(p: &std::path::Path) {
+    let mut b = std::fs::read(p).unwrap();
+    let mid = b.len() / 2;
+    b[mid] ^= 0x01;
+    std::fs::write(p, b).unwrap();
+}
+
+#[test]
+fn readers_refuse_corrupt_stores_instead_of_serving_them() {
+    let d = tmp();
+    let lift = testdata("robosuite/lift-1.4.1.hdf5");
+    let store = d.path().join("s");
+    ingest(&lift, &store, &[]).ok();
+    let pristine = d.path().join("pristine");
+    ingest(&lift, &pristine, &[]).ok();
+    let reset = || {
+        std::fs::remove_dir_all(&store).unwrap();
+        ingest(&lift, &store, &[]).ok();
+    };
+    let s = store.as_os_str();
+    // a bit flip in the frame part: sample and export fail, naming the file
+    flip(&store.join("frames/part-00000.parquet"));
+    let o = ptpdata(&["sample".as_ref(), s, "--show".as_ref(), "1".as_ref()]);
+    assert_eq!(o.code, 2, "{}", o.stdout);
+    assert!(
+        o.stderr.contains("frames/part-00000.parquet"),
+        "{}",
+        o.stderr
+    );
+    let out = d.path().join("x.hdf5");
+    let o = ptpdata(&[
+        "export".as_ref(),
+        s,
+        "--to".as_ref(),
+        "robomimic".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("frames/part-00000.parquet"),
+        "{}",
+        o.stderr
+    );
+    assert!(!out.exists());
+    reset();
+    // an edited stats.json is not printed
+    let sp = store.join("stats.json");
+    let t = std::fs::read_to_string(&sp)
+        .unwrap()
+        .replacen("\"count\": ", "\"count\": 1", 1);
+    std::fs::write(&sp, t).unwrap();
+    let o = ptpdata(&["stats".as_ref(), s]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("stats.json"), "{}", o.stderr);
+    reset();
+    // swapped rows in episodes.parquet (rewritten by pyarrow, a valid Parquet file)
+    let o = py(
+        "swap_episode_rows.py",
+        &[store.join("episodes.parquet").as_os_str()],
+    );
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    let o = ptpdata(&[
+        "export".as_ref(),
+        s,
+        "--to".as_ref(),
+        "robomimic".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("episodes.parquet"), "{}", o.stderr);
+    assert!(!out.exists());
+    let o = ptpdata(&["validate".as_ref(), s]);
+    assert_eq!(o.code, 1, "{}", o.stderr);
+    reset();
+    // a corrupt manifest is a finding of validate (exit 1), an error for the others (exit 2)
+    std::fs::write(store.join("manifest.json"), b"{\"format\": ").unwrap();
+    let o = ptpdata(&["validate".as_ref(), s]);
+    assert_eq!(o.code, 1, "{}", o.stderr);
+    assert!(o.stderr.contains("manifest.json"), "{}", o.stderr);
+    let o = ptpdata(&["info".as_ref(), s]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("manifest.json"), "{}", o.stderr);
+    // the untouched copy still reads
+    ptpdata(&["validate".as_ref(), pristine.as_os_str()]).ok();
+}

@@ -65,7 +65,12 @@ pub struct Args {
     /// Add the episodes to an existing store with the same features (new store version).
     #[arg(long)]
     pub append: bool,
-    /// Dataset name recorded in the manifest (default: the input file's stem).
+    /// Seconds to wait for another writer of the same store (a concurrent ingest or append, or a
+    /// cache build on it) before giving up; writers of one store run one after the other.
+    #[arg(long, default_value_t = 600.0, value_name = "SECONDS")]
+    pub lock_wait: f64,
+    /// Dataset name recorded in the manifest (default: the input file's stem; an append keeps
+    /// the store's name).
     #[arg(long)]
     pub name: Option<String>,
     /// Worker threads (default: all cores).
@@ -132,6 +137,7 @@ impl Args {
             writer: WriterOptions {
                 part_bytes: self.part_mib.max(1) << 20,
                 zstd_level: self.zstd_level,
+                lock_wait: std::time::Duration::from_secs_f64(self.lock_wait.clamp(0.0, 1e9)),
                 ..WriterOptions::default()
             },
             threads: self

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use ptpdata_schemas::Store;
+use ptpdata_schemas::{Problem, Store, ValidationReport};
 
 use crate::util::print_json;
 
@@ -19,10 +19,24 @@ pub struct Args {
 
 impl Args {
     pub fn run(&self) -> anyhow::Result<i32> {
-        let store = Store::open(&self.store)
-            .with_context(|| format!("cannot open store {}", self.store.display()))?;
         let t0 = std::time::Instant::now();
-        let report = ptpdata_schemas::validate(&store);
+        // A store whose manifest or episode table cannot even be read is a finding of the check
+        // (exit 1), not an error of the command; a path that is not a store is an error (exit 2).
+        let report = match Store::open_unverified(&self.store) {
+            Ok(store) => ptpdata_schemas::validate(&store),
+            Err(ptpdata_schemas::Error::Corrupt { file, what }) => ValidationReport {
+                problems: vec![Problem {
+                    file,
+                    location: None,
+                    message: what,
+                }],
+                ..ValidationReport::default()
+            },
+            Err(e) => {
+                return Err(anyhow::Error::new(e))
+                    .with_context(|| format!("cannot open store {}", self.store.display()))
+            }
+        };
         if self.json {
             print_json(&report)?;
         } else {
