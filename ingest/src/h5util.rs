@@ -324,23 +324,45 @@ fn scatter_chunk(out: &mut [u8], shape: &[usize], chunk: &[usize], offset: &[u64
     }
 }
 
-/// Reads a string or numeric attribute as JSON (strings that hold JSON are parsed).
-pub fn attr_json(attr: &Attribute) -> hdf5::Result<serde_json::Value> {
+/// Text from bytes a file calls a string: valid UTF-8 as is; otherwise losslessly escaped —
+/// each byte that is not part of valid UTF-8 as `\xNN` and every backslash doubled — with
+/// `escaped` set, so that nothing ingest writes (JSON in the manifest, Parquet utf8 columns) is
+/// unreadable and the caller can say so. (hdf5-metno's string types assume valid UTF-8.)
+pub fn text(bytes: &[u8], escaped: &mut bool) -> String {
+    if let Ok(s) = std::str::from_utf8(bytes) {
+        return s.to_string();
+    }
+    *escaped = true;
+    let mut out = String::with_capacity(bytes.len() + 8);
+    for chunk in bytes.utf8_chunks() {
+        out.push_str(&chunk.valid().replace('\\', "\\\\"));
+        for b in chunk.invalid() {
+            out.push_str(&format!("\\x{b:02x}"));
+        }
+    }
+    out
+}
+
+/// Reads a string or numeric attribute as JSON (strings that hold JSON are parsed). Sets
+/// `escaped` when its text was not valid UTF-8 (see [`text`]).
+pub fn attr_json(attr: &Attribute, escaped: &mut bool) -> hdf5::Result<serde_json::Value> {
     let td = attr.dtype()?.to_descriptor()?;
     let scalar = attr.is_scalar();
     let s = match &td {
         TypeDescriptor::VarLenUnicode => Some(if scalar {
-            attr.read_scalar::<VarLenUnicode>()?.to_string()
+            text(attr.read_scalar::<VarLenUnicode>()?.as_bytes(), escaped)
         } else {
-            join(attr.read_raw::<VarLenUnicode>()?)
+            let v = attr.read_raw::<VarLenUnicode>()?;
+            join(v.iter().map(|x| text(x.as_bytes(), escaped)))
         }),
         TypeDescriptor::VarLenAscii => Some(if scalar {
-            attr.read_scalar::<VarLenAscii>()?.to_string()
+            text(attr.read_scalar::<VarLenAscii>()?.as_bytes(), escaped)
         } else {
-            join(attr.read_raw::<VarLenAscii>()?)
+            let v = attr.read_raw::<VarLenAscii>()?;
+            join(v.iter().map(|x| text(x.as_bytes(), escaped)))
         }),
         TypeDescriptor::FixedAscii(n) | TypeDescriptor::FixedUnicode(n) => {
-            Some(read_fixed_strings(attr.id(), *n, attr.size(), true)?.join("\n"))
+            Some(read_fixed_strings(attr.id(), *n, attr.size(), true, escaped)?.join("\n"))
         }
         _ => None,
     };
@@ -390,38 +412,45 @@ fn json_num(x: f64) -> serde_json::Value {
     serde_json::Number::from_f64(x).map_or(serde_json::Value::Null, serde_json::Value::Number)
 }
 
-fn join<T: std::fmt::Display>(v: Vec<T>) -> String {
-    v.iter()
-        .map(|s| s.to_string())
-        .collect::<Vec<_>>()
-        .join("\n")
+fn join(v: impl Iterator<Item = String>) -> String {
+    v.collect::<Vec<_>>().join("\n")
 }
 
-/// All attributes of an object as a JSON object.
-pub fn attrs_json(loc: &Location) -> hdf5::Result<serde_json::Map<String, serde_json::Value>> {
+/// All attributes of an object as a JSON object, and the names of those whose text had to be
+/// escaped (not valid UTF-8; see [`text`]).
+pub fn attrs_json(
+    loc: &Location,
+) -> hdf5::Result<(serde_json::Map<String, serde_json::Value>, Vec<String>)> {
     let mut m = serde_json::Map::new();
+    let mut escaped_names = Vec::new();
     for name in loc.attr_names()? {
-        m.insert(name.clone(), attr_json(&loc.attr(&name)?)?);
+        let mut escaped = false;
+        m.insert(name.clone(), attr_json(&loc.attr(&name)?, &mut escaped)?);
+        if escaped {
+            escaped_names.push(name);
+        }
     }
-    Ok(m)
+    Ok((m, escaped_names))
 }
 
-/// Reads a 1-d dataset of strings (fixed or variable length, ASCII or UTF-8).
+/// Reads a 1-d dataset of strings (fixed or variable length, ASCII or UTF-8); bytes that are not
+/// valid UTF-8 are escaped (see [`text`]).
 pub fn read_strings(ds: &Dataset) -> hdf5::Result<Vec<String>> {
     let td = ds.dtype()?.to_descriptor()?;
+    let mut escaped = false;
     match td {
         TypeDescriptor::VarLenUnicode => Ok(ds
             .read_raw::<VarLenUnicode>()?
             .iter()
-            .map(|s| s.to_string())
+            .map(|s| text(s.as_bytes(), &mut escaped))
             .collect()),
         TypeDescriptor::VarLenAscii => Ok(ds
             .read_raw::<VarLenAscii>()?
             .iter()
-            .map(|s| s.to_string())
+            .map(|s| text(s.as_bytes(), &mut escaped))
             .collect()),
         TypeDescriptor::FixedAscii(n) | TypeDescriptor::FixedUnicode(n) => {
-            read_fixed_strings(ds.id(), n, ds.size(), false)
+            read_fixed_strings(ds.id(), n, ds.size(), false, &mut escaped)
         }
         other => Err(hdf5::Error::from(format!(
             "expected strings, found {other}"
@@ -436,6 +465,7 @@ fn read_fixed_strings(
     n: usize,
     count: usize,
     is_attr: bool,
+    escaped: &mut bool,
 ) -> hdf5::Result<Vec<String>> {
     use hdf5_sys::h5a::{H5Aget_type, H5Aread};
     use hdf5_sys::h5d::{H5Dget_type, H5Dread};
@@ -475,9 +505,11 @@ fn read_fixed_strings(
     Ok(buf
         .chunks(n.max(1))
         .map(|c| {
-            String::from_utf8_lossy(c)
-                .trim_end_matches(['\0', ' '])
-                .to_string()
+            let end = c
+                .iter()
+                .rposition(|&b| b != 0 && b != b' ')
+                .map_or(0, |i| i + 1);
+            text(&c[..end], escaped)
         })
         .collect())
 }

@@ -17,6 +17,8 @@
 
 #[cfg(all(feature = "lerobot", feature = "video", feature = "robomimic"))]
 pub mod export;
+#[cfg(all(feature = "mcap", feature = "lerobot", feature = "zarr"))]
+pub mod fuzz_entry;
 #[cfg(feature = "robomimic")]
 mod h5util;
 #[cfg(feature = "mcap")]
@@ -166,6 +168,14 @@ pub enum Error {
         #[source]
         source: video::VideoError,
     },
+    /// A file that cannot be read as what it claims to be (damaged, truncated, hostile sizes).
+    #[error("{}: {why}", file.display())]
+    Unreadable {
+        /// The file.
+        file: PathBuf,
+        /// What is wrong with it.
+        why: String,
+    },
     /// The store rejected the data.
     #[error(transparent)]
     Store(#[from] ptpdata_schemas::Error),
@@ -177,6 +187,16 @@ pub(crate) fn layout(file: &Path, object: impl Into<String>, expected: impl Into
         file: file.to_path_buf(),
         object: object.into(),
         expected: expected.into(),
+    }
+}
+
+#[cfg(feature = "mcap")]
+impl From<mcap_read::McapError> for Error {
+    fn from(e: mcap_read::McapError) -> Self {
+        Error::Unreadable {
+            file: e.file,
+            why: e.why,
+        }
     }
 }
 

@@ -23,10 +23,135 @@ pub struct McapError {
     pub why: String,
 }
 
-fn err(file: &Path, e: impl std::fmt::Display) -> McapError {
-    McapError {
-        file: file.to_path_buf(),
-        why: format!("not a readable MCAP file: {e}"),
+/// The most a chunk may declare as its uncompressed size: 250× the file (zstd and lz4 on robot
+/// data stay far below that), at least 16 MiB. A damaged or hostile size field is an error here
+/// instead of an allocation of whatever the field says.
+pub fn chunk_size_limit(file_len: usize) -> u64 {
+    (file_len as u64).saturating_mul(250).max(16 << 20)
+}
+
+/// Every record of an MCAP file in file order, each chunk replaced by the records inside it,
+/// with every length the file declares bounded before anything is allocated: a record can be no
+/// longer than the file, a chunk no larger than [`chunk_size_limit`] unpacked. The `mcap` crate's
+/// own `ChunkFlattener` sets no such limit, so a flipped size field became an allocation of
+/// exabytes (abort) or a capacity overflow (panic).
+pub struct FlatRecords<'a> {
+    file: &'a Path,
+    buf: &'a [u8],
+    reader: mcap::sans_io::LinearReader,
+    pending: std::collections::VecDeque<Record<'static>>,
+    limit: u64,
+    done: bool,
+    /// Chunks met so far.
+    pub chunks: u64,
+    /// Their compressions, in order of first appearance (empty string: none).
+    pub compressions: Vec<String>,
+}
+
+impl<'a> FlatRecords<'a> {
+    /// Reads `buf`, the bytes of `file` (named in errors).
+    pub fn new(file: &'a Path, buf: &'a [u8]) -> Self {
+        let opts = mcap::sans_io::LinearReaderOptions::default()
+            .with_emit_chunks(true)
+            .with_record_length_limit(buf.len());
+        FlatRecords {
+            file,
+            buf,
+            reader: mcap::sans_io::LinearReader::new_with_options(opts),
+            pending: Default::default(),
+            limit: chunk_size_limit(buf.len()),
+            done: false,
+            chunks: 0,
+            compressions: Vec::new(),
+        }
+    }
+
+    fn fail(&mut self, why: String) -> Option<Result<Record<'static>, McapError>> {
+        self.done = true;
+        self.pending.clear();
+        Some(Err(McapError {
+            file: self.file.to_path_buf(),
+            why,
+        }))
+    }
+}
+
+impl Iterator for FlatRecords<'_> {
+    type Item = Result<Record<'static>, McapError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        use mcap::sans_io::LinearReadEvent;
+        if let Some(r) = self.pending.pop_front() {
+            return Some(Ok(r));
+        }
+        if self.done {
+            return None;
+        }
+        loop {
+            let rec = match self.reader.next_event()? {
+                Err(e) => {
+                    let why = format!("not a readable MCAP file: {e}");
+                    return self.fail(why);
+                }
+                Ok(LinearReadEvent::ReadRequest(need)) => {
+                    let len = need.min(self.buf.len());
+                    self.reader.insert(len).copy_from_slice(&self.buf[..len]);
+                    self.reader.notify_read(len);
+                    self.buf = &self.buf[len..];
+                    continue;
+                }
+                Ok(LinearReadEvent::Record { data, opcode }) => {
+                    match mcap::parse_record(opcode, data) {
+                        Ok(r) => r.into_owned(),
+                        Err(e) => {
+                            let why = format!("not a readable MCAP file: {e}");
+                            return self.fail(why);
+                        }
+                    }
+                }
+            };
+            let Record::Chunk { header, data } = rec else {
+                return Some(Ok(rec));
+            };
+            self.chunks += 1;
+            if !self.compressions.contains(&header.compression) {
+                self.compressions.push(header.compression.clone());
+            }
+            if header.uncompressed_size > self.limit {
+                let why = format!(
+                    "a chunk declares {} bytes uncompressed, more than the {} this reader allows                      for a file of {} bytes (damaged size field?)",
+                    header.uncompressed_size,
+                    self.limit,
+                    self.file_len()
+                );
+                return self.fail(why);
+            }
+            let inner = match mcap::read::ChunkReader::new(header, &data) {
+                Ok(r) => r,
+                Err(e) => {
+                    let why = format!("not a readable MCAP file: {e}");
+                    return self.fail(why);
+                }
+            };
+            for r in inner {
+                match r {
+                    Ok(r) => self.pending.push_back(r.into_owned()),
+                    Err(e) => {
+                        let why = format!("not a readable MCAP file: {e}");
+                        return self.fail(why);
+                    }
+                }
+            }
+            if let Some(r) = self.pending.pop_front() {
+                return Some(Ok(r));
+            }
+        }
+    }
+}
+
+impl FlatRecords<'_> {
+    fn file_len(&self) -> usize {
+        std::fs::metadata(self.file).map_or(0, |m| m.len() as usize)
     }
 }
 
@@ -59,10 +184,9 @@ fn rec(kind: &str, mut fields: Vec<(&str, Value)>) -> Value {
 /// record `{"type", "fields": [[name, value], …]}` with fields sorted by name, integers as
 /// strings, byte fields as lists of strings, maps as objects.
 pub fn record_stream(file: &Path, buf: &[u8]) -> Result<Vec<Value>, McapError> {
-    let reader = mcap::read::ChunkFlattener::new(buf).map_err(|e| err(file, e))?;
     let mut out = Vec::new();
-    for r in reader {
-        let r = r.map_err(|e| err(file, e))?;
+    for r in FlatRecords::new(file, buf) {
+        let r = r?;
         let v = match r {
             Record::Header(h) => rec(
                 "Header",
@@ -289,22 +413,12 @@ pub fn info(file: &Path) -> Result<McapInfo, McapError> {
         Record::Metadata(_) => out.metadata += 1,
         _ => {}
     };
-    for r in mcap::read::LinearReader::new(&buf).map_err(|e| err(file, e))? {
-        match r.map_err(|e| err(file, e))? {
-            Record::Chunk { header, data } => {
-                out.chunks += 1;
-                if !out.compressions.contains(&header.compression) {
-                    out.compressions.push(header.compression.clone());
-                }
-                for inner in
-                    mcap::read::ChunkReader::new(header, &data).map_err(|e| err(file, e))?
-                {
-                    visit(inner.map_err(|e| err(file, e))?, &mut out);
-                }
-            }
-            other => visit(other, &mut out),
-        }
+    let mut records = FlatRecords::new(file, &buf);
+    for r in records.by_ref() {
+        visit(r?, &mut out);
     }
+    out.chunks = records.chunks;
+    out.compressions = records.compressions;
     for c in channels.values_mut() {
         c.rate_hz = c.log_time.and_then(|(a, b)| {
             (b > a && c.messages > 1).then(|| (c.messages - 1) as f64 / ((b - a) as f64 * 1e-9))
@@ -371,6 +485,27 @@ fn proto_value(v: &prost_reflect::Value) -> crate::ros2msg::RosValue {
     }
 }
 
+/// The message type `name` of a serialized FileDescriptorSet (an MCAP `protobuf` schema).
+pub fn protobuf_descriptor(
+    set: &[u8],
+    name: &str,
+) -> Result<prost_reflect::MessageDescriptor, String> {
+    let pool = prost_reflect::DescriptorPool::decode(set)
+        .map_err(|e| format!("schema {name}: not a FileDescriptorSet: {e}"))?;
+    pool.get_message_by_name(name)
+        .ok_or_else(|| format!("the FileDescriptorSet has no message {name}"))
+}
+
+/// Decodes one protobuf message of type `desc` into a [`RosValue`](crate::ros2msg::RosValue).
+pub fn decode_protobuf(
+    desc: &prost_reflect::MessageDescriptor,
+    data: &[u8],
+) -> Result<crate::ros2msg::RosValue, String> {
+    prost_reflect::DynamicMessage::decode(desc.clone(), data)
+        .map(|m| proto_message(&m))
+        .map_err(|e| format!("not a valid {} protobuf: {e}", desc.full_name()))
+}
+
 fn proto_message(m: &prost_reflect::DynamicMessage) -> crate::ros2msg::RosValue {
     use prost_reflect::ReflectMessage;
     crate::ros2msg::RosValue::Struct(
@@ -398,8 +533,8 @@ pub fn for_each_message(
         file: file.to_path_buf(),
         why,
     };
-    for r in mcap::read::ChunkFlattener::new(buf).map_err(|e| err(file, e))? {
-        match r.map_err(|e| err(file, e))? {
+    for r in FlatRecords::new(file, buf) {
+        match r? {
             Record::Schema { header, data } => {
                 schemas.insert(header.id, (header.name, header.encoding, data.into_owned()));
             }
@@ -422,19 +557,8 @@ pub fn for_each_message(
                     ))
                 })?;
                 if c.message_encoding == "protobuf" && enc == "protobuf" {
-                    let pool =
-                        prost_reflect::DescriptorPool::decode(text.as_slice()).map_err(|e| {
-                            bad(format!(
-                                "topic {}: schema {name}: not a FileDescriptorSet: {e}",
-                                c.topic
-                            ))
-                        })?;
-                    let desc = pool.get_message_by_name(name).ok_or_else(|| {
-                        bad(format!(
-                            "topic {}: the FileDescriptorSet has no message {name}",
-                            c.topic
-                        ))
-                    })?;
+                    let desc = protobuf_descriptor(text, name)
+                        .map_err(|e| bad(format!("topic {}: {e}", c.topic)))?;
                     channels.insert(c.id, Some((c.topic.clone(), Codec::Protobuf(desc))));
                     continue;
                 }
@@ -462,11 +586,7 @@ pub fn for_each_message(
                     Codec::Json => serde_json::from_slice::<Value>(&data)
                         .map(|j| crate::ros2msg::RosValue::from_json(&j))
                         .map_err(|e| format!("not JSON: {e}")),
-                    Codec::Protobuf(desc) => {
-                        prost_reflect::DynamicMessage::decode(desc.clone(), data.as_ref())
-                            .map(|m| proto_message(&m))
-                            .map_err(|e| format!("not a valid {} protobuf: {e}", desc.full_name()))
-                    }
+                    Codec::Protobuf(desc) => decode_protobuf(desc, &data),
                 }
                 .map_err(|e| {
                     bad(format!(

@@ -112,6 +112,26 @@ static BUILTIN_SOURCES: &[&dyn Source] = &[
 
 /// The source named `name`, or the first that can read `path` when `name` is `None`/`"auto"`.
 pub fn find_source(name: Option<&str>, path: &Path) -> Result<&'static dyn Source> {
+    // Say what is wrong with the input itself before asking every source whether it reads it.
+    match std::fs::metadata(path) {
+        Err(e) => {
+            return Err(crate::Error::Io {
+                path: path.to_path_buf(),
+                source: if e.kind() == std::io::ErrorKind::NotFound {
+                    std::io::Error::new(e.kind(), "the input does not exist")
+                } else {
+                    e
+                },
+            })
+        }
+        Ok(m) if m.is_file() && m.len() == 0 => {
+            return Err(crate::Error::Unreadable {
+                file: path.to_path_buf(),
+                why: "the input is an empty file (0 bytes)".into(),
+            })
+        }
+        Ok(_) => {}
+    }
     match name {
         Some(n) if n != "auto" => {
             iter_sources()

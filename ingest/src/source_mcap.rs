@@ -551,14 +551,13 @@ impl Mcap {
                 }
                 true
             })
-            .map_err(|e| layout(&e.file, "mcap", e.why))?;
+            .map_err(Error::from)?;
             if let Some(e) = failure {
                 return Err(e);
             }
             for (fi, fm) in mapping.features.iter().enumerate() {
                 if times[fi].is_empty() {
-                    let info =
-                        crate::mcap_read::info(file).map_err(|e| layout(&e.file, "mcap", e.why))?;
+                    let info = crate::mcap_read::info(file).map_err(Error::from)?;
                     return Err(layout(
                         file,
                         format!("topic {}", fm.topic),
@@ -914,7 +913,7 @@ impl OpenedSource for Mcap {
                 }
                 left > 0
             })
-            .map_err(|e| layout(&e.file, "mcap", e.why))?;
+            .map_err(Error::from)?;
             if let Some(e) = failure {
                 return Err(e);
             }

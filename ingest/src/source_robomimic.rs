@@ -131,6 +131,14 @@ impl Robomimic {
                 path: path.to_path_buf(),
             });
         }
+        if path.to_str().is_none() {
+            // hdf5-metno hands libhdf5 a UTF-8 path; a lossy copy names another file, which
+            // libhdf5 reported as damage.
+            return Err(layout(
+                "/",
+                "a path that is valid UTF-8 (libhdf5 is opened through a UTF-8 path); rename the file or a directory above it".into(),
+            ));
+        }
         hdf5::silence_errors(true);
         let file = File::open(path).map_err(|e| file_err("/", e))?;
         let root_members = file.member_names().map_err(|e| file_err("/", e))?;
@@ -153,6 +161,15 @@ impl Robomimic {
         if demos.is_empty() {
             return Err(layout("/data", "at least one demo_N group".into()));
         }
+        if let Some(w) = demos.windows(2).find(|w| w[0].0 == w[1].0) {
+            return Err(layout(
+                "/data",
+                format!(
+                    "one group per demo number, but {:?} and {:?} are both demo {} (the order of episodes would be ambiguous)",
+                    w[0].1, w[1].1, w[0].0
+                ),
+            ));
+        }
 
         // Masks / filter keys.
         let mut masks: BTreeMap<String, Vec<String>> = BTreeMap::new();
@@ -163,6 +180,20 @@ impl Robomimic {
                 let names = read_strings(&ds)
                     .map_err(|e| layout(&obj, format!("a list of demo names ({e})")))?;
                 masks.insert(key, names);
+            }
+        }
+        for (key, names) in &masks {
+            let missing: Vec<&String> = names
+                .iter()
+                .filter(|m| !demos.iter().any(|(_, d)| d == *m))
+                .collect();
+            if !missing.is_empty() && settings.filter_key.as_deref() != Some(key.as_str()) {
+                warnings.push(format!(
+                    "/mask/{key}: names {} demo(s) not under /data ({:?}{}); they are left out of split {key:?}",
+                    missing.len(),
+                    missing[0],
+                    if missing.len() > 1 { ", …" } else { "" }
+                ));
             }
         }
         if let Some(fk) = &settings.filter_key {
@@ -237,7 +268,17 @@ impl Robomimic {
                 .filter(|(_, m)| m.contains(name))
                 .map(|(k, _)| k.clone())
                 .collect();
-            let metadata = attrs_json(&g).map_err(|e| file_err(&gp, e))?;
+            let (metadata, escaped) = attrs_json(&g).map_err(|e| file_err(&gp, e))?;
+            for a in escaped {
+                warnings.push(escaped_warning(&gp, &a));
+            }
+            if let Some(n) = metadata.get("num_samples").and_then(|v| v.as_u64()) {
+                if n != len as u64 {
+                    warnings.push(format!(
+                        "{gp}: attribute num_samples is {n} but the demo has {len} frames; ingested {len}"
+                    ));
+                }
+            }
             episodes.push(EpisodePlan {
                 source_name: name.clone(),
                 len,
@@ -246,7 +287,20 @@ impl Robomimic {
             });
         }
 
-        let env_attrs = attrs_json(&data).map_err(|e| file_err("/data", e))?;
+        let (env_attrs, escaped) = attrs_json(&data).map_err(|e| file_err("/data", e))?;
+        for a in escaped {
+            warnings.push(escaped_warning("/data", &a));
+        }
+        for k in ["env_args", "env_info"] {
+            if let Some(serde_json::Value::String(s)) = env_attrs.get(k) {
+                let why = serde_json::from_str::<serde_json::Value>(s)
+                    .err()
+                    .map_or_else(|| "not a JSON object".to_string(), |e| e.to_string());
+                warnings.push(format!(
+                    "/data/@{k}: expected a JSON object ({why}); kept as a string, so fps and the environment are unknown"
+                ));
+            }
+        }
         let fps = ["env_args", "env_info"].iter().find_map(|k| {
             let v = env_attrs.get(*k)?;
             v.pointer("/env_kwargs/control_freq")
@@ -285,6 +339,12 @@ impl Robomimic {
             hashing: std::sync::Mutex::new(Some(hashing)),
         })
     }
+}
+
+fn escaped_warning(group: &str, attr: &str) -> String {
+    format!(
+        "{group}/@{attr}: text is not valid UTF-8; stored with the invalid bytes escaped as \\xNN (and backslashes doubled)"
+    )
 }
 
 /// Decides the features from one demo group.

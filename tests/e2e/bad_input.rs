@@ -184,3 +184,43 @@ fn unknown_obs_key_lists_the_existing_ones() {
         &["wrist_image", "agentview_image"],
     );
 }
+
+#[test]
+fn non_utf8_text_is_stored_escaped_and_every_reader_opens_the_store() {
+    let d = tmp();
+    let src = fixture(d.path(), "odd_text");
+    let store = d.path().join("s");
+    let o = ingest(&src, &store, &["--json"]).ok();
+    let j: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let w = j["warnings"].to_string();
+    for needle in [
+        "/data/@env_name: text is not valid UTF-8",
+        "/data/demo_0/@model_file: text is not valid UTF-8",
+        "/data/@env_args: expected a JSON object",
+        "num_samples is 999",
+        "/mask/stale: names 1 demo(s) not under /data",
+    ] {
+        assert!(w.contains(needle), "{needle}: {w}");
+    }
+    for cmd in ["info", "validate", "stats"] {
+        ptpdata(&[cmd.as_ref(), store.as_os_str()]).ok();
+    }
+    // the escaped text, losslessly, where pyarrow and json read it
+    let m = manifest(&store);
+    assert_eq!(m["env"]["env_name"], "Lift\\xff\\xfe-\\\\v2");
+    let o = py("read_store.py", &[store.as_os_str()]);
+    assert_eq!(o.code, 0, "{}{}", o.stdout, o.stderr);
+    assert!(o.stdout.contains(r"<xml>\\xc3("), "{}", o.stdout);
+}
+
+#[test]
+fn duplicate_demo_numbers_are_refused() {
+    let d = tmp();
+    let src = fixture(d.path(), "dup_demo");
+    fails(
+        d.path(),
+        &src,
+        &[],
+        &["demo_010", "demo_10", "both demo 10"],
+    );
+}

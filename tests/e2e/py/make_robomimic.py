@@ -90,10 +90,21 @@ def main(out, variant):
             demo(g, rng, n, variant, num)
             total += n
         data.attrs["total"] = total
+        if variant == "odd_text":
+            # non-UTF-8 bytes in variable-length string attributes (as a C writer can leave them),
+            # non-JSON env_args, a wrong num_samples, and a mask naming a missing demo
+            data.attrs.create("env_name", b"Lift\xff\xfe-\\v2", dtype=h5py.string_dtype("ascii"))
+            data["demo_0"].attrs.create("model_file", b"<xml>\xc3\x28", dtype=h5py.string_dtype("utf-8"))
+            data.attrs["env_args"] = "{not json"
+            data["demo_2"].attrs["num_samples"] = 999
+        if variant == "dup_demo":
+            data.copy(data["demo_10"], "demo_010")
         mask = f.create_group("mask")
         mask.create_dataset("train", data=np.array([f"demo_{n}" for n in NUMBERS[:4]], dtype="S"))
         mask.create_dataset("valid", data=np.array([f"demo_{n}" for n in NUMBERS[4:]], dtype="S"))
         mask.create_dataset("odd", data=np.array(["demo_11"], dtype="S"))
+        if variant == "odd_text":
+            mask.create_dataset("stale", data=np.array(["demo_0", "demo_404"], dtype="S"))
 
 
 if __name__ == "__main__":

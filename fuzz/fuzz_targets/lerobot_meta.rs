@@ -1,0 +1,3 @@
+#![no_main]
+//! `ptpdata_ingest::fuzz_entry::lerobot_meta` under libFuzzer (see that function for the input layout).
+libfuzzer_sys::fuzz_target!(|data: &[u8]| ptpdata_ingest::fuzz_entry::lerobot_meta(data));
