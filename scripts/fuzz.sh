@@ -28,9 +28,13 @@ cd fuzz
 for t in "${targets[@]}"; do
   mkdir -p "corpus/$t" "artifacts/$t"
   echo "fuzz: $t for $secs s" >&2
+  rc=0
   cargo +nightly fuzz run -O "$t" "corpus/$t" "seeds/$t" -- \
     -max_total_time="$secs" -rss_limit_mb=2048 -malloc_limit_mb=1024 -timeout=10 \
-    -print_final_stats=1 -artifact_prefix="artifacts/$t/" 2>&1 | tee "artifacts/$t/last-run.log" \
-    | grep -E '^(#[0-9]+\s+DONE|INFO: .*corpus|==[0-9]+==|stat::|SUMMARY|Done)' || true
-  [ "${PIPESTATUS[0]}" -eq 0 ] || { echo "fuzz: $t found a crash (fuzz/artifacts/$t/)" >&2; exit 1; }
+    -print_final_stats=1 -artifact_prefix="artifacts/$t/" > "artifacts/$t/last-run.log" 2>&1 || rc=$?
+  grep -E '^(#[0-9]+[[:space:]]+DONE|==[0-9]+==|stat::|SUMMARY)' "artifacts/$t/last-run.log" >&2 || true
+  if [ "$rc" -ne 0 ]; then
+    echo "fuzz: $t stopped with exit $rc: see fuzz/artifacts/$t/ (last-run.log and the input)" >&2
+    exit 1
+  fi
 done

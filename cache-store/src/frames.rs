@@ -21,7 +21,7 @@ use arrow_array::{
     Array, ArrayRef, FixedSizeListArray, Float16Array, Float32Array, Int64Array, RecordBatch,
 };
 use arrow_schema::{DataType, Field, Schema};
-use parquet::arrow::arrow_reader::{ParquetRecordBatchReaderBuilder, RowSelection, RowSelector};
+use parquet::arrow::arrow_reader::{RowSelection, RowSelector};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
@@ -110,12 +110,29 @@ pub fn write_shard(
 
 /// Reads rows `rows` (all when `None`) of a shard.
 fn read_shard_rows(path: &Path, dim: usize, rows: Option<(usize, usize)>) -> Result<ShardData> {
+    ptpdata_schemas::pq::guard(|| read_shard_rows_unguarded(path, dim, rows)).unwrap_or_else(
+        |what| {
+            Err(Error::Corrupt {
+                file: path.to_path_buf(),
+                what,
+            })
+        },
+    )
+}
+
+fn read_shard_rows_unguarded(
+    path: &Path,
+    dim: usize,
+    rows: Option<(usize, usize)>,
+) -> Result<ShardData> {
     let corrupt = |what: String| Error::Corrupt {
         file: path.to_path_buf(),
         what,
     };
     let f = File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut b = ParquetRecordBatchReaderBuilder::try_new(f)?.with_batch_size(1 << 16);
+    let mut b = ptpdata_schemas::pq::open(f)
+        .map_err(corrupt)?
+        .with_batch_size(1 << 16);
     if let Some((skip, take)) = rows {
         b = b.with_row_selection(RowSelection::from(vec![
             RowSelector::skip(skip),

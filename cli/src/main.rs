@@ -30,13 +30,18 @@ fn main() {
     let cli = commands::Cli::parse();
     if cli.ingests() {
         // Ingest allocates and frees episode-sized buffers (megabytes) in a loop. glibc would map
-        // and unmap each one, paying a page fault per 4 KiB every time; keeping freed memory in the
-        // heap makes the next episode reuse it. Peak memory is unchanged (it is bounded by the
-        // episodes in flight).
+        // and unmap each one, paying a page fault per 4 KiB every time; keeping freed memory (up
+        // to 32 MiB buffers, 64 MiB of free heap) makes the next episode reuse it. Larger
+        // buffers (episodes of very wide features) are mapped and returned on free, so they do
+        // not pile up in the heap.
         // SAFETY: mallopt only tunes the allocator; called before any other thread exists.
         unsafe {
-            libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
-            libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, 64 << 20);
+            // Reader, encoder and pool threads each got an arena of their own (8 per core by
+            // default), and memory freed in one arena is not reused by another: a wide-feature
+            // ingest peaked ~200 MiB higher with the default than with two arenas.
+            libc::mallopt(libc::M_ARENA_MAX, 2);
         }
     }
     let code = match cli.run() {

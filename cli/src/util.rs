@@ -94,3 +94,17 @@ impl ptpdata_ingest::Progress for EpisodeBar {
         ));
     }
 }
+
+/// This process's peak resident set size so far (`VmHWM` of /proc/self/status), MiB.
+pub fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb: f64 = s
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb / 1024.0)
+}

@@ -275,10 +275,24 @@ fn write_part(
     pool: Option<&rayon::ThreadPool>,
     abort: &AtomicBool,
     progress: &dyn Progress,
+    src: &Path,
 ) -> Result<PartOutput> {
     let mut pw = writer.part_writer(part)?;
+    // One episode waits between the reader and the encoder; for very large episodes (a wide
+    // feature) none does, so a worker holds two episodes at most, not three.
+    let frame_bytes: usize = plan.features.iter().map(|f| f.frame_bytes()).sum();
+    let biggest = episodes
+        .iter()
+        .map(|&i| plan.episodes[i].len)
+        .max()
+        .unwrap_or(0);
+    let depth = if biggest * frame_bytes > 32 << 20 {
+        0
+    } else {
+        1
+    };
     let (tx, rx) =
-        std::sync::mpsc::sync_channel::<Result<(usize, ptpdata_schemas::EpisodeData)>>(1);
+        std::sync::mpsc::sync_channel::<Result<(usize, ptpdata_schemas::EpisodeData)>>(depth);
     std::thread::scope(|s| {
         let reader = s.spawn(move || {
             let mut stats = StatsBuilder::new(&plan.features);
@@ -286,10 +300,18 @@ fn write_part(
                 if abort.load(Ordering::SeqCst) {
                     break;
                 }
-                let read = match pool {
+                // A decoder that panics on damaged data (a third-party one) is an error of
+                // this input, not a crash (see ptpdata_schemas::pq::guard).
+                let read = ptpdata_schemas::pq::guard(|| match pool {
                     Some(p) => p.install(|| opened.read_episode(i)),
                     None => opened.read_episode(i),
-                };
+                })
+                .unwrap_or_else(|why| {
+                    Err(Error::Unreadable {
+                        file: src.to_path_buf(),
+                        why: format!("episode {i}: {why}"),
+                    })
+                });
                 match read {
                     Ok(data) => {
                         stats.add_episode(first_episode + i as u64, &data);
@@ -339,7 +361,13 @@ pub fn ingest(
     progress: &dyn Progress,
 ) -> Result<IngestReport> {
     let source = find_source(opts.format.as_deref(), src)?;
-    let opened = source.open(src, &opts.settings)?;
+    let opened =
+        ptpdata_schemas::pq::guard(|| source.open(src, &opts.settings)).unwrap_or_else(|why| {
+            Err(Error::Unreadable {
+                file: src.to_path_buf(),
+                why,
+            })
+        })?;
     let plan = opened.plan().clone();
     let writer = StoreWriter::create(out, plan.features.clone(), opts.mode, opts.writer.clone())?;
     let frames: u64 = plan.episodes.iter().map(|e| e.len as u64).sum();
@@ -389,6 +417,14 @@ pub fn ingest(
     let next = AtomicUsize::new(0);
     let abort = AtomicBool::new(false);
     let outputs: Mutex<Vec<PartOutput>> = Mutex::new(Vec::new());
+    // Statistics are merged as parts finish, in part order (the order the commit would use), so
+    // only the parts still out of order keep a builder of their own: statistics memory stays
+    // at a few builders' budgets however many parts the store has.
+    let merged: Mutex<(
+        usize,
+        std::collections::BTreeMap<usize, StatsBuilder>,
+        StatsBuilder,
+    )> = Mutex::new((0, Default::default(), StatsBuilder::new(&plan.features)));
     let errors: Mutex<Vec<(usize, Error)>> = Mutex::new(Vec::new());
     std::thread::scope(|s| {
         for _ in 0..workers {
@@ -407,9 +443,22 @@ pub fn ingest(
                     pool.as_ref(),
                     &abort,
                     progress,
+                    src,
                 );
                 match res {
-                    Ok(o) => outputs.lock().expect("not poisoned").push(o),
+                    Ok(mut o) => {
+                        let st = std::mem::replace(&mut o.stats, StatsBuilder::new(&plan.features));
+                        {
+                            let mut m = merged.lock().expect("not poisoned");
+                            let (next, pending, all) = &mut *m;
+                            pending.insert(k, st);
+                            while let Some(s) = pending.remove(next) {
+                                all.merge(s);
+                                *next += 1;
+                            }
+                        }
+                        outputs.lock().expect("not poisoned").push(o)
+                    }
                     Err(e) => {
                         abort.store(true, Ordering::SeqCst);
                         errors.lock().expect("not poisoned").push((k, e));
@@ -436,7 +485,12 @@ pub fn ingest(
         sources: opened.provenance()?,
         allow_nonfinite: opts.settings.allow_nonfinite,
     };
-    let manifest = writer.commit(outputs.into_inner().expect("not poisoned"), meta)?;
+    let mut outputs = outputs.into_inner().expect("not poisoned");
+    outputs.sort_by_key(|o| o.index);
+    if let Some(first) = outputs.first_mut() {
+        first.stats = merged.into_inner().expect("not poisoned").2;
+    }
+    let manifest = writer.commit(outputs, meta)?;
     Ok(IngestReport {
         manifest,
         source: source.name(),

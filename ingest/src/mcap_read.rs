@@ -101,6 +101,9 @@ impl Iterator for FlatRecords<'_> {
                     continue;
                 }
                 Ok(LinearReadEvent::Record { data, opcode }) => {
+                    if let Err(why) = check_record(opcode, data) {
+                        return self.fail(why);
+                    }
                     match mcap::parse_record(opcode, data) {
                         Ok(r) => r.into_owned(),
                         Err(e) => {
@@ -126,27 +129,203 @@ impl Iterator for FlatRecords<'_> {
                 );
                 return self.fail(why);
             }
-            let inner = match mcap::read::ChunkReader::new(header, &data) {
-                Ok(r) => r,
-                Err(e) => {
-                    let why = format!("not a readable MCAP file: {e}");
-                    return self.fail(why);
-                }
-            };
-            for r in inner {
-                match r {
-                    Ok(r) => self.pending.push_back(r.into_owned()),
-                    Err(e) => {
-                        let why = format!("not a readable MCAP file: {e}");
-                        return self.fail(why);
-                    }
-                }
+            match unpack_chunk(&header, &data) {
+                Ok(records) => self.pending.extend(records),
+                Err(why) => return self.fail(why),
             }
             if let Some(r) = self.pending.pop_front() {
                 return Some(Ok(r));
             }
         }
     }
+}
+
+/// Checks every length prefix inside a record body against the bytes that are left, walking the
+/// record's layout (MCAP spec, by opcode), before `mcap::parse_record` sees it: that parser
+/// reserves whatever a string's or a byte array's u32/u64 length says (a flipped length in a
+/// Channel's topic became a 1.7 GB allocation under the fuzzer). Unknown opcodes pass: the parser
+/// does not look inside them.
+pub fn check_record(op: u8, body: &[u8]) -> Result<(), String> {
+    struct C<'a>(&'a [u8], &'static str);
+    impl<'a> C<'a> {
+        fn take(&mut self, n: u64, what: &str) -> Result<&'a [u8], String> {
+            if n > self.0.len() as u64 {
+                return Err(format!(
+                    "a {} record's {what} declares {n} bytes, but only {} remain in the record",
+                    self.1,
+                    self.0.len()
+                ));
+            }
+            let (a, b) = self.0.split_at(n as usize);
+            self.0 = b;
+            Ok(a)
+        }
+        fn fixed(&mut self, n: u64) -> Result<(), String> {
+            self.take(n, "fixed fields").map(|_| ())
+        }
+        fn len32(&mut self, what: &str) -> Result<u64, String> {
+            let b = self.take(4, what)?;
+            Ok(u32::from_le_bytes(b.try_into().expect("4 bytes")) as u64)
+        }
+        fn len64(&mut self, what: &str) -> Result<u64, String> {
+            let b = self.take(8, what)?;
+            Ok(u64::from_le_bytes(b.try_into().expect("8 bytes")))
+        }
+        fn string(&mut self, what: &str) -> Result<(), String> {
+            let n = self.len32(what)?;
+            self.take(n, what).map(|_| ())
+        }
+        fn bytes32(&mut self, what: &str) -> Result<(), String> {
+            self.string(what)
+        }
+        fn bytes64(&mut self, what: &str) -> Result<(), String> {
+            let n = self.len64(what)?;
+            self.take(n, what).map(|_| ())
+        }
+        fn string_map(&mut self, what: &str) -> Result<(), String> {
+            let n = self.len32(what)?;
+            let kind = self.1;
+            let mut inner = C(self.take(n, what)?, kind);
+            while !inner.0.is_empty() {
+                inner.string(what)?;
+                inner.string(what)?;
+            }
+            Ok(())
+        }
+    }
+    let name = match op {
+        0x01 => "Header",
+        0x03 => "Schema",
+        0x04 => "Channel",
+        0x06 => "Chunk",
+        0x07 => "MessageIndex",
+        0x08 => "ChunkIndex",
+        0x09 => "Attachment",
+        0x0A => "AttachmentIndex",
+        0x0B => "Statistics",
+        0x0C => "Metadata",
+        0x0D => "MetadataIndex",
+        _ => return Ok(()),
+    };
+    let mut c = C(body, name);
+    match op {
+        0x01 => {
+            c.string("profile")?;
+            c.string("library")?;
+        }
+        0x03 => {
+            c.fixed(2)?;
+            c.string("name")?;
+            c.string("encoding")?;
+            c.bytes32("data")?;
+        }
+        0x04 => {
+            c.fixed(4)?;
+            c.string("topic")?;
+            c.string("message encoding")?;
+            c.string_map("metadata")?;
+        }
+        0x06 => {
+            c.fixed(28)?;
+            c.string("compression")?;
+            c.bytes64("records")?;
+        }
+        0x07 => {
+            c.fixed(2)?;
+            c.bytes32("records")?;
+        }
+        0x08 => {
+            c.fixed(32)?;
+            c.bytes32("message index offsets")?;
+            c.fixed(8)?;
+            c.string("compression")?;
+        }
+        0x09 => {
+            c.fixed(16)?;
+            c.string("name")?;
+            c.string("media type")?;
+            c.bytes64("data")?;
+        }
+        0x0A => {
+            c.fixed(40)?;
+            c.string("name")?;
+            c.string("media type")?;
+        }
+        0x0B => {
+            c.fixed(42)?;
+            c.bytes32("channel message counts")?;
+        }
+        0x0C => {
+            c.string("name")?;
+            c.string_map("metadata")?;
+        }
+        0x0D => {
+            c.fixed(16)?;
+            c.string("name")?;
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+/// The records inside a chunk: decompressed into a buffer of exactly the declared size (which the
+/// caller has bounded), CRC-checked, and split with every record length checked against what is
+/// left. The `mcap` crate's `ChunkReader` instead reserved whatever an inner length field said.
+fn unpack_chunk(
+    header: &mcap::records::ChunkHeader,
+    data: &[u8],
+) -> Result<Vec<Record<'static>>, String> {
+    use std::io::Read;
+    let size = header.uncompressed_size as usize;
+    let raw = match header.compression.as_str() {
+        "" => data.to_vec(),
+        "zstd" => zstd::bulk::decompress(data, size)
+            .map_err(|e| format!("a zstd chunk does not decompress to its {size} bytes: {e}"))?,
+        "lz4" => {
+            let mut out = Vec::with_capacity(size);
+            lz4::Decoder::new(data)
+                .and_then(|d| d.take(size as u64 + 1).read_to_end(&mut out))
+                .map_err(|e| format!("an lz4 chunk does not decompress: {e}"))?;
+            out
+        }
+        other => {
+            return Err(format!(
+                "a chunk is compressed with {other:?}; expected zstd, lz4 or none"
+            ))
+        }
+    };
+    if raw.len() != size {
+        return Err(format!(
+            "a chunk holds {} bytes uncompressed, but declares {size}",
+            raw.len()
+        ));
+    }
+    if header.uncompressed_crc != 0 && crc32fast::hash(&raw) != header.uncompressed_crc {
+        return Err("a chunk's CRC does not match its contents (damaged file)".into());
+    }
+    let mut out = Vec::new();
+    let mut at = 0usize;
+    while at < raw.len() {
+        let Some(head) = raw.get(at..at + 9) else {
+            return Err("a chunk ends inside a record header".into());
+        };
+        let op = head[0];
+        let len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
+        let body = at + 9;
+        if len > (raw.len() - body) as u64 {
+            return Err(format!(
+                "a record inside a chunk declares {len} bytes, but only {} remain",
+                raw.len() - body
+            ));
+        }
+        let end = body + len as usize;
+        check_record(op, &raw[body..end])?;
+        let rec = mcap::parse_record(op, &raw[body..end])
+            .map_err(|e| format!("not a readable MCAP file: {e}"))?;
+        out.push(rec.into_owned());
+        at = end;
+    }
+    Ok(out)
 }
 
 impl FlatRecords<'_> {
@@ -490,7 +669,10 @@ pub fn protobuf_descriptor(
     set: &[u8],
     name: &str,
 ) -> Result<prost_reflect::MessageDescriptor, String> {
-    let pool = prost_reflect::DescriptorPool::decode(set)
+    // prost-reflect indexes out of bounds while describing some malformed sets (found by the
+    // protobuf fuzz target): guarded, so that is an error too.
+    let pool = ptpdata_schemas::guard(|| prost_reflect::DescriptorPool::decode(set))
+        .and_then(|r| r.map_err(|e| e.to_string()))
         .map_err(|e| format!("schema {name}: not a FileDescriptorSet: {e}"))?;
     pool.get_message_by_name(name)
         .ok_or_else(|| format!("the FileDescriptorSet has no message {name}"))
@@ -501,7 +683,8 @@ pub fn decode_protobuf(
     desc: &prost_reflect::MessageDescriptor,
     data: &[u8],
 ) -> Result<crate::ros2msg::RosValue, String> {
-    prost_reflect::DynamicMessage::decode(desc.clone(), data)
+    ptpdata_schemas::guard(|| prost_reflect::DynamicMessage::decode(desc.clone(), data))
+        .and_then(|r| r.map_err(|e| e.to_string()))
         .map(|m| proto_message(&m))
         .map_err(|e| format!("not a valid {} protobuf: {e}", desc.full_name()))
 }

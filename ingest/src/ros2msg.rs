@@ -202,7 +202,9 @@ impl Schema {
             }
             let (base, len) = match t.find('[') {
                 Some(i) => {
-                    let inner = &t[i + 1..t.len() - 1];
+                    let Some(inner) = t[i + 1..].strip_suffix(']') else {
+                        return Err(format!("bad array type in {raw:?} (no closing ])"));
+                    };
                     let len = if inner.is_empty() || inner.starts_with("<=") {
                         Len::Seq
                     } else {
@@ -230,15 +232,25 @@ impl Schema {
         }
         defs.insert(current, fields);
         let s = Schema { root, defs };
-        s.check(&s.root, 0)?;
+        s.check(&s.root, 0, &mut std::collections::HashSet::new())?;
         Ok(s)
     }
 
-    fn check(&self, name: &str, depth: usize) -> Result<(), String> {
+    /// Every type reachable from `name` is defined and nesting is finite; each type is checked
+    /// once (`done`), so a schema whose types share sub-types many times over stays linear.
+    fn check<'a>(
+        &'a self,
+        name: &'a str,
+        depth: usize,
+        done: &mut std::collections::HashSet<&'a str>,
+    ) -> Result<(), String> {
         if depth > 64 {
             return Err(format!(
                 "{name}: the definition nests too deeply (recursive?)"
             ));
+        }
+        if done.contains(name) {
+            return Ok(());
         }
         let f = self
             .defs
@@ -246,9 +258,10 @@ impl Schema {
             .ok_or_else(|| format!("the schema does not define {name}"))?;
         for fd in f {
             if let Ty::Msg(m) = &fd.ty {
-                self.check(m, depth + 1)?;
+                self.check(m, depth + 1, done)?;
             }
         }
+        done.insert(name);
         Ok(())
     }
 

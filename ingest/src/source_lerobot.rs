@@ -27,7 +27,6 @@ use arrow_array::cast::AsArray;
 use arrow_array::types::*;
 use arrow_array::{Array, ArrayRef, RecordBatch};
 use arrow_schema::DataType;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
 use ptpdata_schemas::{DType, EpisodeData, Feature, FeatureKind, SourceInfo, Values};
 use rayon::prelude::*;
@@ -127,6 +126,15 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
 
 fn pq_err(file: &Path) -> impl FnOnce(parquet::errors::ParquetError) -> Error + '_ {
     move |e| layout(file, "parquet", format!("a readable Parquet file ({e})"))
+}
+
+/// Opens a data or meta Parquet file, its footer checked (see `ptpdata_schemas::pq`).
+fn open_parquet(
+    f: std::fs::File,
+    file: &Path,
+) -> Result<parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder<std::fs::File>> {
+    ptpdata_schemas::pq::open(f)
+        .map_err(|e| layout(file, "parquet", format!("a readable Parquet file ({e})")))
 }
 
 fn read_json(path: &Path, what: &str) -> Result<Json> {
@@ -290,7 +298,7 @@ fn files_under(dir: &Path, ext: &str) -> Vec<PathBuf> {
 /// episode.
 fn read_parquet(file: &Path, columns: &[&str], episode: Option<u64>) -> Result<Vec<RecordBatch>> {
     let f = File::open(file).map_err(io_err(file))?;
-    let mut b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(pq_err(file))?;
+    let mut b = open_parquet(f, file)?;
     if let Some(e) = episode {
         let col = b
             .parquet_schema()
@@ -658,7 +666,7 @@ impl Lerobot {
         let has_ts = {
             let file = &raw[0].data_file;
             let f = File::open(file).map_err(io_err(file))?;
-            let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(pq_err(file))?;
+            let b = open_parquet(f, file)?;
             let schema = b.schema();
             for lf in &features {
                 if matches!(lf.col, Col::Video) {
@@ -790,7 +798,7 @@ fn read_tasks(root: &Path, version: Version) -> Result<BTreeMap<u64, String>> {
             let p = root.join("meta/tasks.parquet");
             if p.is_file() {
                 let f = File::open(&p).map_err(io_err(&p))?;
-                let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(pq_err(&p))?;
+                let b = open_parquet(f, &p)?;
                 let schema = b.schema().clone();
                 let ti = schema
                     .index_of("task_index")
@@ -911,7 +919,7 @@ fn read_v3_episodes(
     sink: &mut EpisodeSink<'_>,
 ) -> Result<()> {
     let f = File::open(file).map_err(io_err(file))?;
-    let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(pq_err(file))?;
+    let b = open_parquet(f, file)?;
     let schema = b.schema().clone();
     let col = |name: &str| {
         schema.index_of(name).map_err(|_| {

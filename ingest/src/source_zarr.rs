@@ -67,7 +67,20 @@ struct Array {
     compressor: Compressor,
     fill: Vec<u8>,
     sep: String,
+    /// The last few decoded chunks: episodes are usually shorter than a chunk, so consecutive
+    /// episodes (read by one worker, in order) would otherwise decode the same chunk again.
+    recent: Arc<std::sync::Mutex<RecentChunks>>,
 }
+
+use std::sync::Arc;
+
+/// Decoded chunks by chunk coordinates, oldest first.
+type RecentChunks = std::collections::VecDeque<(Vec<usize>, Arc<Vec<u8>>)>;
+
+/// Decoded chunks an array keeps (per array, shared by the workers).
+const RECENT_CHUNKS: usize = 3;
+/// Bytes of decoded chunks an array keeps at most (beyond its newest chunk).
+const RECENT_BYTES: usize = 48 << 20;
 
 impl Array {
     fn open(dir: &Path) -> Result<Array> {
@@ -178,6 +191,7 @@ impl Array {
                 .and_then(|v| v.as_str())
                 .unwrap_or(".")
                 .to_string(),
+            recent: Default::default(),
         })
     }
 
@@ -238,12 +252,67 @@ impl Array {
         Ok(out)
     }
 
+    /// [`Array::chunk`] through the small cache of recently decoded chunks.
+    fn cached_chunk(&self, coords: &[usize]) -> Result<Arc<Vec<u8>>> {
+        if let Ok(r) = self.recent.lock() {
+            if let Some((_, c)) = r.iter().find(|(k, _)| k == coords) {
+                return Ok(c.clone());
+            }
+        }
+        let c = Arc::new(self.chunk(coords)?);
+        if let Ok(mut r) = self.recent.lock() {
+            // at most RECENT_CHUNKS chunks and RECENT_BYTES bytes (but always the newest)
+            r.push_back((coords.to_vec(), c.clone()));
+            while r.len() > RECENT_CHUNKS
+                || r.len() > 1 && r.iter().map(|(_, c)| c.len()).sum::<usize>() > RECENT_BYTES
+            {
+                r.pop_front();
+            }
+        }
+        Ok(c)
+    }
+
     /// Rows `a..b` (C order, native endian), assembled from every chunk they overlap.
     fn rows(&self, a: usize, b: usize) -> Result<Vec<u8>> {
-        let nd = self.shape.len();
         let mut out = vec![0u8; (b - a) * self.row_elems() * self.item()];
+        self.rows_into(a, b, &mut out)?;
+        Ok(out)
+    }
+
+    /// Rows `a..b` as typed values, decoded straight into their buffer (no byte copy beside).
+    fn values(&self, a: usize, b: usize) -> Result<Values> {
+        macro_rules! typed {
+            ($t:ty, $v:ident) => {{
+                let mut out: Vec<$t> = vec![<$t>::default(); (b - a) * self.row_elems()];
+                // SAFETY: any byte pattern is a valid value of these plain number types, and
+                // the byte view covers exactly the vector's initialised elements.
+                let bytes = unsafe {
+                    std::slice::from_raw_parts_mut(
+                        out.as_mut_ptr().cast::<u8>(),
+                        out.len() * std::mem::size_of::<$t>(),
+                    )
+                };
+                self.rows_into(a, b, bytes)?;
+                Values::$v(out)
+            }};
+        }
+        Ok(match self.dtype {
+            DType::Uint16 => typed!(u16, Uint16),
+            DType::Int16 => typed!(i16, Int16),
+            DType::Uint32 => typed!(u32, Uint32),
+            DType::Int32 => typed!(i32, Int32),
+            DType::Uint64 => typed!(u64, Uint64),
+            DType::Int64 => typed!(i64, Int64),
+            DType::Float32 => typed!(f32, Float32),
+            DType::Float64 => typed!(f64, Float64),
+            other => bytes_to_values(other, self.rows(a, b)?),
+        })
+    }
+
+    fn rows_into(&self, a: usize, b: usize, out: &mut [u8]) -> Result<()> {
+        let nd = self.shape.len();
         if b <= a {
-            return Ok(out);
+            return Ok(());
         }
         let grid: Vec<usize> = (0..nd)
             .map(|d| self.shape[d].div_ceil(self.chunks[d]))
@@ -260,11 +329,11 @@ impl Array {
                     coords[d] = rem % grid[d];
                     rem /= grid[d];
                 }
-                let chunk = self.chunk(&coords)?;
-                self.copy_chunk(&chunk, &coords, a, b, &mut out);
+                let chunk = self.cached_chunk(&coords)?;
+                self.copy_chunk(&chunk, &coords, a, b, out);
             }
         }
-        Ok(out)
+        Ok(())
     }
 
     /// Copies the part of `chunk` (at chunk coordinates `coords`) inside rows `a..b` into `out`
@@ -356,9 +425,30 @@ fn blosc_decompress(src: &[u8], n: usize) -> std::result::Result<Vec<u8>, String
 pub struct Zarr {
     root: PathBuf,
     arrays: Vec<Array>,
+    /// Per array: non-uint8 images stored as uint8 (see `open`).
+    u8_images: Vec<bool>,
     ends: Vec<usize>,
     plan: DatasetPlan,
     allow_nonfinite: bool,
+}
+
+/// The first value that is not an integer 0–255, if any.
+fn first_not_u8(v: &Values) -> Option<usize> {
+    let bad = |x: f64| !(0.0..=255.0).contains(&x) || x.fract() != 0.0;
+    match v {
+        Values::Float32(x) => x.iter().position(|&f| bad(f as f64)),
+        Values::Float64(x) => x.iter().position(|&f| bad(f)),
+        _ => (0..v.len()).find(|&i| bad(v.get_f64(i))),
+    }
+}
+
+/// The values of a feature that passed [`first_not_u8`], as bytes.
+fn to_u8(v: &Values) -> Vec<u8> {
+    match v {
+        Values::Float32(x) => x.iter().map(|&f| f as u8).collect(),
+        Values::Float64(x) => x.iter().map(|&f| f as u8).collect(),
+        _ => (0..v.len()).map(|i| v.get_f64(i) as u8).collect(),
+    }
 }
 
 fn bytes_to_values(dtype: DType, b: Vec<u8>) -> Values {
@@ -456,6 +546,8 @@ impl Zarr {
         }
         let mut arrays = Vec::new();
         let mut features = Vec::new();
+        let mut warnings = Vec::new();
+        let mut u8_images = Vec::new();
         for k in &keys {
             let a = Array::open(&data.join(k))?;
             if a.shape[0] != total {
@@ -465,8 +557,32 @@ impl Zarr {
                     format!("{total} rows (meta/episode_ends[-1]), found {}", a.shape[0]),
                 ));
             }
-            let image =
-                a.dtype == DType::Uint8 && a.shape.len() == 4 && matches!(a.shape[3], 1 | 3 | 4);
+            // Images by shape (frames × H × W × 1/3/4 channels), whatever the dtype: Diffusion
+            // Policy keeps PushT's as float32 0–255. Those whose first and last chunks hold only
+            // integers 0–255 are stored as uint8 images (each frame is checked again as it is
+            // read); others stay float images, with statistics per channel.
+            let image = a.shape.len() == 4 && matches!(a.shape[3], 1 | 3 | 4);
+            let mut dtype = a.dtype;
+            let mut to_u8 = false;
+            if image && a.dtype != DType::Uint8 && a.shape[0] > 0 {
+                let edge = a.chunks[0].min(a.shape[0]);
+                let first = bytes_to_values(a.dtype, a.rows(0, edge)?);
+                let last = bytes_to_values(a.dtype, a.rows(a.shape[0] - edge, a.shape[0])?);
+                if first_not_u8(&first).is_none() && first_not_u8(&last).is_none() {
+                    to_u8 = true;
+                    dtype = DType::Uint8;
+                    warnings.push(format!(
+                        "data/{k}: {} images holding only integers 0-255 are stored as uint8 images (lossless)",
+                        a.dtype
+                    ));
+                } else {
+                    warnings.push(format!(
+                        "data/{k}: {} images with values other than the integers 0-255 are stored as {} images, with statistics per channel",
+                        a.dtype, a.dtype
+                    ));
+                }
+            }
+            u8_images.push(to_u8);
             let kind = if image {
                 FeatureKind::Image
             } else if k.starts_with("action") {
@@ -478,7 +594,7 @@ impl Zarr {
             };
             features.push(Feature {
                 name: k.clone(),
-                dtype: a.dtype,
+                dtype,
                 shape: a.shape[1..].to_vec(),
                 kind,
             });
@@ -518,11 +634,12 @@ impl Zarr {
                 bytes: 0,
                 episodes: ends.len() as u64,
             }],
-            warnings: Vec::new(),
+            warnings,
         };
         Ok(Zarr {
             root: root.to_path_buf(),
             arrays,
+            u8_images,
             ends,
             plan,
             allow_nonfinite: settings.allow_nonfinite,
@@ -580,8 +697,29 @@ impl OpenedSource for Zarr {
         let b = self.ends[index];
         let a = if index == 0 { 0 } else { self.ends[index - 1] };
         let mut columns = Vec::with_capacity(self.arrays.len());
-        for (arr, f) in self.arrays.iter().zip(&self.plan.features) {
-            let v = bytes_to_values(arr.dtype, arr.rows(a, b)?);
+        for ((arr, f), &as_u8) in self
+            .arrays
+            .iter()
+            .zip(&self.plan.features)
+            .zip(&self.u8_images)
+        {
+            let mut v = arr.values(a, b)?;
+            if as_u8 {
+                if let Some(at) = first_not_u8(&v) {
+                    let n = f.elements().max(1);
+                    return Err(layout(
+                        &arr.dir,
+                        format!("data/{}", f.name),
+                        format!(
+                            "integers 0-255 in every frame (its first and last chunks held only those, so it is stored as a uint8 image), but frame {} element {} is {}",
+                            a + at / n,
+                            at % n,
+                            v.get_f64(at)
+                        ),
+                    ));
+                }
+                v = Values::Uint8(to_u8(&v));
+            }
             if !self.allow_nonfinite {
                 if let Some(at) = v.first_nonfinite() {
                     let n = f.elements().max(1);

@@ -11,7 +11,6 @@ use std::sync::Arc;
 use arrow_array::builder::{ListBuilder, StringBuilder};
 use arrow_array::{Array, ArrayRef, Int32Array, Int64Array, ListArray, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
 
 use crate::fsutil::HashingWriter;
@@ -116,6 +115,15 @@ pub fn write_episodes(root: &Path, eps: &[EpisodeRecord]) -> Result<FileEntry> {
 
 /// Reads `root/episodes.parquet`.
 pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRecord>> {
+    crate::pq::guard(|| read_episodes_unguarded(root)).unwrap_or_else(|what| {
+        Err(Error::Corrupt {
+            file: EPISODES_FILE.into(),
+            what,
+        })
+    })
+}
+
+fn read_episodes_unguarded(root: &Path) -> Result<Vec<EpisodeRecord>> {
     let path = root.join(EPISODES_FILE);
     let file = File::open(&path).map_err(|e| Error::io(&path, e))?;
     let bad = |what: &str| Error::Corrupt {
@@ -126,8 +134,12 @@ pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRecord>> {
         file: EPISODES_FILE.into(),
         what: e.to_string(),
     };
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .and_then(|b| b.build())
+    let reader = crate::pq::open(file)
+        .map_err(|what| Error::Corrupt {
+            file: EPISODES_FILE.into(),
+            what,
+        })?
+        .build()
         .map_err(pq)?;
     let mut out = Vec::new();
     for batch in reader {

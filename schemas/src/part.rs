@@ -156,6 +156,12 @@ impl PartWriter {
         });
         self.pending.push((info.episode_index, data));
         self.pending_bytes += raw;
+        // A full row group is written now rather than when the next episode arrives (the same
+        // row groups either way), so an episode larger than the bound is not held while the next
+        // one is read.
+        if self.pending_bytes >= self.row_group_bytes {
+            self.flush_row_group()?;
+        }
         Ok(())
     }
 
@@ -272,50 +278,72 @@ fn write_feature(
         }
         return write_leaf::<FixedLenByteArrayType>(rg, &items, None, None);
     }
-    // Fixed-length lists: every value present, a new row every `n` values.
-    let n = f.elements();
-    let total = rows * n;
-    let (def, rep) = if f.shape.is_empty() {
-        (None, None)
-    } else {
-        let def = vec![descr.max_def_level(); total];
-        let rep: Vec<i16> = (0..total)
+    // Fixed-length lists: every value present, a new row every `n` values. Written in blocks of
+    // whole rows (about a million values), so that the levels and any converted copy stay small
+    // however wide the feature: a 100,000-wide float feature used to take two i16 levels and a
+    // copy of every value of the row group at once.
+    let n = f.elements().max(1);
+    let _ = rows;
+    let block = (WRITE_BLOCK_VALUES / n).max(1) * n;
+    let levels = !f.shape.is_empty();
+    let (def, rep) = if levels {
+        let def = vec![descr.max_def_level(); block];
+        let rep: Vec<i16> = (0..block)
             .map(|i| if i % n == 0 { 0 } else { descr.max_rep_level() })
             .collect();
-        (Some(def), Some(rep))
+        (def, rep)
+    } else {
+        (Vec::new(), Vec::new())
     };
-    let (def, rep) = (def.as_deref(), rep.as_deref());
-    macro_rules! cat {
-        ($variant:ident, $conv:expr) => {{
-            let mut out = Vec::with_capacity(total);
+    let mut col = rg
+        .next_column()?
+        .ok_or_else(|| Error::Schema("fewer parquet leaves than columns".into()))?;
+    macro_rules! blocks {
+        ($pq:ty, $variant:ident, $conv:expr) => {{
+            let w = col.typed::<$pq>();
             for v in &vals {
                 let Values::$variant(x) = v else {
                     unreachable!("dtype checked in write_episode")
                 };
-                out.extend(x.iter().map($conv));
+                for c in x.chunks(block) {
+                    let (d, r) = if levels {
+                        (Some(&def[..c.len()]), Some(&rep[..c.len()]))
+                    } else {
+                        (None, None)
+                    };
+                    let conv = $conv;
+                    match conv(c) {
+                        std::borrow::Cow::Borrowed(b) => w.write_batch(b, d, r)?,
+                        std::borrow::Cow::Owned(o) => w.write_batch(&o, d, r)?,
+                    };
+                }
             }
-            out
         }};
+    }
+    fn same<T: Clone>(c: &[T]) -> std::borrow::Cow<'_, [T]> {
+        std::borrow::Cow::Borrowed(c)
+    }
+    fn widen<T: Copy, U: Clone>(f: impl Fn(T) -> U) -> impl Fn(&[T]) -> std::borrow::Cow<'_, [U]> {
+        move |c| std::borrow::Cow::Owned(c.iter().map(|&x| f(x)).collect())
     }
     // Parquet stores 8-32 bit integers as INT32 and unsigned 64-bit ones as INT64 bit patterns
     // (with the logical type saying how to read them back), as Arrow's own writer does.
     match f.dtype {
-        crate::DType::Bool => write_leaf::<BoolType>(rg, &cat!(Bool, |&x| x), def, rep),
-        crate::DType::Uint8 => {
-            write_leaf::<Int32Type>(rg, &cat!(Uint8, |&x| i32::from(x)), def, rep)
-        }
-        crate::DType::Int8 => write_leaf::<Int32Type>(rg, &cat!(Int8, |&x| i32::from(x)), def, rep),
-        crate::DType::Uint16 => {
-            write_leaf::<Int32Type>(rg, &cat!(Uint16, |&x| i32::from(x)), def, rep)
-        }
-        crate::DType::Int16 => {
-            write_leaf::<Int32Type>(rg, &cat!(Int16, |&x| i32::from(x)), def, rep)
-        }
-        crate::DType::Uint32 => write_leaf::<Int32Type>(rg, &cat!(Uint32, |&x| x as i32), def, rep),
-        crate::DType::Int32 => write_leaf::<Int32Type>(rg, &cat!(Int32, |&x| x), def, rep),
-        crate::DType::Uint64 => write_leaf::<Int64Type>(rg, &cat!(Uint64, |&x| x as i64), def, rep),
-        crate::DType::Int64 => write_leaf::<Int64Type>(rg, &cat!(Int64, |&x| x), def, rep),
-        crate::DType::Float32 => write_leaf::<FloatType>(rg, &cat!(Float32, |&x| x), def, rep),
-        crate::DType::Float64 => write_leaf::<DoubleType>(rg, &cat!(Float64, |&x| x), def, rep),
+        crate::DType::Bool => blocks!(BoolType, Bool, same),
+        crate::DType::Uint8 => blocks!(Int32Type, Uint8, widen(i32::from)),
+        crate::DType::Int8 => blocks!(Int32Type, Int8, widen(i32::from)),
+        crate::DType::Uint16 => blocks!(Int32Type, Uint16, widen(i32::from)),
+        crate::DType::Int16 => blocks!(Int32Type, Int16, widen(i32::from)),
+        crate::DType::Uint32 => blocks!(Int32Type, Uint32, widen(|x: u32| x as i32)),
+        crate::DType::Int32 => blocks!(Int32Type, Int32, same),
+        crate::DType::Uint64 => blocks!(Int64Type, Uint64, widen(|x: u64| x as i64)),
+        crate::DType::Int64 => blocks!(Int64Type, Int64, same),
+        crate::DType::Float32 => blocks!(FloatType, Float32, same),
+        crate::DType::Float64 => blocks!(DoubleType, Float64, same),
     }
+    col.close()?;
+    Ok(())
 }
+
+/// Values a non-image feature is written in at a time (see [`write_feature`]).
+const WRITE_BLOCK_VALUES: usize = 1 << 20;

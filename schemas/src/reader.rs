@@ -194,6 +194,22 @@ impl Store {
         index: usize,
         features: Option<&[usize]>,
     ) -> Result<RecordBatch> {
+        crate::pq::guard(|| self.read_episode_unguarded(index, features)).unwrap_or_else(|what| {
+            Err(Error::Corrupt {
+                file: self
+                    .episodes
+                    .get(index)
+                    .map_or_else(String::new, |e| part_path(e.part as usize)),
+                what,
+            })
+        })
+    }
+
+    fn read_episode_unguarded(
+        &self,
+        index: usize,
+        features: Option<&[usize]>,
+    ) -> Result<RecordBatch> {
         let e = self
             .episodes
             .get(index)
@@ -282,10 +298,13 @@ impl Store {
         }
         self.verify_part(part)?;
         let opts = ArrowReaderOptions::new().with_page_index_policy(PageIndexPolicy::Optional);
-        let m = ArrowReaderMetadata::load(file, opts).map_err(|e| Error::Corrupt {
+        let corrupt = |what: String| Error::Corrupt {
             file: part_path(part as usize),
-            what: e.to_string(),
-        })?;
+            what,
+        };
+        let m = ArrowReaderMetadata::load(file, opts).map_err(|e| corrupt(e.to_string()))?;
+        let len = file.metadata().map_err(|e| corrupt(e.to_string()))?.len();
+        crate::pq::check_metadata(m.metadata(), len).map_err(corrupt)?;
         if let Ok(mut c) = self.part_meta.lock() {
             c.insert(part, m.clone());
         }
@@ -299,6 +318,21 @@ impl Store {
         features: &[usize],
         mut f: impl FnMut(usize, &Values),
     ) -> Result<()> {
+        crate::pq::guard(|| self.for_each_column_values_unguarded(features, &mut f)).unwrap_or_else(
+            |what| {
+                Err(Error::Corrupt {
+                    file: FRAMES_DIR.into(),
+                    what,
+                })
+            },
+        )
+    }
+
+    fn for_each_column_values_unguarded(
+        &self,
+        features: &[usize],
+        f: &mut impl FnMut(usize, &Values),
+    ) -> Result<()> {
         if features.is_empty() {
             return Ok(());
         }
@@ -308,9 +342,9 @@ impl Store {
             let path = self.root.join(part_path(p as usize));
             self.verify_part(p)?;
             let file = File::open(&path).map_err(|e| Error::io(&path, e))?;
-            let b = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::Corrupt {
+            let b = crate::pq::open(file).map_err(|what| Error::Corrupt {
                 file: part_path(p as usize),
-                what: e.to_string(),
+                what,
             })?;
             // By root position (the three index columns, then the features): feature names
             // contain dots, which ProjectionMask::columns would read as path separators.

@@ -11,7 +11,15 @@
 //! - image quantiles are exact: uint8 has 256 values, so a per-channel histogram is the data;
 //! - other global quantiles are exact while a feature has at most [`QUANTILE_EXACT_CAP`] values
 //!   per element; beyond that they come from a deterministic systematic sample (every k-th value)
-//!   and `quantiles_exact` says `false`. This bounds memory for stores larger than RAM.
+//!   and `quantiles_exact` says `false`. The samples of one builder share a budget of
+//!   [`BUILDER_BUDGET_BYTES`] (a feature 100,000 elements wide keeps fewer values per element
+//!   than a 7-d action), so memory is bounded in total, whatever the features' widths;
+//! - images (kind `image`, shape `[H, W, C]`) get statistics per channel whatever their dtype:
+//!   uint8 from histograms as above, other dtypes (float images) from moments and a sample per
+//!   channel, unscaled;
+//! - per-episode statistics are kept for features of at most [`PER_EPISODE_MAX_DIMS`] values
+//!   (elements, or channels for images); wider features have global statistics only, which keeps
+//!   `stats.json` (and its memory) small for very wide features.
 
 use std::collections::BTreeMap;
 
@@ -24,6 +32,13 @@ use crate::values::{EpisodeData, Values};
 pub const STATS_VERSION: u32 = 1;
 /// Values per element kept for exact global quantiles of non-image features.
 pub const QUANTILE_EXACT_CAP: usize = 1 << 20;
+/// Bytes all quantile samples of one [`StatsBuilder`] may hold together (ingest keeps a few
+/// builders alive at once: one per worker and the merged one).
+pub const BUILDER_BUDGET_BYTES: usize = 32 << 20;
+/// Values per element (or channel) kept at least, however wide the features.
+pub const QUANTILE_MIN_CAP: usize = 32;
+/// Features with more statistics dimensions than this get no per-episode statistics.
+pub const PER_EPISODE_MAX_DIMS: usize = 4096;
 /// The quantiles every feature gets.
 pub const QUANTILES: [f64; 5] = [0.01, 0.10, 0.50, 0.90, 0.99];
 
@@ -180,21 +195,45 @@ struct Sketch {
     stride: u64,
     seen: u64,
     values: Vec<f64>,
+    cap: usize,
 }
 
 impl Sketch {
+    fn new(cap: usize) -> Sketch {
+        Sketch {
+            cap,
+            ..Sketch::default()
+        }
+    }
+
     fn push(&mut self, v: f64) {
         if self.stride == 0 {
             self.stride = 1;
         }
         if self.seen.is_multiple_of(self.stride) {
+            if self.values.len() == self.values.capacity() {
+                // grow by doubling, but never past the cap (+1 before halving)
+                let extra = self
+                    .values
+                    .len()
+                    .max(8)
+                    .min(self.cap + 1 - self.values.len());
+                self.values.reserve_exact(extra);
+            }
             self.values.push(v);
-            if self.values.len() > QUANTILE_EXACT_CAP {
-                self.values = self.values.iter().step_by(2).copied().collect();
-                self.stride *= 2;
+            if self.values.len() > self.cap {
+                self.halve();
             }
         }
         self.seen += 1;
+    }
+
+    /// Keeps every other value and doubles the stride.
+    fn halve(&mut self) {
+        let mut kept = Vec::with_capacity(self.cap + 1);
+        kept.extend(self.values.iter().step_by(2).copied());
+        self.values = kept;
+        self.stride = self.stride.max(1) * 2;
     }
 
     fn exact(&self) -> bool {
@@ -220,9 +259,14 @@ pub struct StatsBuilder {
     episodes: Vec<EpisodeStats>,
 }
 
+/// Whether statistics of `f` are per channel (an `[H, W, C]` image of any dtype).
+fn per_channel(f: &Feature) -> bool {
+    f.kind == crate::feature::FeatureKind::Image && f.shape.len() == 3
+}
+
 fn dims_of(f: &Feature) -> usize {
-    if f.is_image() {
-        f.shape[2]
+    if per_channel(f) {
+        f.shape[2].max(1)
     } else {
         f.elements().max(1)
     }
@@ -231,6 +275,14 @@ fn dims_of(f: &Feature) -> usize {
 impl StatsBuilder {
     /// An empty builder for these features.
     pub fn new(features: &[Feature]) -> Self {
+        // One budget for every sample of the builder.
+        let sketches: usize = features
+            .iter()
+            .filter(|f| !f.is_image())
+            .map(dims_of)
+            .sum::<usize>()
+            .max(1);
+        let cap = (BUILDER_BUDGET_BYTES / 8 / sketches).clamp(QUANTILE_MIN_CAP, QUANTILE_EXACT_CAP);
         let accums = features
             .iter()
             .map(|f| Accum {
@@ -239,7 +291,7 @@ impl StatsBuilder {
                 sketch: if f.is_image() {
                     Vec::new()
                 } else {
-                    vec![Sketch::default(); dims_of(f)]
+                    vec![Sketch::new(cap); dims_of(f)]
                 },
             })
             .collect();
@@ -277,9 +329,11 @@ impl StatsBuilder {
                 }
                 stats_from_hist(&hist, data.len as u64)
             } else {
+                // Per element, or per channel of a float image (all its pixels).
                 let d = dims_of(f);
+                let per_value = col.len() / d.max(1);
                 let mut st = FeatureStats::empty(d, data.len as u64);
-                let mut column = vec![0f64; data.len];
+                let mut column = vec![0f64; per_value];
                 for j in 0..d {
                     for (t, x) in column.iter_mut().enumerate() {
                         *x = col.get_f64(t * d + j);
@@ -295,9 +349,17 @@ impl StatsBuilder {
                 st
             };
             for (j, m) in acc.moments.iter_mut().enumerate() {
-                m.merge(&Moments::from_stats(&st, j));
+                let mut e = Moments::from_stats(&st, j);
+                // moments count values: pixels for per-channel images
+                if per_channel(f) && !f.is_image() {
+                    e.n = (col.len() / dims_of(f).max(1)) as u64;
+                    e.m2 = st.std[j] * st.std[j] * e.n as f64;
+                }
+                m.merge(&e);
             }
-            per.insert(f.name.clone(), st);
+            if dims_of(f) <= PER_EPISODE_MAX_DIMS {
+                per.insert(f.name.clone(), st);
+            }
         }
         self.episodes.push(EpisodeStats {
             episode_index,
@@ -319,6 +381,9 @@ impl StatsBuilder {
                 }
             }
             for (s, o) in a.sketch.iter_mut().zip(b.sketch) {
+                if o.seen == 0 {
+                    continue;
+                }
                 if s.stride <= 1 && o.stride <= 1 {
                     for v in o.values {
                         s.push(v);
@@ -331,6 +396,9 @@ impl StatsBuilder {
                     }
                     s.stride = s.stride.max(o.stride).max(2);
                     s.seen += o.seen;
+                    while s.values.len() > s.cap {
+                        s.halve();
+                    }
                 }
             }
         }
@@ -348,6 +416,21 @@ impl StatsBuilder {
                         *p += *q;
                     }
                 }
+            }
+            if dims_of(f) > PER_EPISODE_MAX_DIMS || per_channel(f) && !f.is_image() {
+                // No per-episode statistics (too wide), or ones whose counts are frames, not
+                // pixels: the global moments carry the old episodes.
+                if let Some(st) = old.features.get(&f.name) {
+                    for (j, m) in acc.moments.iter_mut().enumerate() {
+                        let mut e = Moments::from_stats(st, j);
+                        if per_channel(f) {
+                            e.n = st.count * (f.shape[0] * f.shape[1]) as u64;
+                            e.m2 = st.std[j] * st.std[j] * e.n as f64;
+                        }
+                        m.merge(&e);
+                    }
+                }
+                continue;
             }
             for ep in &old.episodes {
                 if let Some(st) = ep.features.get(&f.name) {
@@ -392,6 +475,10 @@ impl StatsBuilder {
                     st.set_moments(j, m);
                     sk.values.sort_by(f64::total_cmp);
                     st.set_quantiles(j, |q| quantile_sorted(&sk.values, q));
+                }
+                if per_channel(f) {
+                    // the moments counted pixels; `count` is frames
+                    st.count = n / (f.shape[0] * f.shape[1]).max(1) as u64;
                 }
                 st
             };

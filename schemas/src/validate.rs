@@ -17,7 +17,6 @@ use std::collections::BTreeSet;
 use std::fs::File;
 
 use arrow_array::{Array, Int64Array};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::Serialize;
 
 use crate::fsutil::hash_file;
@@ -60,6 +59,17 @@ impl ValidationReport {
 
 /// Validates an opened store.
 pub fn validate(store: &Store) -> ValidationReport {
+    crate::pq::guard(|| validate_unguarded(store)).unwrap_or_else(|what| ValidationReport {
+        problems: vec![Problem {
+            file: "frames".into(),
+            location: None,
+            message: what,
+        }],
+        ..ValidationReport::default()
+    })
+}
+
+fn validate_unguarded(store: &Store) -> ValidationReport {
     let mut r = ValidationReport::default();
     let m = store.manifest();
     let root = store.root();
@@ -168,7 +178,7 @@ pub fn validate(store: &Store) -> ValidationReport {
                 continue;
             }
         };
-        let builder = match ParquetRecordBatchReaderBuilder::try_new(file) {
+        let builder = match crate::pq::open(file) {
             Ok(b) => b,
             Err(e) => {
                 r.problems

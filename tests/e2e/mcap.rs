@@ -195,3 +195,114 @@ fn mcap_cat_decodes_json_channels() {
         assert_eq!(m["message"]["id"], i);
     }
 }
+
+/// Offsets of the records of an MCAP file: (opcode, offset of the record's body, body length).
+fn records_of(b: &[u8]) -> Vec<(u8, usize, usize)> {
+    let mut out = Vec::new();
+    let mut at = 8;
+    while at + 9 <= b.len() {
+        let op = b[at];
+        let len = u64::from_le_bytes(b[at + 1..at + 9].try_into().unwrap()) as usize;
+        out.push((op, at + 9, len));
+        if op == 0x02 {
+            break; // footer
+        }
+        at += 9 + len;
+    }
+    out
+}
+
+#[test]
+fn hostile_sizes_and_byte_mutations_never_crash_the_mcap_readers() {
+    let d = tmp();
+    let f = d.path().join("ros2.mcap");
+    py("make_mcap.py", &[f.as_os_str()]).ok();
+    let good = std::fs::read(&f).unwrap();
+    let recs = records_of(&good);
+    let (_, chunk, _) = *recs
+        .iter()
+        .find(|r| r.0 == 0x06)
+        .expect("the reference writer chunks");
+    // start, end time, uncompressed size, crc, compression (u32 length + name), records
+    assert_eq!(
+        &good[chunk + 28..chunk + 36],
+        b"\x04\0\0\0zstd",
+        "a zstd chunk"
+    );
+    let mapping = d.path().join("m.toml");
+    std::fs::write(
+        &mapping,
+        "fps = 10\n[[features]]\nname = \"action\"\ntopic = \"/cmd\"\nfield = \"data\"\n",
+    )
+    .unwrap();
+    let run_all = |bad: &std::path::Path, what: &str, with_ingest: bool| {
+        for args in [
+            vec!["mcap", "info"],
+            vec!["mcap", "records"],
+            vec!["mcap", "cat"],
+        ] {
+            let mut a: Vec<&std::ffi::OsStr> = args.iter().map(|s| s.as_ref()).collect();
+            a.push(bad.as_os_str());
+            let o = ptpdata(&a);
+            assert!(
+                o.code == 0 || o.code == 2,
+                "{what}: ptpdata {args:?} exited {}: {}",
+                o.code,
+                o.stderr
+            );
+            if o.code == 2 {
+                assert!(o.stderr.contains(&*bad.to_string_lossy()), "{}", o.stderr);
+            }
+        }
+        if !with_ingest {
+            return;
+        }
+        let out = d.path().join("store");
+        let o = ingest(bad, &out, &["--mapping", mapping.to_str().unwrap()]);
+        assert!(
+            o.code == 0 || o.code == 2,
+            "{what}: ingest exited {}: {}",
+            o.code,
+            o.stderr
+        );
+        let _ = std::fs::remove_dir_all(&out);
+    };
+    // the chunk's uncompressed size (after two u64 times) set to 2^60: refused, naming the size
+    let bad = d.path().join("huge.mcap");
+    let mut b = good.clone();
+    b[chunk + 16..chunk + 24].copy_from_slice(&(1u64 << 60).to_le_bytes());
+    std::fs::write(&bad, &b).unwrap();
+    let o = ptpdata(&["mcap".as_ref(), "info".as_ref(), bad.as_os_str()]);
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(
+        o.stderr.contains("1152921504606846976 bytes uncompressed"),
+        "{}",
+        o.stderr
+    );
+    run_all(&bad, "uncompressed size 2^60", true);
+    // every record length and the chunk's inner sizes set to huge values, one at a time
+    let mut fields: Vec<usize> = recs.iter().map(|r| r.1 - 8).collect();
+    fields.extend([chunk + 16, chunk + 36]); // uncompressed size, records length
+    for (k, at) in fields.into_iter().enumerate() {
+        for v in [u64::MAX, (good.len() as u64) * 1000] {
+            let mut b = good.clone();
+            b[at..at + 8].copy_from_slice(&v.to_le_bytes());
+            std::fs::write(&bad, &b).unwrap();
+            run_all(&bad, &format!("field {k} at {at} = {v}"), false);
+        }
+    }
+    // random byte mutations (deterministic)
+    let mut x = 0x2545F4914F6CDD1Du64;
+    for i in 0..20 {
+        let mut b = good.clone();
+        for _ in 0..1 + i % 4 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let at = (x as usize) % b.len();
+            b[at] = (x >> 32) as u8;
+        }
+        std::fs::write(&bad, &b).unwrap();
+        run_all(&bad, &format!("mutation {i}"), i % 4 == 0);
+    }
+}

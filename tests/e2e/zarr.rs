@@ -91,3 +91,93 @@ fn bad_replay_buffers_fail_clearly_and_write_nothing() {
     );
     assert!(!d.path().join("out").exists());
 }
+
+#[test]
+fn float_images_are_recognised_uint8_when_lossless_float_otherwise() {
+    let d = tmp();
+    let src = d.path().join("f.zarr");
+    py(
+        "zarr_buffer.py",
+        &["make".as_ref(), src.as_os_str(), "float_images".as_ref()],
+    )
+    .ok();
+    let store = d.path().join("store");
+    let o = ingest(&src, &store, &["--json"]).ok();
+    let j: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let w = j["warnings"].to_string();
+    assert!(
+        w.contains("data/img_f: float32 images holding only integers 0-255 are stored as uint8"),
+        "{w}"
+    );
+    assert!(
+        w.contains("data/depth: float32 images with values other than the integers 0-255 are stored as float32 images"),
+        "{w}"
+    );
+    let m = manifest(&store);
+    let feat = |n: &str| {
+        m["features"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|f| f["name"] == n)
+            .unwrap()
+            .clone()
+    };
+    assert_eq!(feat("img_f")["dtype"], "uint8");
+    assert_eq!(feat("img_f")["kind"], "image");
+    assert_eq!(feat("depth")["dtype"], "float32");
+    assert_eq!(feat("depth")["kind"], "image");
+    // values (the uint8 copy equals the float source), per-channel float statistics
+    let o = py(
+        "zarr_buffer.py",
+        &["check".as_ref(), src.as_os_str(), store.as_os_str()],
+    );
+    assert!(
+        o.code == 0 && o.stdout.starts_with("OK"),
+        "{}\n{}",
+        o.stdout,
+        o.stderr
+    );
+    ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
+}
+
+#[test]
+fn a_100k_wide_feature_ingests_in_bounded_memory() {
+    let d = tmp();
+    let src = d.path().join("wide.zarr");
+    py(
+        "zarr_buffer.py",
+        &["make".as_ref(), src.as_os_str(), "wide".as_ref()],
+    )
+    .ok();
+    let store = d.path().join("store");
+    let o = ingest(&src, &store, &["--json"]).ok();
+    let j: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let rss = j["peak_rss_mib"].as_f64().unwrap();
+    // 800 MB of raw float32; statistics of 100,000 elements used to keep every value of each
+    assert!(rss < 1024.0, "peak RSS {rss:.0} MiB");
+    let st: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(store.join("stats.json")).unwrap()).unwrap();
+    let wide = &st["features"]["wide"];
+    assert_eq!(wide["count"], 2000);
+    let mean_t = (0..2000).map(|t| (t % 97) as f64).sum::<f64>() / 2000.0;
+    for jx in [0usize, 54321, 99_999] {
+        let want = mean_t + (jx as f32 * 0.001f32) as f64;
+        let got = wide["mean"][jx].as_f64().unwrap();
+        assert!(
+            (got - want).abs() < 1e-3,
+            "mean[{jx}] = {got}, expected {want}"
+        );
+        assert_eq!(
+            wide["min"][jx].as_f64().unwrap(),
+            (jx as f32 * 0.001f32) as f64
+        );
+    }
+    assert_eq!(
+        st["quantiles_exact"], false,
+        "the wide feature's quantiles are sampled"
+    );
+    assert!(st["episodes"][0]["features"].get("wide").is_none());
+    assert!(st["episodes"][0]["features"].get("action").is_some());
+    ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
+}

@@ -103,6 +103,8 @@ struct Summary<'a> {
     frames_per_second: f64,
     content_hash: &'a str,
     warnings: &'a [String],
+    /// This process's peak resident memory (VmHWM), MiB.
+    peak_rss_mib: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     sync_report: Option<&'a serde_json::Value>,
 }
@@ -171,6 +173,7 @@ impl Args {
                 frames_per_second: report.frames_added as f64 / secs.max(1e-9),
                 content_hash: &m.content_hash,
                 warnings: &report.warnings,
+                peak_rss_mib: crate::util::peak_rss_mib(),
                 sync_report: m.env.pointer("/mcap/sync_report"),
             })?;
         } else {

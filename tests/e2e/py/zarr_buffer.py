@@ -21,7 +21,26 @@ import zarr
 from numcodecs import Blosc, Zlib, Zstd
 
 
+def make_wide(out):
+    """12 episodes, 2000 frames of a 100,000-wide float32 feature (800 MB raw) plus actions."""
+    shutil.rmtree(out, ignore_errors=True)
+    root = zarr.group(zarr.DirectoryStore(out))
+    data, meta = root.create_group("data"), root.create_group("meta")
+    n, w = 2000, 100_000
+    wide = data.zeros("wide", shape=(n, w), chunks=(50, w), dtype=np.float32,
+                      compressor=Blosc(cname="lz4", clevel=1, shuffle=Blosc.SHUFFLE))
+    cols = np.arange(w, dtype=np.float32) * np.float32(0.001)
+    for a in range(0, n, 50):
+        t = np.arange(a, a + 50)
+        wide[a:a + 50] = (t % 97).astype(np.float32)[:, None] + cols[None, :]
+    data.array("action", np.stack([np.arange(n), -np.arange(n)], 1).astype(np.float32))
+    lens = [167] * 11 + [n - 167 * 11]
+    meta.array("episode_ends", np.cumsum(lens).astype(np.int64))
+
+
 def make(out, variant):
+    if variant == "wide":
+        return make_wide(out)
     rng = np.random.default_rng(5)
     lens = [23, 17, 31, 12]
     n = sum(lens)
@@ -42,6 +61,11 @@ def make(out, variant):
         ends[2] = ends[1]
     if variant == "short_array":
         data.array("short", np.zeros((n - 1, 2), np.float32))
+    if variant == "float_images":
+        # Diffusion Policy keeps PushT's images as float32 holding 0..255; a depth map in [0, 1)
+        data.array("img_f", img.astype(np.float32), chunks=(7, 32, 40, 3),
+                   compressor=Blosc(cname="zstd", clevel=5, shuffle=Blosc.NOSHUFFLE))
+        data.array("depth", rng.uniform(0, 1, size=(n, 32, 40, 1)).astype(np.float32), chunks=(9, 32, 40, 1))
     if variant == "filters":
         from numcodecs import Delta
         data.array("delta", np.zeros((n, 2), np.float32), filters=[Delta(dtype="f4")])
@@ -70,6 +94,13 @@ def check(src, store):
             got = col.to_numpy(zero_copy_only=False).reshape(ref.shape)
         assert np.array_equal(got, ref.astype(ref.dtype.newbyteorder("="))), f["name"]
         assert f["shape"] == list(ref.shape[1:]), (f["name"], f["shape"], ref.shape)
+        if f["kind"] == "image" and f["dtype"] != "uint8":
+            # float images: statistics per channel over every pixel, unscaled
+            st = json.load(open(os.path.join(store, "stats.json")))["features"][f["name"]]
+            px = ref.reshape(-1, ref.shape[-1]).astype(np.float64)
+            assert st["count"] == ref.shape[0], st["count"]
+            for k, v in [("mean", px.mean(0)), ("std", px.std(0)), ("min", px.min(0)), ("max", px.max(0))]:
+                assert np.allclose(st[k], v, rtol=1e-9, atol=1e-12), (f["name"], k, st[k], v)
     print(f"OK {len(eps)} episodes, {frames.num_rows} frames, {len(m['features'])} arrays")
 
 
