@@ -416,7 +416,19 @@ impl Lerobot {
                 format!("v2.0, v2.1 or v3.0, found {cv:?}"),
             ));
         };
-        let fps = info.get("fps").and_then(|v| v.as_f64());
+        let fps = match info.get("fps") {
+            None | Some(Json::Null) => None,
+            Some(v) => match v.as_f64() {
+                Some(f) if f > 0.0 && f.is_finite() => Some(f),
+                _ => {
+                    return Err(layout(
+                        &info_path,
+                        "fps",
+                        format!("a positive frame rate, found {v}"),
+                    ))
+                }
+            },
+        };
         let chunks_size = info
             .get("chunks_size")
             .and_then(|v| v.as_u64())
@@ -1284,6 +1296,16 @@ impl OpenedSource for Lerobot {
         if !has_ts {
             let fps = self.plan.fps.unwrap_or(30.0);
             timestamps = (0..rows).map(|i| i as f64 / fps).collect();
+        }
+        if let Some(at) = timestamps.iter().position(|t| !t.is_finite() || *t < 0.0) {
+            return Err(layout(
+                &file,
+                format!("episode {} row {at}: timestamp", ep.index),
+                format!(
+                    "a finite timestamp of at least 0 s, found {}",
+                    timestamps[at]
+                ),
+            ));
         }
 
         // Videos, one decoder per camera in parallel.

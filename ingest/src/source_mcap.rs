@@ -49,6 +49,10 @@ use crate::source::{DatasetPlan, EpisodePlan, OpenedSource, Source, SourceSettin
 use crate::{layout, Error, Result};
 
 const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
+/// Highest `fps` a mapping may ask for.
+pub const MAX_FPS: f64 = 10_000.0;
+/// Most ticks one file may be aligned to (fps × its duration): 55 hours at 100 fps.
+pub const MAX_TICKS_PER_FILE: f64 = 2e7;
 
 /// The MCAP source.
 pub struct McapSource;
@@ -146,14 +150,52 @@ impl Mapping {
         } else {
             toml::from_str(&text).map_err(|e| bad(format!("a valid mapping ({e})")))?
         };
-        if !(m.fps > 0.0 && m.fps.is_finite()) {
-            return Err(bad(format!("fps > 0, found {}", m.fps)));
+        if !(m.fps > 0.0 && m.fps <= MAX_FPS) {
+            return Err(bad(format!(
+                "fps > 0 and at most {MAX_FPS} (ticks per second of the aligned store), found {}",
+                m.fps
+            )));
+        }
+        if let Some(a) = m.max_age {
+            if !(a > 0.0 && a.is_finite()) {
+                return Err(bad(format!("max_age > 0 seconds, found {a}")));
+            }
+        }
+        // serde ignores unknown keys beside a unit variant's tag (`split = "file"`), though the
+        // other tables refuse them: check the [episodes] keys by hand.
+        let generic: std::result::Result<serde_json::Value, String> =
+            if path.extension().and_then(|e| e.to_str()) == Some("json") {
+                serde_json::from_str(&text).map_err(|e| e.to_string())
+            } else {
+                toml::from_str::<toml::Value>(&text)
+                    .map_err(|e| e.to_string())
+                    .and_then(|v| serde_json::to_value(v).map_err(|e| e.to_string()))
+            };
+        if let Some(ep) = generic.ok().as_ref().and_then(|v| v.get("episodes")) {
+            let allowed: &[&str] = match m.episodes {
+                EpisodeSplit::File => &["split"],
+                EpisodeSplit::Gap { .. } => &["split", "gap"],
+                EpisodeSplit::Topic { .. } => &["split", "topic"],
+            };
+            if let Some(k) = ep
+                .as_object()
+                .and_then(|o| o.keys().find(|k| !allowed.contains(&k.as_str())))
+            {
+                return Err(bad(format!(
+                    "[episodes] keys {allowed:?} for this split, found unknown key {k:?}"
+                )));
+            }
         }
         if m.features.is_empty() {
             return Err(bad("at least one [[features]] entry".into()));
         }
         let mut names = std::collections::BTreeSet::new();
         for f in &m.features {
+            if f.name.trim().is_empty() {
+                return Err(bad(
+                    "features with non-empty names; one has name \"\"".into()
+                ));
+            }
             if !names.insert(f.name.as_str()) {
                 return Err(bad(format!(
                     "unique feature names; {:?} appears twice",
@@ -637,6 +679,18 @@ impl Mcap {
                 .collect();
             all.sort();
             let (first, last) = (all[0], *all.last().expect("non-empty"));
+            let ticks = (last - first) as f64 / step;
+            if ticks > MAX_TICKS_PER_FILE {
+                return Err(layout(
+                    &fd.path,
+                    "mapping fps",
+                    format!(
+                        "at most {MAX_TICKS_PER_FILE} ticks per file; {:.3} s at {} fps would be {ticks:.0} (lower fps, or check the clock)",
+                        (last - first) as f64 * 1e-9,
+                        mapping.fps
+                    ),
+                ));
+            }
             let segments: Vec<(i64, i64)> = match &mapping.episodes {
                 EpisodeSplit::File => vec![(first, last)],
                 EpisodeSplit::Gap { gap } => {
@@ -966,5 +1020,38 @@ mod tests {
         )
         .unwrap();
         assert!(Mapping::load(&p).unwrap_err().to_string().contains("bogus"));
+        for (text, want) in [
+            (
+                "fps = 1e12\n[[features]]\nname = \"a\"\ntopic = \"/a\"\n",
+                "at most 10000",
+            ),
+            (
+                "fps = 5\n[episodes]\nsplit = \"file\"\ngap = 3\n[[features]]\nname = \"a\"\ntopic = \"/a\"\n",
+                "unknown key \"gap\"",
+            ),
+            (
+                "fps = 5\n[episodes]\nsplit = \"gap\"\ngap = 3\ntopik = \"/e\"\n[[features]]\nname = \"a\"\ntopic = \"/a\"\n",
+                "topik",
+            ),
+            (
+                "fps = 5\n[[features]]\nname = \"\"\ntopic = \"/a\"\n",
+                "non-empty names",
+            ),
+            (
+                "fps = 5\nmax_age = -1\n[[features]]\nname = \"a\"\ntopic = \"/a\"\n",
+                "max_age > 0",
+            ),
+        ] {
+            std::fs::write(&p, text).unwrap();
+            let e = Mapping::load(&p).unwrap_err().to_string();
+            assert!(e.contains(want), "{text}: {e}");
+        }
+        let j = d.path().join("m.json");
+        std::fs::write(
+            &j,
+            r#"{"fps": 5, "episodes": {"split": "file", "extra": 1}, "features": [{"name": "a", "topic": "/a"}]}"#,
+        )
+        .unwrap();
+        assert!(Mapping::load(&j).unwrap_err().to_string().contains("extra"));
     }
 }

@@ -219,6 +219,7 @@ impl StoreWriter {
         mode: WriteMode,
         options: WriterOptions,
     ) -> Result<Self> {
+        check_features(&features)?;
         let target = &resolve_target(target).map_err(|e| Error::io(target, e))?;
         let lock = match PathLock::exclusive(target, options.lock_wait)
             .map_err(|e| Error::io(&PathLock::lock_path(target), e))?
@@ -505,6 +506,39 @@ fn carry_caches(target: &Path, tmp: &Path) -> Result<()> {
         }
         let dst = tmp.join(CACHE_DIR).join(&name);
         crate::fsutil::link_tree(&e.path(), &dst).map_err(|err| Error::io(&e.path(), err))?;
+    }
+    Ok(())
+}
+
+/// Feature names must be non-empty, unique and not those of the index columns; every feature
+/// must have at least one element per frame.
+fn check_features(features: &[Feature]) -> Result<()> {
+    let mut seen = std::collections::BTreeSet::new();
+    for f in features {
+        if f.name.trim().is_empty() {
+            return Err(Error::Schema(format!(
+                "a feature has the empty name {:?}; every feature needs a name",
+                f.name
+            )));
+        }
+        if ["episode_index", "frame_index", "timestamp"].contains(&f.name.as_str()) {
+            return Err(Error::Schema(format!(
+                "a feature may not be named {:?} (an index column of every frame part)",
+                f.name
+            )));
+        }
+        if !seen.insert(f.name.as_str()) {
+            return Err(Error::Schema(format!(
+                "two features are named {:?}",
+                f.name
+            )));
+        }
+        if f.elements() == 0 {
+            return Err(Error::Schema(format!(
+                "feature {:?} has shape {:?}: no values per frame",
+                f.name, f.shape
+            )));
+        }
     }
     Ok(())
 }

@@ -432,3 +432,28 @@ fn copy_tree(src: &std::path::Path, dst: &std::path::Path) {
         }
     }
 }
+
+#[test]
+fn feature_names_must_be_usable() {
+    let d = tempfile::tempdir().unwrap();
+    for (name, want) in [
+        ("", "empty name"),
+        ("timestamp", "index column"),
+        ("actions", "two features"),
+    ] {
+        let mut f = features();
+        if want == "two features" {
+            f[1].name = "actions".into();
+        } else {
+            f[0].name = name.into();
+        }
+        match StoreWriter::create(&d.path().join("s"), f, WriteMode::CreateNew, no_wait()) {
+            Err(Error::Schema(m)) => assert!(m.contains(want), "{m}"),
+            other => panic!(
+                "{name:?}: expected a schema error, got {:?}",
+                other.map(|_| ())
+            ),
+        }
+    }
+    assert!(!d.path().join("s").exists());
+}

@@ -224,3 +224,51 @@ fn duplicate_demo_numbers_are_refused() {
         &["demo_010", "demo_10", "both demo 10"],
     );
 }
+
+#[test]
+fn inputs_that_are_missing_empty_or_oddly_named_say_so() {
+    let d = tmp();
+    let out = d.path().join("s");
+    let missing = d.path().join("nope.hdf5");
+    let o = ingest(&missing, &out, &[]);
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("nope.hdf5") && o.stderr.contains("does not exist"),
+        "{}",
+        o.stderr
+    );
+    let empty = d.path().join("empty.hdf5");
+    std::fs::write(&empty, b"").unwrap();
+    let o = ingest(&empty, &out, &[]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("empty file (0 bytes)"), "{}", o.stderr);
+    use std::os::unix::ffi::OsStrExt;
+    let odd = d.path().join(std::ffi::OsStr::from_bytes(b"caf\xe9.hdf5"));
+    std::fs::copy(testdata("robosuite/lift-1.4.1.hdf5"), &odd).unwrap();
+    let o = ingest(&odd, &out, &[]);
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("valid UTF-8") && !o.stderr.contains("truncated"),
+        "{}",
+        o.stderr
+    );
+    // a damaged MCAP names the file and the damage, not "expected not a readable …"
+    let f = d.path().join("r.mcap");
+    py("make_mcap.py", &[f.as_os_str()]).ok();
+    let b = std::fs::read(&f).unwrap();
+    std::fs::write(&f, &b[..b.len() / 2]).unwrap();
+    let m = d.path().join("m.toml");
+    std::fs::write(
+        &m,
+        "fps = 10\n[[features]]\nname = \"a\"\ntopic = \"/cmd\"\nfield = \"data\"\n",
+    )
+    .unwrap();
+    let o = ingest(&f, &out, &["--mapping", m.to_str().unwrap()]);
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("r.mcap") && !o.stderr.contains("expected not"),
+        "{}",
+        o.stderr
+    );
+    assert!(!out.exists());
+}

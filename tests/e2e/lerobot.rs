@@ -143,6 +143,18 @@ fn bad_lerobot_inputs_fail_clearly_and_write_nothing() {
             "expected at least one episode",
         ),
         (
+            lerobot_fixture(d.path(), "v21", "fps_zero", &["1"]),
+            "meta/info.json: fps: expected a positive frame rate, found 0",
+        ),
+        (
+            lerobot_fixture(d.path(), "v30", "fps_negative", &["1"]),
+            "fps: expected a positive frame rate, found -30",
+        ),
+        (
+            lerobot_fixture(d.path(), "v21", "nan_timestamp", &["1"]),
+            "episode 0 row 5: timestamp: expected a finite timestamp of at least 0 s, found NaN",
+        ),
+        (
             testdata("lerobot/meta-only-v30-apple-storage"),
             "chunk-XXX/file-XXX.parquet files (LeRobot v3.0 episode table); none found",
         ),

@@ -89,7 +89,8 @@ def main(out, version, variant, n_eps=3, hw="64x64", cams=2, codec="av1"):
     info = {
         "codebase_version": "v3.0" if v3 else "v2.1", "robot_type": "fixture_arm",
         "total_episodes": n_eps, "total_frames": sum(lengths), "total_tasks": len(tasks),
-        "chunks_size": 1000, "fps": FPS, "splits": {"train": f"0:{n_eps}"},
+        "chunks_size": 1000, "fps": {"fps_zero": 0, "fps_negative": -30}.get(variant, FPS),
+        "splits": {"train": f"0:{n_eps}"},
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet" if v3
         else "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
         "video_path": None if variant == "png" else (
@@ -111,7 +112,8 @@ def main(out, version, variant, n_eps=3, hw="64x64", cams=2, codec="av1"):
             "action": pa.array(list(action), type=pa.list_(pa.float32())),
             "next.reward": pa.array(rng.random(n).astype(np.float32)),
             "next.done": pa.array([t == n - 1 for t in range(n)]),
-            "timestamp": pa.array((np.arange(n) / FPS).astype(np.float32)),
+            "timestamp": pa.array(np.where(np.arange(n) == 5, np.nan, np.arange(n) / FPS).astype(np.float32)
+                                  if variant == "nan_timestamp" else (np.arange(n) / FPS).astype(np.float32)),
             "frame_index": pa.array(np.arange(n, dtype=np.int64)),
             "episode_index": pa.array(np.full(n, ep, dtype=np.int64)),
             "index": pa.array(np.arange(index, index + n, dtype=np.int64)),
