@@ -1299,7 +1299,7 @@ impl OpenedSource for Lerobot {
         }
         if let Some(at) = timestamps.iter().position(|t| !t.is_finite() || *t < 0.0) {
             return Err(layout(
-                &file,
+                file,
                 format!("episode {} row {at}: timestamp", ep.index),
                 format!(
                     "a finite timestamp of at least 0 s, found {}",
