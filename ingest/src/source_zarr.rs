@@ -70,6 +70,9 @@ struct Array {
     /// The last few decoded chunks: episodes are usually shorter than a chunk, so consecutive
     /// episodes (read by one worker, in order) would otherwise decode the same chunk again.
     recent: Arc<std::sync::Mutex<RecentChunks>>,
+    /// Non-uint8 images stored as uint8: chunks are converted (and checked) once, when decoded,
+    /// and cached and copied as bytes.
+    as_u8: bool,
 }
 
 use std::sync::Arc;
@@ -77,8 +80,13 @@ use std::sync::Arc;
 /// Decoded chunks by chunk coordinates, oldest first.
 type RecentChunks = std::collections::VecDeque<(Vec<usize>, Arc<Vec<u8>>)>;
 
+/// Largest decoded chunk an array may declare (DP's are tens of MB).
+const MAX_CHUNK_BYTES: usize = 1 << 31;
+/// Largest frame (one row of an array) an array may declare.
+const MAX_FRAME_BYTES: usize = 1 << 30;
+
 /// Decoded chunks an array keeps (per array, shared by the workers).
-const RECENT_CHUNKS: usize = 3;
+const RECENT_CHUNKS: usize = 8;
 /// Bytes of decoded chunks an array keeps at most (beyond its newest chunk).
 const RECENT_BYTES: usize = 48 << 20;
 
@@ -106,6 +114,22 @@ impl Array {
             return Err(bad(
                 "chunks",
                 format!("one positive chunk size per dimension of {shape:?}, found {chunks:?}"),
+            ));
+        }
+        // Sizes come from the file: bound them before anything is allocated from them.
+        let elems = |dims: &[usize]| dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        if elems(&chunks).is_none_or(|n| n.saturating_mul(8) > MAX_CHUNK_BYTES) {
+            return Err(bad(
+                "chunks",
+                format!("chunks of at most {MAX_CHUNK_BYTES} bytes, found {chunks:?}"),
+            ));
+        }
+        if elems(&shape[1..]).is_none_or(|n| n.saturating_mul(8) > MAX_FRAME_BYTES)
+            || elems(&shape).is_none()
+        {
+            return Err(bad(
+                "shape",
+                format!("frames of at most {MAX_FRAME_BYTES} bytes, found shape {shape:?}"),
             ));
         }
         let dt = j
@@ -192,6 +216,7 @@ impl Array {
                 .unwrap_or(".")
                 .to_string(),
             recent: Default::default(),
+            as_u8: false,
         })
     }
 
@@ -201,6 +226,15 @@ impl Array {
     }
 
     /// Elements of one row (all axes after the first).
+    /// Bytes of one element as rows are handed out (1 for images stored as uint8).
+    fn out_item(&self) -> usize {
+        if self.as_u8 {
+            1
+        } else {
+            self.item()
+        }
+    }
+
     fn row_elems(&self) -> usize {
         self.shape[1..].iter().product()
     }
@@ -259,7 +293,29 @@ impl Array {
                 return Ok(c.clone());
             }
         }
-        let c = Arc::new(self.chunk(coords)?);
+        let mut raw = self.chunk(coords)?;
+        if self.as_u8 {
+            let conv = if self.dtype == DType::Float32 {
+                f32_bytes_to_u8(&raw)
+            } else {
+                to_u8(&bytes_to_values(self.dtype, raw.clone()))
+            };
+            raw = conv.map_err(|at| {
+                let v = bytes_to_values(self.dtype, raw);
+                let per_frame = self.row_elems().max(1);
+                layout(
+                    &self.dir,
+                    format!("chunk {coords:?}"),
+                    format!(
+                        "integers 0-255 (its first and last chunks held only those, so it is stored as a uint8 image), but frame {} of the chunk, element {}, is {}",
+                        at / per_frame,
+                        at % per_frame,
+                        v.get_f64(at)
+                    ),
+                )
+            })?;
+        }
+        let c = Arc::new(raw);
         if let Ok(mut r) = self.recent.lock() {
             // at most RECENT_CHUNKS chunks and RECENT_BYTES bytes (but always the newest)
             r.push_back((coords.to_vec(), c.clone()));
@@ -274,7 +330,7 @@ impl Array {
 
     /// Rows `a..b` (C order, native endian), assembled from every chunk they overlap.
     fn rows(&self, a: usize, b: usize) -> Result<Vec<u8>> {
-        let mut out = vec![0u8; (b - a) * self.row_elems() * self.item()];
+        let mut out = vec![0u8; (b - a) * self.row_elems() * self.out_item()];
         self.rows_into(a, b, &mut out)?;
         Ok(out)
     }
@@ -295,6 +351,9 @@ impl Array {
                 self.rows_into(a, b, bytes)?;
                 Values::$v(out)
             }};
+        }
+        if self.as_u8 {
+            return Ok(Values::Uint8(self.rows(a, b)?));
         }
         Ok(match self.dtype {
             DType::Uint16 => typed!(u16, Uint16),
@@ -339,7 +398,7 @@ impl Array {
     /// Copies the part of `chunk` (at chunk coordinates `coords`) inside rows `a..b` into `out`
     /// (rows `a..b` of the full array), one contiguous run along the last axis at a time.
     fn copy_chunk(&self, chunk: &[u8], coords: &[usize], a: usize, b: usize, out: &mut [u8]) {
-        let item = self.item();
+        let item = self.out_item();
         let nd = self.shape.len();
         let start: Vec<usize> = (0..nd).map(|d| coords[d] * self.chunks[d]).collect();
         let ext: Vec<usize> = (0..nd)
@@ -358,9 +417,12 @@ impl Array {
         if r0 >= r1 {
             return;
         }
-        if nd == 1 {
-            let (src, dst) = (r0 * item, (start[0] + r0 - a) * item);
-            let len = (r1 - r0) * item;
+        // Chunks spanning every axis but the first (the usual layout: whole frames per chunk)
+        // hold rows r0..r1 as one contiguous run, as does any 1-d array.
+        if (1..nd).all(|d| self.chunks[d] == self.shape[d]) {
+            let frame = cstride[0] * item;
+            let (src, dst) = (r0 * frame, (start[0] + r0 - a) * frame);
+            let len = (r1 - r0) * frame;
             out[dst..dst + len].copy_from_slice(&chunk[src..src + len]);
             return;
         }
@@ -425,8 +487,6 @@ fn blosc_decompress(src: &[u8], n: usize) -> std::result::Result<Vec<u8>, String
 pub struct Zarr {
     root: PathBuf,
     arrays: Vec<Array>,
-    /// Per array: non-uint8 images stored as uint8 (see `open`).
-    u8_images: Vec<bool>,
     ends: Vec<usize>,
     plan: DatasetPlan,
     allow_nonfinite: bool,
@@ -434,20 +494,80 @@ pub struct Zarr {
 
 /// The first value that is not an integer 0–255, if any.
 fn first_not_u8(v: &Values) -> Option<usize> {
-    let bad = |x: f64| !(0.0..=255.0).contains(&x) || x.fract() != 0.0;
-    match v {
-        Values::Float32(x) => x.iter().position(|&f| bad(f as f64)),
-        Values::Float64(x) => x.iter().position(|&f| bad(f)),
-        _ => (0..v.len()).find(|&i| bad(v.get_f64(i))),
-    }
+    to_u8(v).err()
 }
 
-/// The values of a feature that passed [`first_not_u8`], as bytes.
-fn to_u8(v: &Values) -> Vec<u8> {
+/// [`to_u8`] for little-endian float32 bytes, in one pass without a float vector: adding 2^23
+/// to a float in [0, 256) rounds it to an integer held in the low mantissa bits, so the byte is
+/// those bits, and the value was an integer exactly when subtracting 2^23 gives it back. Only
+/// adds, compares and bit moves: vectorised on plain x86-64 (where `round` and saturating casts
+/// are not).
+fn f32_bytes_to_u8(raw: &[u8]) -> std::result::Result<Vec<u8>, usize> {
+    const MAGIC: f32 = 8_388_608.0;
+    #[inline(always)]
+    #[allow(clippy::manual_range_contains)] // non-short-circuit `&`, so the loop vectorises
+    fn one(f: f32, bad: &mut u32) -> u8 {
+        let t = f + MAGIC;
+        *bad |= u32::from(!((f >= 0.0) & (f <= 255.0) & (t - MAGIC == f)));
+        t.to_bits() as u8
+    }
+    let n = raw.len() / 4;
+    let mut out = vec![0u8; n];
+    let mut bad = 0u32;
+    // SAFETY: any 4 bytes are a valid f32; align_to hands out only the aligned middle.
+    let (head, mid, _) = unsafe { raw[..n * 4].align_to::<f32>() };
+    if head.is_empty() && cfg!(target_endian = "little") {
+        for (o, &f) in out.iter_mut().zip(mid) {
+            *o = one(f, &mut bad);
+        }
+    } else {
+        for (o, c) in out.iter_mut().zip(raw.chunks_exact(4)) {
+            *o = one(f32::from_le_bytes([c[0], c[1], c[2], c[3]]), &mut bad);
+        }
+    }
+    if bad == 0 {
+        return Ok(out);
+    }
+    Err(raw
+        .chunks_exact(4)
+        .position(|c| {
+            let f = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+            !((0.0..=255.0).contains(&f) && f.fract() == 0.0)
+        })
+        .unwrap_or(0))
+}
+
+/// The values as bytes if every one is an integer 0–255, else the index of the first that is
+/// not. `x as u8` saturates, so the round trip is exact only for integers in range; conversion
+/// and check are two straight passes the compiler vectorises.
+fn to_u8(v: &Values) -> std::result::Result<Vec<u8>, usize> {
+    fn conv<T: Copy + PartialEq>(
+        x: &[T],
+        to: impl Fn(T) -> u8,
+        back: impl Fn(u8) -> T,
+    ) -> std::result::Result<Vec<u8>, usize> {
+        let out: Vec<u8> = x.iter().map(|&e| to(e)).collect();
+        let ok = x
+            .iter()
+            .zip(&out)
+            .fold(true, |ok, (&e, &b)| ok & (back(b) == e));
+        if ok {
+            Ok(out)
+        } else {
+            Err(x
+                .iter()
+                .zip(&out)
+                .position(|(&e, &b)| back(b) != e)
+                .unwrap_or(0))
+        }
+    }
     match v {
-        Values::Float32(x) => x.iter().map(|&f| f as u8).collect(),
-        Values::Float64(x) => x.iter().map(|&f| f as u8).collect(),
-        _ => (0..v.len()).map(|i| v.get_f64(i) as u8).collect(),
+        Values::Float32(x) => conv(x, |f| f as u8, |b| b as f32),
+        Values::Float64(x) => conv(x, |f| f as u8, |b| b as f64),
+        _ => {
+            let x: Vec<f64> = (0..v.len()).map(|i| v.get_f64(i)).collect();
+            conv(&x, |f| f as u8, |b| b as f64)
+        }
     }
 }
 
@@ -547,7 +667,6 @@ impl Zarr {
         let mut arrays = Vec::new();
         let mut features = Vec::new();
         let mut warnings = Vec::new();
-        let mut u8_images = Vec::new();
         for k in &keys {
             let a = Array::open(&data.join(k))?;
             if a.shape[0] != total {
@@ -582,7 +701,12 @@ impl Zarr {
                     ));
                 }
             }
-            u8_images.push(to_u8);
+            let mut a = a;
+            a.as_u8 = to_u8;
+            // the probe above cached chunks in the source dtype
+            if let Ok(mut r) = a.recent.lock() {
+                r.clear();
+            }
             let kind = if image {
                 FeatureKind::Image
             } else if k.starts_with("action") {
@@ -639,7 +763,6 @@ impl Zarr {
         Ok(Zarr {
             root: root.to_path_buf(),
             arrays,
-            u8_images,
             ends,
             plan,
             allow_nonfinite: settings.allow_nonfinite,
@@ -697,29 +820,8 @@ impl OpenedSource for Zarr {
         let b = self.ends[index];
         let a = if index == 0 { 0 } else { self.ends[index - 1] };
         let mut columns = Vec::with_capacity(self.arrays.len());
-        for ((arr, f), &as_u8) in self
-            .arrays
-            .iter()
-            .zip(&self.plan.features)
-            .zip(&self.u8_images)
-        {
-            let mut v = arr.values(a, b)?;
-            if as_u8 {
-                if let Some(at) = first_not_u8(&v) {
-                    let n = f.elements().max(1);
-                    return Err(layout(
-                        &arr.dir,
-                        format!("data/{}", f.name),
-                        format!(
-                            "integers 0-255 in every frame (its first and last chunks held only those, so it is stored as a uint8 image), but frame {} element {} is {}",
-                            a + at / n,
-                            at % n,
-                            v.get_f64(at)
-                        ),
-                    ));
-                }
-                v = Values::Uint8(to_u8(&v));
-            }
+        for (arr, f) in self.arrays.iter().zip(&self.plan.features) {
+            let v = arr.values(a, b)?;
             if !self.allow_nonfinite {
                 if let Some(at) = v.first_nonfinite() {
                     let n = f.elements().max(1);

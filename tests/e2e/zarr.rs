@@ -139,6 +139,26 @@ fn float_images_are_recognised_uint8_when_lossless_float_otherwise() {
         o.stderr
     );
     ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
+    // integers in the first and last chunks but not in a middle one: refused, naming the value
+    let src = d.path().join("m.zarr");
+    py(
+        "zarr_buffer.py",
+        &[
+            "make".as_ref(),
+            src.as_os_str(),
+            "float_images_mixed".as_ref(),
+        ],
+    )
+    .ok();
+    let out = d.path().join("store-m");
+    let o = ingest(&src, &out, &[]);
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(
+        o.stderr.contains("data/img_f") && o.stderr.contains("is 12.5"),
+        "{}",
+        o.stderr
+    );
+    assert!(!out.exists());
 }
 
 #[test]

@@ -35,6 +35,10 @@ pub enum BenchCommand {
     /// LeRobot v3.0 ingest (two AV1 96x96 cameras): ptpdata vs the ffmpeg command line decoding
     /// the same videos into raw RGB frames (the decode floor), frames/s and the ratio.
     Lerobot(super::bench_lerobot::LerobotBench),
+    /// Diffusion Policy zarr ingest on a PushT-shaped replay buffer (float32 96x96 images holding
+    /// 0..255, stored as uint8) vs the same data as robomimic HDF5, same run: seconds, peak RSS
+    /// and the ratio (target: within 2x of the HDF5 path).
+    Zarr(super::bench_zarr::ZarrBench),
     /// Scripted MuJoCo collection (aloha-return, square-long; one 84x84 camera): seconds per episode on one
     /// worker (target <= 5 s per 400 steps) and the speed-up on all cores.
     Collect(super::bench_collect::CollectBench),
@@ -49,6 +53,7 @@ impl BenchCommand {
             BenchCommand::Train(b) => b.run(),
             BenchCommand::Lerobot(b) => b.run(),
             BenchCommand::Collect(b) => b.run(),
+            BenchCommand::Zarr(b) => b.run(),
         }
     }
 }

@@ -6,6 +6,7 @@ mod bench_collect;
 mod bench_lerobot;
 mod bench_sampler;
 mod bench_train;
+mod bench_zarr;
 mod cache;
 mod collect;
 mod demo;

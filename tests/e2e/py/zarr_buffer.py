@@ -61,6 +61,11 @@ def make(out, variant):
         ends[2] = ends[1]
     if variant == "short_array":
         data.array("short", np.zeros((n - 1, 2), np.float32))
+    if variant == "float_images_mixed":
+        # integral in the first and last chunks, not in a middle one
+        f = img.astype(np.float32)
+        f[40, 3, 4, 1] = 12.5
+        data.array("img_f", f, chunks=(7, 32, 40, 3))
     if variant == "float_images":
         # Diffusion Policy keeps PushT's images as float32 holding 0..255; a depth map in [0, 1)
         data.array("img_f", img.astype(np.float32), chunks=(7, 32, 40, 3),
