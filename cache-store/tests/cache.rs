@@ -338,7 +338,10 @@ fn interrupted_build_resumes_from_finished_shards() {
         })
     }));
     assert!(crashed.is_err());
-    assert!(list(&store).unwrap().iter().any(|e| e.status == "building"));
+    assert!(list(&store)
+        .unwrap()
+        .iter()
+        .any(|e| e.status == "interrupted"));
     assert!(
         CacheEntry::open(&store, "").is_err(),
         "no complete entry is visible"
