@@ -1,6 +1,6 @@
 """Writes the seed inputs of the fuzz targets into fuzz/seeds/<target>/ (small, committed), from
 files the formats' own writers make: mcap-ros2-support, mcap, mcap-protobuf-support, zarr-python,
-pyarrow (through a ptpdata store) and the shared LeRobot metadata. Run by scripts/fuzz.sh --seeds
+pyarrow (LeRobot metadata, and a ptpdata store). Run by scripts/fuzz.sh --seeds
 with the project venv: `.venv/bin/python fuzz/make_seeds.py PTPDATA_BINARY`."""
 import json
 import os
@@ -78,11 +78,14 @@ time = "header"
         "features": [{"name": "observation.images.top", "topic": "/cam", "kind": "image"},
                      {"name": "action", "topic": "/cmd", "field": "data", "dtype": "float32"}],
     }).encode())
-    # LeRobot v2.1 metadata (a few episodes)
-    meta = REPO.parent / "shared/testdata/lerobot/v21-g1/meta"
-    lines = lambda p, n: b"".join((meta / p).read_bytes().splitlines(keepends=True)[:n])
-    put("lerobot_meta", "v21-g1", SEP.join([
-        (meta / "info.json").read_bytes(), lines("episodes.jsonl", 3), lines("tasks.jsonl", 3), b""]))
+    # LeRobot v2.1 metadata, from the test suite's own writer (2 episodes, one 8x8 PNG camera)
+    lr = tmp / "lerobot"
+    subprocess.run([py, REPO / "tests/e2e/py/make_lerobot.py", lr, "v21", "png", "2", "8x8", "1"],
+                   check=True, stdout=subprocess.DEVNULL)
+    meta = lr / "meta"
+    put("lerobot_meta", "v21-png", SEP.join([
+        (meta / "info.json").read_bytes(), (meta / "episodes.jsonl").read_bytes(),
+        (meta / "tasks.jsonl").read_bytes(), b""]))
     # zarr v2 arrays (zarr-python): action (20, 2) float32 in one Blosc chunk, episode_ends
     import numpy as np
     import zarr

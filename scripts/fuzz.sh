@@ -5,8 +5,8 @@
 #                                   zarr store; see ingest/src/fuzz_entry.rs for each input layout)
 #   scripts/fuzz.sh all SECONDS     every target for SECONDS each
 # The working corpus is fuzz/corpus/TARGET (not committed), started from the committed seeds in
-# fuzz/seeds/TARGET and, for mcap, the shared MCAP files (conformance suite, rosbag2, the mcap
-# crate's). A crash leaves its input in fuzz/artifacts/TARGET/; minimise it with
+# fuzz/seeds/TARGET and, for mcap and lerobot_meta, the shared real files (the MCAP conformance
+# suite, rosbag2 bags, the mcap crate's files; the G1 LeRobot metadata). A crash leaves its input in fuzz/artifacts/TARGET/; minimise it with
 #   (cd fuzz && cargo +nightly fuzz tmin -O TARGET artifacts/TARGET/crash-…)
 # and commit the result to fuzz/regressions/TARGET/, which `cargo test` replays on stable.
 set -euo pipefail
@@ -20,9 +20,15 @@ if ! cargo +nightly --version >/dev/null 2>&1; then
   exit 2
 fi
 command -v cargo-fuzz >/dev/null 2>&1 || cargo +nightly install cargo-fuzz --locked
-mkdir -p fuzz/corpus/mcap
+# The shared real files start the working corpora (copied there, never into the repository).
+mkdir -p fuzz/corpus/mcap fuzz/corpus/lerobot_meta
 if [ -d ../shared/testdata/mcap ] && [ -z "$(ls -A fuzz/corpus/mcap)" ]; then
   find ../shared/testdata/mcap -name '*.mcap' -size -512k -exec cp {} fuzz/corpus/mcap/ \;
+fi
+if [ -d ../shared/testdata/lerobot/v21-g1/meta ] && [ -z "$(ls -A fuzz/corpus/lerobot_meta)" ]; then
+  m=../shared/testdata/lerobot/v21-g1/meta
+  { cat "$m/info.json"; printf '\n#####\n'; head -3 "$m/episodes.jsonl"; printf '\n#####\n'
+    cat "$m/tasks.jsonl"; printf '\n#####\n'; } > fuzz/corpus/lerobot_meta/v21-g1
 fi
 cd fuzz
 for t in "${targets[@]}"; do

@@ -177,39 +177,23 @@ pub fn swap_into_place(src: &Path, dst: &Path) -> io::Result<()> {
     if !dst.exists() {
         fs::rename(src, dst)?;
     } else {
-        let a = CString::new(src.as_os_str().as_bytes())?;
-        let b = CString::new(dst.as_os_str().as_bytes())?;
-        // SAFETY: both are valid NUL-terminated paths; the syscall only reads them.
-        let rc = unsafe {
-            libc::renameat2(
-                libc::AT_FDCWD,
-                a.as_ptr(),
-                libc::AT_FDCWD,
-                b.as_ptr(),
-                libc::RENAME_EXCHANGE,
-            )
-        };
-        if rc == 0 {
-            fs::remove_dir_all(src)?;
-        } else {
-            let err = io::Error::last_os_error();
-            if !matches!(err.raw_os_error(), Some(libc::EINVAL) | Some(libc::ENOSYS)) {
+        if let Err(err) = renameat2(src, dst, libc::RENAME_EXCHANGE) {
+            if !unsupported(&err) {
                 return Err(err);
             }
             let aside = src.with_extension("old");
             fs::rename(dst, &aside)?;
             fs::rename(src, dst)?;
             fs::remove_dir_all(&aside)?;
+        } else {
+            fs::remove_dir_all(src)?;
         }
     }
     fsync_dir(&parent_of(dst))
 }
 
-/// Moves `src` to `dst` only if nothing is at `dst` (`renameat2(RENAME_NOREPLACE)`): a directory
-/// made at the target while the writer ran is never replaced, even an empty one. Fails with
-/// `ErrorKind::AlreadyExists` when `dst` exists. File systems without `RENAME_NOREPLACE` fall back
-/// to a check followed by `rename`.
-pub fn rename_noreplace(src: &Path, dst: &Path) -> io::Result<()> {
+/// `renameat2(src, dst, flags)` on paths relative to the working directory.
+fn renameat2(src: &Path, dst: &Path, flags: libc::c_uint) -> io::Result<()> {
     let a = CString::new(src.as_os_str().as_bytes())?;
     let b = CString::new(dst.as_os_str().as_bytes())?;
     // SAFETY: both are valid NUL-terminated paths; the syscall only reads them.
@@ -219,12 +203,28 @@ pub fn rename_noreplace(src: &Path, dst: &Path) -> io::Result<()> {
             a.as_ptr(),
             libc::AT_FDCWD,
             b.as_ptr(),
-            libc::RENAME_NOREPLACE,
+            flags,
         )
     };
-    if rc != 0 {
-        let err = io::Error::last_os_error();
-        if !matches!(err.raw_os_error(), Some(libc::EINVAL) | Some(libc::ENOSYS)) {
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(io::Error::last_os_error())
+    }
+}
+
+/// Whether a `renameat2` error means the file system lacks the flag.
+fn unsupported(err: &io::Error) -> bool {
+    matches!(err.raw_os_error(), Some(libc::EINVAL) | Some(libc::ENOSYS))
+}
+
+/// Moves `src` to `dst` only if nothing is at `dst` (`renameat2(RENAME_NOREPLACE)`): a directory
+/// made at the target while the writer ran is never replaced, even an empty one. Fails with
+/// `ErrorKind::AlreadyExists` when `dst` exists. File systems without `RENAME_NOREPLACE` fall back
+/// to a check followed by `rename`.
+pub fn rename_noreplace(src: &Path, dst: &Path) -> io::Result<()> {
+    if let Err(err) = renameat2(src, dst, libc::RENAME_NOREPLACE) {
+        if !unsupported(&err) {
             return Err(err);
         }
         if fs::symlink_metadata(dst).is_ok() {

@@ -36,18 +36,7 @@ fn encoder(dir: &Path, name: &str, backbone: Backbone, output_dim: usize) -> Pat
 
 /// A demo store of `episodes` episodes, one per part (so one cache shard each).
 fn demo_store(dir: &Path, episodes: usize) -> (PathBuf, PathBuf) {
-    let demo = dir.join("demo");
-    ptpdata(&[
-        "demo".as_ref(),
-        "--out".as_ref(),
-        demo.as_os_str(),
-        "--episodes".as_ref(),
-        episodes.to_string().as_ref(),
-        "--json".as_ref(),
-        "--no-train".as_ref(),
-    ])
-    .ok();
-    let src = demo.join("demo.hdf5");
+    let src = demo_hdf5(dir, episodes);
     let store = dir.join("store");
     ingest(&src, &store, &["--part-mib", "1"]).ok();
     (src, store)

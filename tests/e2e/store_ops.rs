@@ -197,18 +197,7 @@ fn info_and_stats_human_and_json() {
 #[test]
 fn kill_9_mid_ingest_leaves_no_store_and_a_rerun_completes() {
     let d = tmp();
-    let demo_dir = d.path().join("demo");
-    ptpdata(&[
-        "demo".as_ref(),
-        "--out".as_ref(),
-        demo_dir.as_os_str(),
-        "--episodes".as_ref(),
-        "120".as_ref(),
-        "--json".as_ref(),
-        "--no-train".as_ref(),
-    ])
-    .ok();
-    let src = demo_dir.join("demo.hdf5");
+    let src = demo_hdf5(d.path(), 120);
     let store = d.path().join("s");
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
         .args(["ingest", "-q", "--threads", "1", "--part-mib", "1", "--out"])
@@ -261,22 +250,6 @@ fn kill_9_mid_ingest_leaves_no_store_and_a_rerun_completes() {
     );
 }
 
-/// `ptpdata demo --no-train` in `dir`: a generated robomimic file of `episodes` demos.
-fn demo_file(dir: &std::path::Path, episodes: usize) -> std::path::PathBuf {
-    let demo = dir.join("demo");
-    ptpdata(&[
-        "demo".as_ref(),
-        "--out".as_ref(),
-        demo.as_os_str(),
-        "--episodes".as_ref(),
-        episodes.to_string().as_ref(),
-        "--json".as_ref(),
-        "--no-train".as_ref(),
-    ])
-    .ok();
-    demo.join("demo.hdf5")
-}
-
 fn spawn_ingest(
     src: &std::path::Path,
     out: &std::path::Path,
@@ -298,7 +271,7 @@ fn spawn_ingest(
 #[test]
 fn concurrent_writers_of_one_store_lose_nothing() {
     let d = tmp();
-    let src = demo_file(d.path(), 40);
+    let src = demo_hdf5(d.path(), 40);
     let store = d.path().join("s");
     ingest(&src, &store, &["--name", "mine"]).ok();
     // four appends started together: all land, one version each, no episode lost

@@ -141,3 +141,20 @@ pub fn temp_leftovers(dir: &Path) -> Vec<String> {
 pub fn tmp() -> tempfile::TempDir {
     tempfile::tempdir().expect("temp dir")
 }
+
+/// `ptpdata demo --no-train` into `dir/demo`: a generated robomimic file of `episodes` demos (two
+/// 84x84 cameras and low-dim observations); returns its path.
+pub fn demo_hdf5(dir: &Path, episodes: usize) -> PathBuf {
+    let demo = dir.join("demo");
+    ptpdata(&[
+        "demo".as_ref(),
+        "--out".as_ref(),
+        demo.as_os_str(),
+        "--episodes".as_ref(),
+        episodes.to_string().as_ref(),
+        "--json".as_ref(),
+        "--no-train".as_ref(),
+    ])
+    .ok();
+    demo.join("demo.hdf5")
+}
