@@ -59,12 +59,31 @@ impl<W: Write> Write for HashingWriter<W> {
     }
 }
 
-/// blake3 (hex) and size of a file. Large files are memory-mapped and hashed on the rayon pool
-/// (several GB/s), which is what makes checking every frame part on first read affordable.
+/// blake3 (hex) and size of a file, read in 4 MiB blocks each hashed on the rayon pool (several
+/// GB/s), which is what makes checking every frame part on first read affordable. Not memory
+/// mapped: mapped file pages count as the process's resident memory, and hashing a 1 GiB input
+/// that way put an ingest at 1.3 GiB peak RSS.
 pub fn hash_file(path: &Path) -> io::Result<(String, u64)> {
+    use std::io::Read;
+    let mut f = File::open(path)?;
     let mut h = blake3::Hasher::new();
-    let n = File::open(path)?.metadata()?.len();
-    h.update_mmap_rayon(path)?;
+    let mut buf = vec![0u8; 4 << 20];
+    let mut n = 0u64;
+    loop {
+        let mut filled = 0;
+        while filled < buf.len() {
+            let k = f.read(&mut buf[filled..])?;
+            if k == 0 {
+                break;
+            }
+            filled += k;
+        }
+        if filled == 0 {
+            break;
+        }
+        h.update_rayon(&buf[..filled]);
+        n += filled as u64;
+    }
     Ok((h.finalize().to_hex().to_string(), n))
 }
 
