@@ -41,6 +41,8 @@ pub struct FlatRecords<'a> {
     reader: mcap::sans_io::LinearReader,
     pending: std::collections::VecDeque<Record<'static>>,
     limit: u64,
+    /// Bytes of the whole file (for messages).
+    len: usize,
     done: bool,
     /// Chunks met so far.
     pub chunks: u64,
@@ -60,6 +62,7 @@ impl<'a> FlatRecords<'a> {
             reader: mcap::sans_io::LinearReader::new_with_options(opts),
             pending: Default::default(),
             limit: chunk_size_limit(buf.len()),
+            len: buf.len(),
             done: false,
             chunks: 0,
             compressions: Vec::new(),
@@ -125,7 +128,7 @@ impl Iterator for FlatRecords<'_> {
                     "a chunk declares {} bytes uncompressed, more than the {} this reader allows                      for a file of {} bytes (damaged size field?)",
                     header.uncompressed_size,
                     self.limit,
-                    self.file_len()
+                    self.len
                 );
                 return self.fail(why);
             }
@@ -326,12 +329,6 @@ fn unpack_chunk(
         at = end;
     }
     Ok(out)
-}
-
-impl FlatRecords<'_> {
-    fn file_len(&self) -> usize {
-        std::fs::metadata(self.file).map_or(0, |m| m.len() as usize)
-    }
 }
 
 fn s<T: ToString>(v: T) -> Value {
