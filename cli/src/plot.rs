@@ -14,7 +14,7 @@ const B: usize = 40;
 
 /// 3x5 glyphs, rows top to bottom, 3 bits each (MSB left).
 fn glyph(c: char) -> [u8; 5] {
-    match c {
+    match c.to_ascii_lowercase() {
         '0' => [7, 5, 5, 5, 7],
         '1' => [2, 6, 2, 2, 7],
         '2' => [7, 1, 7, 4, 7],
@@ -27,29 +27,63 @@ fn glyph(c: char) -> [u8; 5] {
         '9' => [7, 5, 7, 1, 7],
         '.' => [0, 0, 0, 0, 2],
         '-' => [0, 0, 7, 0, 0],
-        'e' => [7, 5, 7, 4, 7],
         'a' => [0, 7, 1, 7, 7],
+        'b' => [4, 4, 7, 5, 7],
+        'c' => [0, 7, 4, 4, 7],
+        'd' => [1, 1, 7, 5, 7],
+        'e' => [7, 5, 7, 4, 7],
+        'f' => [3, 4, 7, 4, 4],
+        'g' => [7, 5, 7, 1, 7],
+        'h' => [4, 4, 7, 5, 5],
         'i' => [2, 0, 2, 2, 2],
+        'j' => [1, 0, 1, 5, 7],
+        'k' => [4, 5, 6, 5, 5],
         'l' => [4, 4, 4, 4, 7],
+        'm' => [0, 7, 7, 5, 5],
         'n' => [0, 6, 5, 5, 5],
         'o' => [0, 7, 5, 5, 7],
         'p' => [7, 5, 7, 4, 4],
+        'q' => [7, 5, 7, 1, 1],
         'r' => [0, 7, 4, 4, 4],
         's' => [7, 4, 7, 1, 7],
         't' => [4, 7, 4, 4, 7],
+        'u' => [0, 5, 5, 5, 7],
         'v' => [0, 5, 5, 5, 2],
+        'w' => [0, 5, 5, 7, 7],
+        'x' => [0, 5, 2, 2, 5],
+        'y' => [5, 5, 7, 1, 7],
+        'z' => [7, 1, 2, 4, 7],
+        '%' => [5, 1, 2, 4, 5],
+        '(' => [1, 2, 2, 2, 1],
+        ')' => [4, 2, 2, 2, 4],
+        ',' => [0, 0, 0, 2, 4],
+        '/' => [1, 1, 2, 4, 4],
+        ':' => [0, 2, 0, 2, 0],
+        '=' => [0, 7, 0, 7, 0],
+        '+' => [0, 2, 7, 2, 0],
+        '_' => [0, 0, 0, 0, 7],
         _ => [0; 5],
     }
 }
 
 struct Canvas {
     px: Vec<u8>,
+    w: usize,
+    h: usize,
 }
 
 impl Canvas {
+    fn new(w: usize, h: usize) -> Canvas {
+        Canvas {
+            px: vec![255; w * h * 3],
+            w,
+            h,
+        }
+    }
+
     fn set(&mut self, x: i64, y: i64, c: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as usize) < W && (y as usize) < H {
-            let i = (y as usize * W + x as usize) * 3;
+        if x >= 0 && y >= 0 && (x as usize) < self.w && (y as usize) < self.h {
+            let i = (y as usize * self.w + x as usize) * 3;
             self.px[i..i + 3].copy_from_slice(&c);
         }
     }
@@ -105,9 +139,7 @@ pub fn loss_plot(metrics: &Path, out: &Path) -> anyhow::Result<()> {
             }
         }
     }
-    let mut c = Canvas {
-        px: vec![255; W * H * 3],
-    };
+    let mut c = Canvas::new(W, H);
     let all: Vec<f64> = train.iter().chain(&val).map(|p| p.1.log10()).collect();
     let (lo, hi) = all
         .iter()
@@ -170,16 +202,187 @@ pub fn loss_plot(metrics: &Path, out: &Path) -> anyhow::Result<()> {
     }
     c.text((W - 200) as i64, 8, "train loss", blue);
     c.text((W - 100) as i64, 8, "val loss", red);
-    write_png(out, &c.px)
+    write_png(out, &c)
 }
 
-fn write_png(path: &Path, rgb: &[u8]) -> anyhow::Result<()> {
+fn write_png(path: &Path, c: &Canvas) -> anyhow::Result<()> {
+    let rgb = &c.px;
     let f =
         std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(f), W as u32, H as u32);
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(f), c.w as u32, c.h as u32);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
     let mut w = enc.write_header()?;
     w.write_image_data(rgb)?;
     Ok(())
+}
+
+const PALETTE: [[u8; 3]; 6] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+];
+
+impl Canvas {
+    fn rect(&mut self, x0: f64, y0: f64, x1: f64, y1: f64, c: [u8; 3]) {
+        for y in y0.min(y1).round() as i64..=y0.max(y1).round() as i64 {
+            for x in x0.min(x1).round() as i64..=x0.max(x1).round() as i64 {
+                self.set(x, y, c);
+            }
+        }
+    }
+}
+
+/// `results.png` of `ptpdata experiment`: left, decision accuracy and closed-loop success (1 and
+/// 8 samples) per policy with their 95 % intervals; right, the held-out validation loss of each
+/// run against its training wall time (from the runs' `metrics.csv`).
+pub fn results_plot(r: &serde_json::Value, out: &Path) -> anyhow::Result<()> {
+    let (w, h) = (1000usize, 440usize);
+    let mut c = Canvas::new(w, h);
+    let ink = [40, 40, 40];
+    let grey = [225, 225, 225];
+    let rows: Vec<&serde_json::Value> = r["variants"].as_array().into_iter().flatten().collect();
+    // left panel
+    let (x0, x1, y0, y1) = (50.0, 560.0, 40.0, 380.0);
+    let y = |v: f64| y1 - v.clamp(0.0, 1.0) * (y1 - y0);
+    for k in 0..=4 {
+        let v = k as f64 / 4.0;
+        c.line((x0, y(v)), (x1, y(v)), grey);
+        c.text(8, y(v) as i64 - 5, &format!("{:.0}%", 100.0 * v), ink);
+    }
+    c.line((x0, y0), (x0, y1), ink);
+    c.line((x0, y1), (x1, y1), ink);
+    let measures: [(&str, [u8; 3]); 3] = [
+        ("decision acc", PALETTE[1]),
+        ("success 1 sample", PALETTE[0]),
+        ("success 8 samples", PALETTE[2]),
+    ];
+    let group = (x1 - x0) / rows.len().max(1) as f64;
+    let bw = group / 4.5;
+    for (i, row) in rows.iter().enumerate() {
+        let gx = x0 + i as f64 * group + group * 0.12;
+        let vals = [
+            (
+                &row["offline"]["decision_accuracy"],
+                &row["offline"]["ci95"],
+            ),
+            (
+                &row["closed_loop"]["samples_1"]["success"],
+                &row["closed_loop"]["samples_1"]["ci95"],
+            ),
+            (
+                &row["closed_loop"]["samples_8"]["success"],
+                &row["closed_loop"]["samples_8"]["ci95"],
+            ),
+        ];
+        for (m, (v, ci)) in vals.iter().enumerate() {
+            let Some(v) = v.as_f64() else { continue };
+            let bx = gx + m as f64 * bw;
+            c.rect(bx, y(v), bx + bw - 3.0, y1, measures[m].1);
+            if let (Some(lo), Some(hi)) = (ci[0].as_f64(), ci[1].as_f64()) {
+                let cx = bx + bw / 2.0 - 1.5;
+                c.line((cx, y(lo)), (cx, y(hi)), ink);
+                c.line((cx - 4.0, y(lo)), (cx + 4.0, y(lo)), ink);
+                c.line((cx - 4.0, y(hi)), (cx + 4.0, y(hi)), ink);
+            }
+        }
+        let name = row["name"].as_str().unwrap_or("");
+        c.text(gx as i64, (y1 + 10.0) as i64, name, ink);
+    }
+    for (m, (label, col)) in measures.iter().enumerate() {
+        let lx = 60 + m as i64 * 170;
+        c.rect(lx as f64, 12.0, lx as f64 + 10.0, 22.0, *col);
+        c.text(lx + 14, 12, label, ink);
+    }
+    // right panel: validation loss against wall time
+    let (px0, px1) = (640.0, 980.0);
+    let mut curves = Vec::new();
+    for row in &rows {
+        if row["name"].as_str().is_some_and(|n| n.ends_with("quarter")) {
+            continue;
+        }
+        let Some(ck) = row["checkpoint"].as_str() else {
+            continue;
+        };
+        let metrics = Path::new(ck).parent().map(|p| p.join("metrics.csv"));
+        let Some(text) = metrics.and_then(|m| std::fs::read_to_string(m).ok()) else {
+            continue;
+        };
+        let mut pts = Vec::new();
+        for line in text.lines().skip(1) {
+            let f: Vec<&str> = line.split(',').collect();
+            let step = f.first().and_then(|s| s.parse::<f64>().ok());
+            let val = f.get(4).and_then(|s| s.parse::<f64>().ok());
+            let sps = f.get(5).and_then(|s| s.parse::<f64>().ok());
+            if let (Some(st), Some(v), Some(sps)) = (step, val, sps) {
+                if v > 0.0 && sps > 0.0 {
+                    pts.push((st / sps, v.log10()));
+                }
+            }
+        }
+        curves.push((row["name"].as_str().unwrap_or("").to_string(), pts));
+    }
+    let tmax = curves
+        .iter()
+        .flat_map(|c| c.1.iter().map(|p| p.0))
+        .fold(1.0, f64::max);
+    let ls: Vec<f64> = curves
+        .iter()
+        .flat_map(|c| c.1.iter().map(|p| p.1))
+        .collect();
+    let (lo, hi) = ls
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+    let (lo, hi) = if ls.is_empty() {
+        (-2.0, 0.0)
+    } else {
+        (lo.floor(), hi.ceil().max(lo.floor() + 1.0))
+    };
+    let xy = |t: f64, v: f64| {
+        (
+            px0 + t / tmax * (px1 - px0),
+            y0 + (hi - v) / (hi - lo) * (y1 - y0),
+        )
+    };
+    let mut e = lo;
+    while e <= hi + 1e-9 {
+        let yy = y0 + (hi - e) / (hi - lo) * (y1 - y0);
+        c.line((px0, yy), (px1, yy), grey);
+        c.text(
+            px0 as i64 - 40,
+            yy as i64 - 5,
+            &format!("1e{}", e as i64),
+            ink,
+        );
+        e += 1.0;
+    }
+    c.line((px0, y0), (px0, y1), ink);
+    c.line((px0, y1), (px1, y1), ink);
+    for k in 0..=4 {
+        let t = tmax * k as f64 / 4.0;
+        c.text(
+            xy(t, lo).0 as i64 - 8,
+            (y1 + 10.0) as i64,
+            &format!("{}", t.round() as u64),
+            ink,
+        );
+    }
+    c.text(
+        px0 as i64 + 60,
+        (y1 + 30.0) as i64,
+        "train wall time (s)",
+        ink,
+    );
+    c.text(px0 as i64, 12, "val loss", ink);
+    for (i, (name, pts)) in curves.iter().enumerate() {
+        let col = PALETTE[(i + 3) % PALETTE.len()];
+        for p in pts.windows(2) {
+            c.line(xy(p[0].0, p[0].1), xy(p[1].0, p[1].1), col);
+        }
+        c.text(px0 as i64 + 90 + i as i64 * 90, 12, name, col);
+    }
+    write_png(out, &c)
 }

@@ -151,6 +151,8 @@ pub struct AlohaEnv {
     pub target: [f64; 2],
     max_height: f64,
     max_dist: f64,
+    /// How episodes are drawn.
+    pub scene: crate::SceneOptions,
 }
 
 fn id(model: &MjModel, kind: MjtObjBase, k: &'static str, name: &str) -> Result<usize> {
@@ -238,6 +240,7 @@ impl AlohaEnv {
             target: [0.0; 2],
             max_height: 0.0,
             max_dist: 0.0,
+            scene: crate::SceneOptions::default(),
         })
     }
 
@@ -300,6 +303,10 @@ impl AlohaEnv {
 impl Env for AlohaEnv {
     fn task(&self) -> &'static str {
         TASK
+    }
+
+    fn set_scene(&mut self, scene: crate::SceneOptions) {
+        self.scene = scene;
     }
 
     fn reset(&mut self, seed: u64) -> Result<()> {
@@ -380,12 +387,16 @@ impl Env for AlohaEnv {
     }
 }
 
-/// The scripted policy: waypoints (pinch-site xyz + gripper) drawn once per episode, with
-/// ±3 cm noise on their xyz, interpolated linearly and followed through IK.
+/// The scripted policy: waypoints (pinch-site xyz + gripper), interpolated linearly and followed
+/// through IK, with ±3 cm uniform noise on the pinch-site target — fresh at every step as in
+/// ldp's `scripted_policy.py` ([`NoiseMode::PerStep`](crate::NoiseMode), the default), or drawn
+/// once per waypoint.
 pub struct ScriptedPolicy {
     plan: Vec<(usize, [f64; 3], f64)>,
     q: Vec<f64>,
     wiggle: f64,
+    /// Per-step noise: its generator and amplitude (None: the waypoints carry the noise).
+    step_noise: Option<(Rng, f64)>,
     /// The last pinch-site target.
     pub last_target: [f64; 3],
 }
@@ -394,6 +405,9 @@ impl ScriptedPolicy {
     /// The plan for the episode `env` was reset to, with noise from `seed`.
     pub fn new(env: &AlohaEnv, seed: u64, noise: f64) -> ScriptedPolicy {
         let mut rng = Rng::new(seed.wrapping_mul(31).wrapping_add(17));
+        let per_step = env.scene.noise == crate::NoiseMode::PerStep;
+        let step_noise = per_step.then(|| (Rng::new(seed.wrapping_mul(53).wrapping_add(5)), noise));
+        let noise = if per_step { 0.0 } else { noise };
         let mut n = |p: [f64; 3], z: bool| -> [f64; 3] {
             [
                 p[0] + rng.uniform(-noise, noise),
@@ -430,6 +444,7 @@ impl ScriptedPolicy {
             plan,
             q: env.arm_q(),
             wiggle: rng.uniform(0.02, 0.04),
+            step_noise,
             last_target: [0.0; 3],
         }
     }
@@ -457,6 +472,11 @@ impl ScriptedPolicy {
         if (240..270).contains(&t) {
             // wiggle at the meeting point
             p[1] += self.wiggle * ((t - 240) as f64 / 30.0 * std::f64::consts::TAU).sin();
+        }
+        if let Some((rng, s)) = &mut self.step_noise {
+            for v in &mut p {
+                *v += rng.uniform(-*s, *s);
+            }
         }
         // gripper: hold g0 until the next waypoint, except for the close/open segments
         let g = if k + 1 < self.plan.len() && self.plan[k + 1].2 != g0 {

@@ -28,6 +28,7 @@ use serde::Serialize;
 
 use crate::aloha::AlohaEnv;
 use crate::square::SquareEnv;
+pub use crate::SceneOptions;
 use crate::{Env, Result};
 
 /// A task with a scripted collector: the environment, its store features and its scripted
@@ -58,6 +59,12 @@ pub trait Task: Env + Sized {
     fn facts(&self) -> serde_json::Value;
     /// The store's `env.sim` description.
     fn describe(opts: &CollectOptions) -> serde_json::Value;
+    /// Where the object to move is now (xyz).
+    fn object(&self) -> [f64; 3];
+    /// The xy of the two targets, in [`Task::target_mode`] order.
+    const TARGETS: [[f64; 2]; 2];
+    /// How near (xy, metres) the object must end to a target to count as placed there.
+    const PLACE_RADIUS: f64;
 }
 
 /// Options of [`collect`].
@@ -77,6 +84,8 @@ pub struct CollectOptions {
     pub cameras: Vec<String>,
     /// Replace an existing store.
     pub mode: WriteMode,
+    /// How episodes are drawn (nut orientation, noise mode).
+    pub scene: crate::SceneOptions,
 }
 
 /// The memory statistic.
@@ -290,8 +299,14 @@ impl Task for AlohaEnv {
             "noise": opts.noise,
             "cameras": opts.cameras,
             "spots": crate::aloha::SPOTS,
+            "scene": opts.scene,
         })
     }
+    fn object(&self) -> [f64; 3] {
+        self.cube()
+    }
+    const TARGETS: [[f64; 2]; 2] = crate::aloha::SPOTS;
+    const PLACE_RADIUS: f64 = 0.05;
 }
 
 impl Task for SquareEnv {
@@ -366,8 +381,14 @@ impl Task for SquareEnv {
             "cameras": opts.cameras,
             "pegs": crate::square::PEGS,
             "target": "the peg farther from the nut's start",
+            "scene": opts.scene,
         })
     }
+    fn object(&self) -> [f64; 3] {
+        self.nut()
+    }
+    const TARGETS: [[f64; 2]; 2] = crate::square::PEGS;
+    const PLACE_RADIUS: f64 = 0.03;
 }
 
 /// Leave-one-out 1-NN accuracy of `labels` from `x`, and the majority-class rate.
@@ -435,7 +456,10 @@ pub fn collect<E: Task>(
             for _ in 0..workers {
                 s.spawn(|| {
                     let mut env = match E::open(&[]) {
-                        Ok(e) => e,
+                        Ok(mut e) => {
+                            e.set_scene(opts.scene);
+                            e
+                        }
                         Err(e) => {
                             *err.lock().expect("not poisoned") = Some(e);
                             return;
@@ -493,6 +517,7 @@ pub fn collect<E: Task>(
             s.spawn(move || {
                 let run = || -> Result<()> {
                     let mut env = E::open(cams)?;
+                    env.set_scene(opts.scene);
                     let mut pw = writer.part_writer(first_part + b)?;
                     let mut stats = StatsBuilder::new(feats);
                     for &i in block {

@@ -91,6 +91,65 @@ pub struct EpisodeResult {
     pub facts: serde_json::Value,
 }
 
+/// What the object did during an episode, to say how a failed one failed.
+struct Track {
+    start: [f64; 3],
+    max_lift: f64,
+    /// Closest xy approach to each target while lifted.
+    closest: [f64; 2],
+}
+
+impl Track {
+    fn new(start: [f64; 3]) -> Track {
+        Track {
+            start,
+            max_lift: 0.0,
+            closest: [f64::INFINITY; 2],
+        }
+    }
+
+    fn update<E: Task>(&mut self, p: [f64; 3]) {
+        let lift = p[2] - self.start[2];
+        self.max_lift = self.max_lift.max(lift);
+        if lift > 0.01 || self.max_lift > LIFTED {
+            for (c, t) in self.closest.iter_mut().zip(E::TARGETS) {
+                *c = c.min((p[0] - t[0]).hypot(p[1] - t[1]));
+            }
+        }
+    }
+
+    /// (`success`, `not_grasped`, `wrong_target`, `missed_placement`, `dropped`, `stalled`) and
+    /// which target the object was carried to (`None`: neither).
+    fn outcome<E: Task>(
+        &self,
+        ok: bool,
+        target: usize,
+        end: [f64; 3],
+    ) -> (&'static str, Option<usize>) {
+        let near = 2.0 * E::PLACE_RADIUS;
+        let went_to = (0..2)
+            .filter(|&k| self.closest[k] < near)
+            .min_by(|&a, &b| self.closest[a].total_cmp(&self.closest[b]));
+        let outcome = if ok {
+            "success"
+        } else if self.max_lift < LIFTED {
+            "not_grasped"
+        } else if went_to == Some(1 - target) {
+            "wrong_target"
+        } else if went_to == Some(target) {
+            "missed_placement"
+        } else if end[2] - self.start[2] < 0.01 {
+            "dropped"
+        } else {
+            "stalled"
+        };
+        (outcome, went_to)
+    }
+}
+
+/// Lift (m) above its start that counts as the object having been picked up.
+const LIFTED: f64 = 0.02;
+
 /// The evaluation summary.
 #[derive(Clone, Debug, Serialize)]
 pub struct EvalReport {
@@ -106,6 +165,9 @@ pub struct EvalReport {
     pub success_rate: f64,
     /// Wilson 95 % interval (low, high).
     pub ci95: (f64, f64),
+    /// Episodes per outcome (`success`, `not_grasped`, `wrong_target`, `missed_placement`,
+    /// `dropped`, `stalled`).
+    pub outcomes: std::collections::BTreeMap<String, usize>,
     /// Per episode.
     pub results: Vec<EpisodeResult>,
     /// Seconds.
@@ -168,6 +230,7 @@ pub fn evaluate<E: Task>(
         let s = seed + e as u64;
         env.reset(s)?;
         policy.reset(env, s);
+        let mut track = Track::new(env.object());
         let mut steps = 0;
         for t in 0..max_steps {
             let obs = env.obs()?;
@@ -179,6 +242,7 @@ pub fn evaluate<E: Task>(
             let a = policy.act(env, &obs, t)?;
             env.step(&a)?;
             steps += 1;
+            track.update::<E>(env.object());
             if env.success() {
                 break;
             }
@@ -186,10 +250,16 @@ pub fn evaluate<E: Task>(
         let ok = env.success();
         successes += usize::from(ok);
         let mut facts = env.facts();
-        if let (Some(f), serde_json::Value::Object(info)) =
-            (facts.as_object_mut(), policy.episode_info())
-        {
-            f.extend(info);
+        if let Some(f) = facts.as_object_mut() {
+            let target = env.target_mode();
+            let (outcome, went_to) = track.outcome::<E>(ok, target, env.object());
+            f.insert("target_mode".into(), target.into());
+            f.insert("outcome".into(), outcome.into());
+            f.insert("went_to".into(), went_to.into());
+            f.insert("max_lift".into(), track.max_lift.into());
+            if let serde_json::Value::Object(info) = policy.episode_info() {
+                f.extend(info);
+            }
         }
         results.push(EpisodeResult {
             episode: e,
@@ -208,7 +278,14 @@ pub fn evaluate<E: Task>(
         let side = ((strip[0].len() / 3) as f64).sqrt() as usize;
         write_strip(&out.join("rollout.png"), &strip, side).map_err(io)?;
     }
+    let mut outcomes = std::collections::BTreeMap::new();
+    for r in &results {
+        if let Some(o) = r.facts.get("outcome").and_then(|o| o.as_str()) {
+            *outcomes.entry(o.to_string()).or_insert(0) += 1;
+        }
+    }
     let rep = EvalReport {
+        outcomes,
         task: env.task(),
         policy: name.to_string(),
         episodes,

@@ -15,6 +15,7 @@
 
 pub mod aloha;
 pub mod collect;
+pub mod decision;
 pub mod eval;
 pub mod ik;
 mod scene;
@@ -92,8 +93,80 @@ pub struct Obs {
     pub images: Vec<(String, Vec<u8>)>,
 }
 
+/// How a task's episodes are drawn where ldp's code and an earlier ptpdata default differ
+/// (REFERENCE §2b); the defaults are ldp's. Recorded in the store's `env.sim.scene`, and `eval`
+/// reads it from the store it is given so that evaluation draws from the training distribution.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct SceneOptions {
+    /// square-long: the nut's orientation at reset.
+    #[serde(default)]
+    pub nut_yaw: NutYaw,
+    /// aloha-return: how the scripted policy's noise is drawn.
+    #[serde(default)]
+    pub noise: NoiseMode,
+}
+
+/// square-long's initial nut orientation.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum NutYaw {
+    /// ldp's runner: quaternion (w, x, y, z) = (-0.984, 0, 0, 0.177), a yaw of -20.4°.
+    #[default]
+    Fixed,
+    /// Uniform in [-π, π) (ptpdata's first collector).
+    Random,
+}
+
+/// aloha-return's scripted noise.
+///
+/// The default is *not* ldp's: ldp's scripted policy moves a mocap body that the gripper is welded
+/// to, and it adds fresh ±3 cm noise to that target at every step. ptpdata's scene is gym-aloha's
+/// joint-position arm driven through IK with a joint-speed limit, and there the same per-step
+/// noise breaks the task — measured over 20 scripted episodes (seeds 1000–1019): per-step 1/20
+/// successes (9 never grasped the cube, 9 carried it but did not set it down within 5 cm, 1
+/// dropped), per-waypoint 20/20. A dataset of mostly failed demonstrations would not test memory,
+/// so per-step stays an option (`collect --noise-mode per-step`) until the scene has an
+/// end-effector (mocap) controller.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum NoiseMode {
+    /// ldp's rule: fresh uniform ±noise on the end-effector target at every step.
+    PerStep,
+    /// One offset per waypoint (ptpdata's collector; see the type's note).
+    #[default]
+    PerWaypoint,
+}
+
+impl std::str::FromStr for NutYaw {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "fixed" => Ok(NutYaw::Fixed),
+            "random" => Ok(NutYaw::Random),
+            _ => Err(format!(
+                "unknown nut yaw {s:?}; expected fixed (ldp's) or random"
+            )),
+        }
+    }
+}
+
+impl std::str::FromStr for NoiseMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "per-step" => Ok(NoiseMode::PerStep),
+            "per-waypoint" => Ok(NoiseMode::PerWaypoint),
+            _ => Err(format!(
+                "unknown noise mode {s:?}; expected per-waypoint or per-step (ldp's rule)"
+            )),
+        }
+    }
+}
+
 /// A closed-loop environment with the observation and action spaces of its collected store.
 pub trait Env {
+    /// Sets how the next episodes are drawn (a task ignores what does not concern it).
+    fn set_scene(&mut self, _scene: SceneOptions) {}
     /// Task name (`aloha-return`, `square-long`).
     fn task(&self) -> &'static str;
     /// Resets to the initial state drawn from `seed`.

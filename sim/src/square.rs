@@ -45,7 +45,12 @@ pub const FPS: f64 = 10.0;
 pub const IMAGE: usize = 84;
 /// Action size: grip-site position (3), rotation 6D (6), gripper (1).
 pub const ACTION_DIM: usize = 10;
-/// The pegs (xy): `peg1` (square) and `peg2` (round).
+/// The nut's yaw in ldp's square-long runner: robosuite quaternion (w, x, y, z) =
+/// (-0.98421243, 0, 0, 0.17699121) (`robomimic_square_long_image_runner.py`'s reset state), i.e.
+/// 2·atan2(0.17699121, -0.98421243) − 2π.
+pub const LDP_NUT_YAW: f64 = -0.355_857;
+
+/// Peg positions (xy): `peg1` (square), `peg2` (round).
 pub const PEGS: [[f64; 2]; 2] = [[0.23, 0.1], [0.23, -0.1]];
 /// The pegs' body names in the arena.
 pub const PEG_NAMES: [&str; 2] = ["peg1", "peg2"];
@@ -233,6 +238,8 @@ pub struct SquareEnv {
     pub target: usize,
     /// Orientation of the grip site at the home pose, made exactly pointing down.
     pub down: Mat3,
+    /// How episodes are drawn.
+    pub scene: crate::SceneOptions,
     /// The closing direction of the fingers in the grip site's frame (unit, horizontal).
     pub finger_axis: [f64; 3],
 }
@@ -295,6 +302,7 @@ impl SquareEnv {
             start_yaw: 0.0,
             target: 0,
             down: [0.0; 9],
+            scene: crate::SceneOptions::default(),
             finger_axis: [0.0; 3],
         };
         env.reset(0)?;
@@ -403,6 +411,10 @@ impl Env for SquareEnv {
         TASK
     }
 
+    fn set_scene(&mut self, scene: crate::SceneOptions) {
+        self.scene = scene;
+    }
+
     fn reset(&mut self, seed: u64) -> Result<()> {
         let mut rng = Rng::new(seed);
         self.data.reset();
@@ -416,7 +428,12 @@ impl Env for SquareEnv {
         }
         let x = rng.uniform(NUT_X.0, NUT_X.1);
         let y = rng.uniform(NUT_Y.0, NUT_Y.1);
-        let yaw = rng.uniform(-std::f64::consts::PI, std::f64::consts::PI);
+        // drawn in both modes, so that x and y of a seed do not depend on the mode
+        let random_yaw = rng.uniform(-std::f64::consts::PI, std::f64::consts::PI);
+        let yaw = match self.scene.nut_yaw {
+            crate::NutYaw::Fixed => LDP_NUT_YAW,
+            crate::NutYaw::Random => random_yaw,
+        };
         let z = TABLE_TOP + NUT_HALF_HEIGHT;
         let (s, c) = (yaw / 2.0).sin_cos();
         let a = self.nut_qpos;

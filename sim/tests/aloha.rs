@@ -74,3 +74,40 @@ fn scripted_episode_succeeds_and_is_a_function_of_its_seed() {
 fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
+
+#[test]
+fn per_step_noise_is_fresh_at_every_step_per_waypoint_noise_is_not() {
+    use ptpdata_sim::{NoiseMode, SceneOptions};
+    let targets = |mode: NoiseMode| {
+        let mut env = AlohaEnv::new(&[]).unwrap();
+        env.set_scene(SceneOptions {
+            noise: mode,
+            ..SceneOptions::default()
+        });
+        env.reset(3).unwrap();
+        let mut pol = ScriptedPolicy::new(&env, 3, 0.03);
+        let mut out = Vec::new();
+        for t in 0..175 {
+            let a = pol.act(&mut env, t);
+            env.step(&a).unwrap();
+            out.push(pol.last_target);
+        }
+        (out, env.start)
+    };
+    // t 130..170 holds one waypoint (the grasp): constant per waypoint, fresh ±3 cm per step
+    let (w, start) = targets(NoiseMode::PerWaypoint);
+    let (s, _) = targets(NoiseMode::PerStep);
+    assert!(w[131..170].windows(2).all(|p| p[0] == p[1]));
+    let moves = s[131..170].windows(2).filter(|p| p[0] != p[1]).count();
+    assert_eq!(moves, 38, "per-step noise changes the target every step");
+    for p in &s[131..170] {
+        // the waypoint itself carries no noise: the grasp point, ±3 cm on each axis
+        assert!((p[0] - start[0]).abs() <= 0.03 + 1e-9 && (p[1] - start[1]).abs() <= 0.03 + 1e-9);
+        assert!((p[2] - 0.015).abs() <= 0.03 + 1e-9);
+    }
+    assert_eq!(
+        SceneOptions::default().noise,
+        NoiseMode::PerWaypoint,
+        "see NoiseMode's note"
+    );
+}

@@ -124,3 +124,44 @@ fn scripted_episodes_put_the_nut_on_the_farther_peg() {
     assert_eq!(a.end, b.end, "same seed, same episode");
     assert_ne!(run(4).start, a.start, "another seed, another nut position");
 }
+
+#[test]
+fn the_nut_starts_as_in_ldps_runner_unless_asked_for_a_random_yaw() {
+    use ptpdata_sim::{NutYaw, SceneOptions};
+    let mut env = SquareEnv::new(&[]).unwrap();
+    let mut starts = Vec::new();
+    for seed in 0..4 {
+        env.reset(seed).unwrap();
+        // robosuite's quaternion (w, x, y, z) = (-0.98421243, 0, 0, 0.17699121): yaw -0.3559
+        assert!(
+            (env.nut_yaw() - ptpdata_sim::square::LDP_NUT_YAW).abs() < 1e-6,
+            "seed {seed}: yaw {}",
+            env.nut_yaw()
+        );
+        assert!(
+            (ptpdata_sim::square::LDP_NUT_YAW - 2.0 * 0.17699121f64.atan2(-0.98421243)
+                + std::f64::consts::TAU)
+                .abs()
+                < 1e-5
+        );
+        starts.push(env.start);
+    }
+    env.set_scene(SceneOptions {
+        nut_yaw: NutYaw::Random,
+        ..SceneOptions::default()
+    });
+    let yaws: Vec<f64> = (0..4)
+        .map(|seed| {
+            env.reset(seed).unwrap();
+            assert_eq!(
+                env.start, starts[seed as usize],
+                "x, y of a seed do not depend on the yaw mode"
+            );
+            env.nut_yaw()
+        })
+        .collect();
+    assert!(
+        yaws.windows(2).all(|w| (w[0] - w[1]).abs() > 1e-3),
+        "random yaws {yaws:?}"
+    );
+}

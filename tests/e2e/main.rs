@@ -5,6 +5,7 @@
 
 mod bad_input;
 mod cache;
+mod experiment;
 mod export;
 mod lerobot;
 mod mcap;

@@ -10,12 +10,14 @@
 //! - [`optim`]: AdamW, cosine schedule with warm-up, clipping, EMA — all state as named tensors.
 //! - [`train`]: stage 2 — the decoder on cached embeddings, checkpoints and exact resume.
 //! - [`policy`]: a trained policy: sampling and self-verified inference.
+//! - [`augment`]: ldp's colour jitter on image models' training windows.
 //! - [`stage1`]: the cache store's hook for stage-1 run directories.
 //! - [`agent`]: a stage-2 policy in closed loop: live frames through its cache entry's encoder,
 //!   the observation history and the executed past, self-verified plans.
 #![warn(missing_docs)]
 
 pub mod agent;
+pub mod augment;
 pub mod diffusion;
 pub mod models;
 pub mod optim;

@@ -62,6 +62,11 @@ pub struct EncoderConfig {
     /// See `lowdim_scale`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub lowdim_offset: Vec<f32>,
+    /// Images enter in `[0, 1]` and the encoder maps them to `[-1, 1]` first (DP's image range
+    /// normaliser); part of the model, so the TorchScript export does it too. False in
+    /// checkpoints written before (they saw `[0, 1]`).
+    #[serde(default)]
+    pub signed_images: bool,
 }
 
 impl EncoderConfig {
@@ -76,6 +81,7 @@ impl EncoderConfig {
             lowdim_dim,
             lowdim_scale: Vec::new(),
             lowdim_offset: Vec::new(),
+            signed_images: true,
         }
     }
 
@@ -270,7 +276,13 @@ impl ObsEncoder {
             .cams
             .iter()
             .zip(images)
-            .map(|(c, x)| c.forward(x))
+            .map(|(c, x)| {
+                if self.cfg.signed_images {
+                    c.forward(&(x * 2.0 - 1.0))
+                } else {
+                    c.forward(x)
+                }
+            })
             .collect();
         if let Some(l) = lowdim.filter(|_| self.cfg.lowdim_dim > 0) {
             let mut l = l.to_kind(Kind::Float);
@@ -344,6 +356,7 @@ mod tests {
                 lowdim_dim: 3,
                 lowdim_scale: vec![2.0, 1.0, 0.5],
                 lowdim_offset: vec![-1.0, 0.0, 0.25],
+                signed_images: true,
             };
             let enc = ObsEncoder::new(&vs.root(), cfg.clone());
             let x = Tensor::rand([4, 3, 40, 40], (Kind::Float, tch::Device::Cpu));
@@ -370,6 +383,44 @@ mod tests {
                 t.size()
             );
         }
+    }
+
+    #[test]
+    fn signed_images_are_the_unsigned_encoder_on_2x_minus_1() {
+        tch::manual_seed(1);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let cfg = EncoderConfig {
+            backbone: Backbone::SmallCnn,
+            cameras: 1,
+            image: [3, 16, 16],
+            keypoints: 4,
+            feature_dim: 8,
+            lowdim_dim: 0,
+            lowdim_scale: vec![],
+            lowdim_offset: vec![],
+            signed_images: true,
+        };
+        let signed = ObsEncoder::new(&vs.root(), cfg.clone());
+        let mut vs2 = nn::VarStore::new(tch::Device::Cpu);
+        let unsigned = ObsEncoder::new(
+            &vs2.root(),
+            EncoderConfig {
+                signed_images: false,
+                ..cfg
+            },
+        );
+        vs2.copy(&vs).unwrap();
+        let x = Tensor::rand([2, 3, 16, 16], (Kind::Float, tch::Device::Cpu));
+        let a = tch::no_grad(|| signed.forward(&[x.shallow_clone()], None));
+        let b = tch::no_grad(|| unsigned.forward(&[&x * 2.0 - 1.0], None));
+        assert!(f64::try_from((a - b).abs().max()).unwrap() < 1e-6);
+        // configurations written before the field read as [0, 1] inputs
+        let old: EncoderConfig = serde_json::from_str(
+            r#"{"backbone":"small-cnn","cameras":1,"image":[3,16,16],"keypoints":4,"feature_dim":8,"lowdim_dim":0}"#,
+        )
+        .unwrap();
+        assert!(!old.signed_images);
+        assert!(EncoderConfig::paper(2, 9).signed_images);
     }
 
     #[test]

@@ -49,9 +49,8 @@ impl AdamW {
         }
     }
 
-    /// Scales the gradients so that their global L2 norm is at most `max`; returns the norm
-    /// before clipping.
-    pub fn clip_grad_norm(&mut self, max: f64) -> f64 {
+    /// The global L2 norm of the gradients.
+    pub fn grad_norm(&self) -> f64 {
         tch::no_grad(|| {
             let mut sq = 0.0;
             for g in &self.groups {
@@ -62,7 +61,15 @@ impl AdamW {
                     }
                 }
             }
-            let norm = sq.sqrt();
+            sq.sqrt()
+        })
+    }
+
+    /// Scales the gradients so that their global L2 norm is at most `max`; returns the norm
+    /// before clipping.
+    pub fn clip_grad_norm(&mut self, max: f64) -> f64 {
+        let norm = self.grad_norm();
+        tch::no_grad(|| {
             if norm > max {
                 let s = max / (norm + 1e-6);
                 for g in &self.groups {

@@ -11,18 +11,68 @@ use crate::ptp::{verification_scores, Ptp};
 use crate::transformer::{Decoder, DecoderConfig};
 use crate::{Error, Result};
 
-/// Per-dimension min-max normalisation of actions to `[-1, 1]` (Diffusion Policy's
-/// `SingleFieldLinearNormalizer`, `range_eps = 1e-4`).
+/// How actions are normalised (`train --action-norm`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionNorm {
+    /// Diffusion Policy's: for absolute pose actions (per arm: position 3, rotation 6D 6,
+    /// gripper 1 — `robomimic_abs_action_only_normalizer_from_stat`) only the positions are
+    /// scaled to `[-1, 1]` and the rest passes unchanged; other layouts per-dimension min-max.
+    /// A constant dimension maps to 0 (DP's `range_eps` branch).
+    #[default]
+    Dp,
+    /// Every dimension min-max to `[-1, 1]`, a constant one to -1 (ptpdata's first recipe).
+    Minmax,
+}
+
+impl std::str::FromStr for ActionNorm {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "dp" => Ok(ActionNorm::Dp),
+            "minmax" => Ok(ActionNorm::Minmax),
+            _ => Err(format!(
+                "unknown action normalisation {s:?}; expected dp (Diffusion Policy's) or minmax"
+            )),
+        }
+    }
+}
+
+/// Per-dimension affine normalisation of actions, `normalised = x * scale + offset` (Diffusion
+/// Policy's `SingleFieldLinearNormalizer`, `range_eps = 1e-4`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Normalizer {
     /// Multiplier per dimension.
     pub scale: Vec<f32>,
     /// Offset per dimension: `normalised = x * scale + offset`.
     pub offset: Vec<f32>,
+    /// Which rule made it: `minmax`, `dp-minmax` or `dp-abs-pose` (checkpoints written before
+    /// this was recorded: `minmax`).
+    #[serde(default = "minmax_layout")]
+    pub layout: String,
+}
+
+fn minmax_layout() -> String {
+    "minmax".into()
+}
+
+/// Whether statistics describe absolute pose actions in DP's layout: per arm 10 values —
+/// position (3), rotation 6D (6, each value within [-1, 1]), gripper (1).
+pub fn is_abs_pose(min: &[f64], max: &[f64]) -> bool {
+    let n = min.len();
+    n > 0
+        && n.is_multiple_of(10)
+        && n <= 20
+        && (0..n / 10).all(|arm| {
+            (3..9).all(|k| {
+                let i = arm * 10 + k;
+                min[i] >= -1.0 - 1e-3 && max[i] <= 1.0 + 1e-3
+            })
+        })
 }
 
 impl Normalizer {
-    /// From per-dimension minima and maxima.
+    /// Per-dimension min-max to `[-1, 1]` (a constant dimension: scale 1, maps to -1).
     pub fn from_min_max(min: &[f64], max: &[f64]) -> Normalizer {
         let (mut scale, mut offset) = (Vec::new(), Vec::new());
         for (&lo, &hi) in min.iter().zip(max) {
@@ -31,7 +81,45 @@ impl Normalizer {
             scale.push(s as f32);
             offset.push((-1.0 - s * lo) as f32);
         }
-        Normalizer { scale, offset }
+        Normalizer {
+            scale,
+            offset,
+            layout: minmax_layout(),
+        }
+    }
+
+    /// Diffusion Policy's range normaliser: per-dimension min-max to `[-1, 1]`, a constant
+    /// dimension (range < 1e-4) to 0.
+    pub fn from_range(min: &[f64], max: &[f64]) -> Normalizer {
+        let mut n = Normalizer::from_min_max(min, max);
+        for (i, (&lo, &hi)) in min.iter().zip(max).enumerate() {
+            if hi - lo < 1e-4 {
+                n.scale[i] = 1.0;
+                n.offset[i] = -lo as f32;
+            }
+        }
+        n.layout = "dp-minmax".into();
+        n
+    }
+
+    /// By `rule` from per-dimension minima and maxima.
+    pub fn from_stats(rule: ActionNorm, min: &[f64], max: &[f64]) -> Normalizer {
+        match rule {
+            ActionNorm::Minmax => Normalizer::from_min_max(min, max),
+            ActionNorm::Dp => {
+                let mut n = Normalizer::from_range(min, max);
+                if is_abs_pose(min, max) {
+                    for i in 0..min.len() {
+                        if i % 10 >= 3 {
+                            n.scale[i] = 1.0;
+                            n.offset[i] = 0.0;
+                        }
+                    }
+                    n.layout = "dp-abs-pose".into();
+                }
+                n
+            }
+        }
     }
 
     /// Normalises `[_, d]` rows in place.
@@ -86,10 +174,35 @@ pub struct PolicyConfig {
     /// The encoder of a policy trained with images in the loop (stage 1 / end-to-end).
     #[serde(default)]
     pub image: Option<crate::train::ImageModel>,
+    /// The normaliser of the observation embeddings (`train decoder --obs-norm`; DP's low-dim
+    /// policies min-max their observations, ldp uses cached image embeddings as they are):
+    /// applied by [`Policy::sample`] to the history it is given.
+    #[serde(default)]
+    pub obs_normalizer: Option<Normalizer>,
+    /// The recipe's choices where ldp / DP and other defaults differ (REFERENCE §2b): weight
+    /// init, weight-decay groups, gradient clipping, action normalisation, colour jitter, image
+    /// range, which encoder weights were exported for the cache. `null` in older checkpoints.
+    #[serde(default)]
+    pub recipe: serde_json::Value,
 }
 
 fn dense() -> usize {
     1
+}
+
+impl PolicyConfig {
+    /// The windows this policy was trained on, anchored at every step of an episode from its
+    /// first on (the training CLI's windows; what `predict` and the offline measures read).
+    pub fn window_spec(&self) -> ptpdata_sampler::WindowSpec {
+        let d = &self.decoder;
+        ptpdata_sampler::WindowSpec {
+            n_obs: d.n_obs,
+            horizon: d.horizon,
+            subsample: self.subsample,
+            pad_before: (d.n_obs * self.subsample).saturating_sub(1),
+            pad_after: d.horizon.saturating_sub(d.n_obs),
+        }
+    }
 }
 
 /// Weights (the EMA average) in a checkpoint directory.
@@ -216,7 +329,8 @@ impl Policy {
             )));
         }
         tch::manual_seed(seed as i64);
-        let obs = Tensor::from_slice(obs)
+        let obs = self.normalized_obs(obs);
+        let obs = Tensor::from_slice(&obs)
             .view([1, c.n_obs as i64, c.obs_dim as i64])
             .to_device(self.device)
             .repeat([n as i64, 1, 1]);
@@ -239,6 +353,65 @@ impl Policy {
         x.f_copy_data(&mut out, len)
             .map_err(|e| Error::Input(e.to_string()))?;
         Ok(out)
+    }
+
+    /// `obs` through the policy's observation normaliser (a copy; as given without one).
+    pub fn normalized_obs(&self, obs: &[f32]) -> Vec<f32> {
+        let mut o = obs.to_vec();
+        if let Some(n) = &self.config.obs_normalizer {
+            n.normalize(&mut o);
+        }
+        o
+    }
+
+    /// The denoising loss per action token, averaged over `b` windows (evaluation mode, noise
+    /// and diffusion steps drawn from `seed`): `obs` `[b, n_obs, obs_dim]`, `actions`
+    /// `[b, horizon, action_dim]` in the store's units. Tokens before `n_obs - 1` are the past,
+    /// the rest the current action and the future — what PTP's loss adds and what it keeps.
+    pub fn token_losses(
+        &self,
+        obs: &[f32],
+        actions: &[f32],
+        b: usize,
+        seed: u64,
+    ) -> Result<Vec<f64>> {
+        let c = &self.config.decoder;
+        let (h, d) = (c.horizon, c.action_dim);
+        if obs.len() != b * c.n_obs * c.obs_dim || actions.len() != b * h * d {
+            return Err(Error::Input(format!(
+                "token_losses: {} observation and {} action values for {b} windows of the policy's {} x {} and {h} x {d}",
+                obs.len(),
+                actions.len(),
+                c.n_obs,
+                c.obs_dim
+            )));
+        }
+        let mut acts = actions.to_vec();
+        self.config.normalizer.normalize(&mut acts);
+        let per_token = tch::no_grad(|| {
+            tch::manual_seed(seed as i64 & i64::MAX);
+            let x0 = Tensor::from_slice(&acts)
+                .view([b as i64, h as i64, d as i64])
+                .to_device(self.device);
+            let o = Tensor::from_slice(&self.normalized_obs(obs))
+                .view([b as i64, c.n_obs as i64, c.obs_dim as i64])
+                .to_device(self.device);
+            let noise = Tensor::randn(x0.size(), (Kind::Float, self.device));
+            let t = Tensor::randint(
+                self.config.diffusion_steps as i64,
+                [b as i64],
+                (Kind::Int64, self.device),
+            );
+            let noisy = self.schedule.add_noise(&x0, &noise, &t);
+            let pred = self.decoder.forward(&noisy, &t, &o, false);
+            (pred - noise)
+                .square()
+                .mean_dim(&[0i64, 2][..], false, Kind::Float)
+                .to_device(Device::Cpu)
+        });
+        Vec::<f32>::try_from(per_token)
+            .map(|v| v.into_iter().map(f64::from).collect())
+            .map_err(|e| Error::Input(e.to_string()))
     }
 
     /// Self-verified inference: `n` samples in one batch, each scored by the MSE of its first
@@ -285,5 +458,69 @@ impl Policy {
             scores,
             samples: n,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dp_normaliser_scales_only_positions_of_absolute_pose_actions() {
+        // square-long's layout: position 3, rotation 6D 6, gripper 1
+        let mut min = vec![-0.2, -0.3, 0.8, -1.0, -0.5, -1.0, -1.0, -0.9, -0.2, -1.0];
+        let mut max = vec![0.2, 0.1, 1.0, 1.0, 0.5, 1.0, 0.3, 0.9, 1.0, 1.0];
+        let n = Normalizer::from_stats(ActionNorm::Dp, &min, &max);
+        assert_eq!(n.layout, "dp-abs-pose");
+        let mut lo = min.iter().map(|&v| v as f32).collect::<Vec<_>>();
+        let mut hi = max.iter().map(|&v| v as f32).collect::<Vec<_>>();
+        n.normalize(&mut lo);
+        n.normalize(&mut hi);
+        for i in 0..3 {
+            assert!(
+                (lo[i] + 1.0).abs() < 1e-6 && (hi[i] - 1.0).abs() < 1e-6,
+                "position {i}"
+            );
+        }
+        for i in 3..10 {
+            assert_eq!(
+                (lo[i], hi[i]),
+                (min[i] as f32, max[i] as f32),
+                "dim {i} passes unchanged"
+            );
+        }
+        // a constant position maps to 0 (DP), not -1 (the minmax rule)
+        min[2] = 0.9;
+        max[2] = 0.9;
+        let mut x = vec![0.0f32; 10];
+        x[2] = 0.9;
+        let mut y = x.clone();
+        Normalizer::from_stats(ActionNorm::Dp, &min, &max).normalize(&mut x);
+        Normalizer::from_stats(ActionNorm::Minmax, &min, &max).normalize(&mut y);
+        assert!(
+            x[2].abs() < 1e-6 && (y[2] + 1.0).abs() < 1e-6,
+            "{} {}",
+            x[2],
+            y[2]
+        );
+        // a rotation value out of [-1, 1] means it is not rotation 6D: per-dimension min-max
+        max[5] = 3.0;
+        let n = Normalizer::from_stats(ActionNorm::Dp, &min, &max);
+        assert_eq!(n.layout, "dp-minmax");
+        // aloha-return's 7 joint targets: min-max per dimension; round trip exact
+        let (a, b) = (vec![-1.0; 7], vec![2.0; 7]);
+        let n = Normalizer::from_stats(ActionNorm::Dp, &a, &b);
+        assert_eq!(n.layout, "dp-minmax");
+        let mut v = vec![0.5f32; 7];
+        n.normalize(&mut v);
+        assert!(v.iter().all(|x| x.abs() < 1e-6));
+        n.unnormalize(&mut v);
+        assert!(v.iter().all(|x| (x - 0.5).abs() < 1e-6));
+    }
+
+    #[test]
+    fn old_checkpoints_normaliser_reads_as_minmax() {
+        let n: Normalizer = serde_json::from_str(r#"{"scale":[1.0],"offset":[0.0]}"#).unwrap();
+        assert_eq!(n.layout, "minmax");
     }
 }

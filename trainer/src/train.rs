@@ -42,8 +42,13 @@ pub struct TrainOptions {
     pub weight_decay: f64,
     /// AdamW betas.
     pub betas: (f64, f64),
-    /// Global gradient-norm clip.
-    pub grad_clip: f64,
+    /// Global gradient-norm clip (None: no clipping, as ldp's workspace).
+    #[serde(default)]
+    pub grad_clip: Option<f64>,
+    /// ldp's colour jitter on the training images of image models (brightness 0.2, contrast,
+    /// saturation 0.8–1.2, hue 0.05; one draw per window and camera).
+    #[serde(default)]
+    pub color_jitter: bool,
     /// EMA power.
     pub ema_power: f64,
     /// EMA maximum decay.
@@ -58,6 +63,10 @@ pub struct TrainOptions {
     pub ckpt_every: u64,
     /// Seed of everything.
     pub seed: u64,
+    /// Steps at which a copy of the checkpoint is kept as `RUN/checkpoint-STEP/` (an
+    /// under-trained policy of the same run, same schedule).
+    #[serde(default)]
+    pub keep_at: Vec<u64>,
 }
 
 impl Default for TrainOptions {
@@ -70,7 +79,8 @@ impl Default for TrainOptions {
             warmup: 1000,
             weight_decay: 1e-3,
             betas: (0.9, 0.95),
-            grad_clip: 1.0,
+            grad_clip: None,
+            color_jitter: false,
             ema_power: 0.75,
             ema_max: 0.9999,
             diffusion_steps: 100,
@@ -78,6 +88,7 @@ impl Default for TrainOptions {
             val_batches: 4,
             ckpt_every: 500,
             seed: 42,
+            keep_at: Vec::new(),
         }
     }
 }
@@ -126,6 +137,8 @@ pub struct DecoderData<'a> {
     pub val: Option<&'a Sampler>,
     /// Action normaliser (from the store's statistics).
     pub normalizer: Normalizer,
+    /// Normaliser of the observation embeddings (None: used as they are).
+    pub obs_normalizer: Option<Normalizer>,
     /// Recorded in the checkpoint.
     pub action_key: String,
     /// Recorded in the checkpoint.
@@ -171,6 +184,9 @@ fn crop(x: &Tensor, h: i64, w: i64, train: bool) -> Tensor {
     Tensor::stack(&crops, 0)
 }
 
+/// Weight decay of an image encoder's parameters (DP's `obs_encoder_weight_decay`).
+pub const ENCODER_WEIGHT_DECAY: f64 = 1e-6;
+
 /// A decoder (and, for image models, its encoder) with optimiser state, as trained.
 pub struct DecoderTrainer {
     /// Weights.
@@ -187,6 +203,8 @@ pub struct DecoderTrainer {
     /// Steps done.
     pub step: u64,
     device: Device,
+    /// Normaliser of cached observation embeddings.
+    pub obs_normalizer: Option<Normalizer>,
 }
 
 fn tensor(v: &[f32], shape: &[i64], device: Device) -> Tensor {
@@ -232,14 +250,24 @@ impl DecoderTrainer {
         let (enc, dec): (Vec<_>, Vec<_>) = params
             .into_iter()
             .partition(|(n, _)| n.starts_with("encoder."));
-        let mut groups = vec![Group {
-            params: dec,
-            weight_decay: opts.weight_decay,
-        }];
+        // DP's get_optim_groups: no decay on biases, LayerNorm weights and the position embeddings
+        let (no_decay, decay): (Vec<_>, Vec<_>) = dec
+            .into_iter()
+            .partition(|(n, _)| crate::transformer::no_weight_decay(n));
+        let mut groups = vec![
+            Group {
+                params: decay,
+                weight_decay: opts.weight_decay,
+            },
+            Group {
+                params: no_decay,
+                weight_decay: 0.0,
+            },
+        ];
         if !enc.is_empty() {
             groups.push(Group {
                 params: enc,
-                weight_decay: 1e-6,
+                weight_decay: ENCODER_WEIGHT_DECAY,
             });
         }
         let opt = AdamW::new(groups, opts.betas);
@@ -255,6 +283,7 @@ impl DecoderTrainer {
             first_token,
             step: 0,
             device,
+            obs_normalizer: None,
         })
     }
 
@@ -264,15 +293,26 @@ impl DecoderTrainer {
         let c = self.decoder.config();
         let (b, to) = (batch.size as i64, c.n_obs as i64);
         let Some((enc, im)) = &self.encoder else {
+            if let Some(n) = &self.obs_normalizer {
+                let mut o = batch.obs[0].clone();
+                n.normalize(&mut o);
+                return tensor(&o, &[b, to, c.obs_dim as i64], self.device);
+            }
             return tensor(&batch.obs[0], &[b, to, c.obs_dim as i64], self.device);
         };
         let [h, w, ch] = im.store_image.map(|v| v as i64);
         let [_, ph, pw] = im.encoder.image.map(|v| v as i64);
         let n = b * to;
+        let jitter = train && self.opts.color_jitter;
         let cams: Vec<Tensor> = (0..im.image_keys.len())
             .map(|i| {
-                let x = tensor(&batch.obs[i], &[n, h, w, ch], self.device).permute([0, 3, 1, 2])
+                let mut x = tensor(&batch.obs[i], &[n, h, w, ch], self.device)
+                    .permute([0, 3, 1, 2])
                     / 255.0;
+                if jitter && ch == 3 {
+                    x = crate::augment::color_jitter(&x.view([b, to, ch, h, w]))
+                        .view([n, ch, h, w]);
+                }
                 crop(&x, ph, pw, train)
             })
             .collect();
@@ -321,7 +361,10 @@ impl DecoderTrainer {
         self.opt.zero_grad();
         let loss = self.loss(batch, normalizer, true);
         loss.backward();
-        let norm = self.opt.clip_grad_norm(self.opts.grad_clip);
+        let norm = match self.opts.grad_clip {
+            Some(max) => self.opt.clip_grad_norm(max),
+            None => self.opt.grad_norm(),
+        };
         let l = f64::try_from(&loss).unwrap_or(f64::NAN);
         if l.is_finite() {
             self.opt.step(lr);
@@ -358,6 +401,7 @@ impl DecoderTrainer {
             format_version: 1,
             decoder: self.decoder.config().clone(),
             normalizer: data.normalizer.clone(),
+            obs_normalizer: data.obs_normalizer.clone(),
             diffusion_steps: self.opts.diffusion_steps,
             ptp: self.opts.ptp,
             subsample: data.train.spec().subsample,
@@ -366,38 +410,68 @@ impl DecoderTrainer {
             store_content_hash: data.store_content_hash.clone(),
             step: self.step,
             image: self.encoder.as_ref().map(|(_, im)| im.clone()),
+            recipe: serde_json::json!({
+                "init": "dp: Linear N(0, 0.02), bias 0; LayerNorm 1/0; pos_emb, cond_pos_emb N(0, 0.02)",
+                "weight_decay": {
+                    "decoder": self.opts.weight_decay,
+                    "no_decay": "biases, LayerNorm weights, pos_emb, cond_pos_emb",
+                    "encoder": ENCODER_WEIGHT_DECAY,
+                },
+                "grad_clip": self.opts.grad_clip,
+                "action_norm": data.normalizer.layout,
+                "color_jitter": self.encoder.is_some() && self.opts.color_jitter,
+                "image_range": self.encoder.as_ref().map(|(_, im)| {
+                    if im.encoder.signed_images { "[-1, 1]" } else { "[0, 1]" }
+                }),
+                "encoder_export": self.encoder.as_ref().map(|_| {
+                    "encoder.pt: live weights (ldp caches these); encoder_ema.pt: EMA"
+                }),
+            }),
         }
     }
 
-    /// Traces the EMA encoder of an image model into `dir/encoder.pt` with its input spec in
-    /// `dir/encoder.json`: what `ptpdata cache --encoder` reads.
+    /// Traces the encoder of an image model into `dir`: its live weights as `encoder.pt` (what
+    /// ldp's `rewrite_with_embeddings.py` caches, and what `ptpdata cache --encoder RUN` uses)
+    /// and its EMA weights as `encoder_ema.pt`, each with its input spec (`encoder.json`,
+    /// `encoder_ema.json`). Different bytes, so different cache keys.
     fn export_encoder(&self, dir: &Path) -> Result<()> {
         let Some((_, im)) = &self.encoder else {
             return Ok(());
         };
+        let live: Vec<(String, Tensor)> = self
+            .vs
+            .variables()
+            .into_iter()
+            .map(|(n, t)| (n, t.detach()))
+            .collect();
+        self.export_encoder_weights(dir, "encoder", im, &live)?;
+        self.export_encoder_weights(dir, "encoder_ema", im, &self.ema.shadow)
+    }
+
+    fn export_encoder_weights(
+        &self,
+        dir: &Path,
+        stem: &str,
+        im: &ImageModel,
+        weights: &[(String, Tensor)],
+    ) -> Result<()> {
         let evs = nn::VarStore::new(self.device);
         let enc = ObsEncoder::new(&evs.root(), im.encoder.clone());
-        let shadow: std::collections::HashMap<&str, &Tensor> = self
-            .ema
-            .shadow
-            .iter()
-            .map(|(n, t)| (n.as_str(), t))
-            .collect();
+        let by_name: std::collections::HashMap<&str, &Tensor> =
+            weights.iter().map(|(n, t)| (n.as_str(), t)).collect();
         tch::no_grad(|| {
             for (name, mut v) in evs.variables() {
-                if let Some(src) = shadow.get(format!("encoder.{name}").as_str()) {
+                if let Some(src) = by_name.get(format!("encoder.{name}").as_str()) {
                     v.copy_(src);
                 }
             }
         });
+        let pt = dir.join(format!("{stem}.pt"));
         let ts = |e: tch::TchError| Error::Checkpoint {
-            path: dir.join("encoder.pt"),
+            path: pt.clone(),
             why: e.to_string(),
         };
-        enc.trace(&evs)
-            .map_err(ts)?
-            .save(dir.join("encoder.pt"))
-            .map_err(ts)?;
+        enc.trace(&evs).map_err(ts)?.save(&pt).map_err(ts)?;
         let [_, ch, cw] = im.encoder.image;
         let spec = ptpdata_cache_store::EncoderSpec {
             images: im
@@ -415,7 +489,7 @@ impl DecoderTrainer {
             append: vec![],
             output_dim: Some(im.encoder.output_dim()),
         };
-        write_json(&dir.join("encoder.json"), &spec)
+        write_json(&dir.join(format!("{stem}.json")), &spec)
     }
 
     /// Writes the checkpoint to `dir` atomically (a temp directory beside it, then a rename):
@@ -566,6 +640,14 @@ pub fn train_model(
                 spec.subsample
             )));
         }
+        if old.obs_normalizer.is_some() != data.obs_normalizer.is_some() {
+            return Err(Error::Input(format!(
+                "cannot resume {}: it was trained {} observation normalisation, this run asks {} (--obs-norm)",
+                out.display(),
+                if old.obs_normalizer.is_some() { "with" } else { "without" },
+                if data.obs_normalizer.is_some() { "for it" } else { "for none" },
+            )));
+        }
         if old.decoder != cfg || old.image != image {
             return Err(Error::Input(format!(
                 "cannot resume {}: it was trained with [{}]{}, this run asks for [{}]{} — resume \
@@ -588,6 +670,7 @@ pub fn train_model(
         }
     }
     let mut tr = DecoderTrainer::with_encoder(cfg, image, opts.clone(), device)?;
+    tr.obs_normalizer = data.obs_normalizer.clone();
     if resume && ckpt.join("train.json").exists() {
         tr.resume(&ckpt)?;
     }
@@ -668,9 +751,13 @@ pub fn train_model(
         )
         .ok();
         log(&sl);
-        if tr.step % opts.ckpt_every.max(1) == 0 || tr.step == opts.steps {
+        let keep = opts.keep_at.contains(&tr.step);
+        if tr.step % opts.ckpt_every.max(1) == 0 || tr.step == opts.steps || keep {
             metrics.flush().ok();
             tr.save(&ckpt, data)?;
+            if keep {
+                keep_copy(&ckpt, &out.join(format!("{CHECKPOINT_DIR}-{}", tr.step)))?;
+            }
         }
     }
     Ok(TrainReport {
@@ -681,6 +768,22 @@ pub fn train_model(
         seconds: started.elapsed().as_secs_f64(),
         out: out.to_path_buf(),
     })
+}
+
+/// Copies the checkpoint `src` to `dst` atomically (temp directory beside it, fsync, swap).
+fn keep_copy(src: &Path, dst: &Path) -> Result<()> {
+    let tmp = ptpdata_schemas::fsutil::TempDir::beside(dst).map_err(|e| Error::io(dst, e))?;
+    let rd = std::fs::read_dir(src).map_err(|e| Error::io(src, e))?;
+    for e in rd {
+        let e = e.map_err(|e| Error::io(src, e))?;
+        let to = tmp.path().join(e.file_name());
+        std::fs::copy(e.path(), &to).map_err(|er| Error::io(&e.path(), er))?;
+        std::fs::File::open(&to)
+            .and_then(|f| f.sync_all())
+            .map_err(|er| Error::io(&to, er))?;
+    }
+    let kept = tmp.keep();
+    ptpdata_schemas::fsutil::swap_into_place(&kept, dst).map_err(|e| Error::io(dst, e))
 }
 
 /// A [`crate::policy::Policy`] from a trainer's EMA weights (what a checkpoint would load).

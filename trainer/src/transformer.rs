@@ -7,6 +7,10 @@
 //! token `i` may see the time token and observations `s ≤ i` (DP's memory mask), GELU FFN — then
 //! LayerNorm and a linear head predict the noise of every token. Attention dropout is the
 //! paper's 0.3.
+//!
+//! Initialisation is DP's `_init_weights`: every Linear weight N(0, 0.02) and bias 0, LayerNorm
+//! 1 / 0, `pos_emb` and `cond_pos_emb` N(0, 0.02) (libtorch's default Kaiming-uniform Linear
+//! init trains differently at this depth).
 
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
@@ -49,6 +53,33 @@ impl DecoderConfig {
     }
 }
 
+/// DP's Linear initialisation: weights N(0, 0.02), biases 0.
+fn lin_cfg() -> nn::LinearConfig {
+    nn::LinearConfig {
+        ws_init: nn::Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        },
+        bs_init: Some(nn::Init::Const(0.0)),
+        bias: true,
+    }
+}
+
+fn linear(p: nn::Path, i: i64, o: i64) -> nn::Linear {
+    nn::linear(p, i, o, lin_cfg())
+}
+
+/// Whether the parameter `name` (a path in the decoder) is exempt from weight decay, as in DP's
+/// `get_optim_groups`: biases, LayerNorm weights, `pos_emb` and `cond_pos_emb`.
+pub fn no_weight_decay(name: &str) -> bool {
+    let last = name.rsplit('.').next().unwrap_or(name);
+    let module = name.rsplit('.').nth(1).unwrap_or("");
+    last == "bias"
+        || last == "pos_emb"
+        || last == "cond_pos_emb"
+        || (last == "weight" && (module.starts_with("norm") || module == "ln_f"))
+}
+
 #[derive(Debug)]
 struct Attention {
     q: nn::Linear,
@@ -60,9 +91,9 @@ struct Attention {
 impl Attention {
     fn new(p: nn::Path, d: i64, heads: i64) -> Attention {
         Attention {
-            q: nn::linear(&p / "q", d, d, Default::default()),
-            kv: nn::linear(&p / "kv", d, 2 * d, Default::default()),
-            out: nn::linear(&p / "out", d, d, Default::default()),
+            q: linear(&p / "q", d, d),
+            kv: linear(&p / "kv", d, 2 * d),
+            out: linear(&p / "out", d, d),
             heads,
         }
     }
@@ -123,8 +154,8 @@ impl Layer {
             n2: ln("norm2"),
             ca: Attention::new(&p / "cross_attn", d, heads),
             n3: ln("norm3"),
-            f1: nn::linear(&p / "ff1", d, 4 * d, Default::default()),
-            f2: nn::linear(&p / "ff2", 4 * d, d, Default::default()),
+            f1: linear(&p / "ff1", d, 4 * d),
+            f2: linear(&p / "ff2", 4 * d, d),
         }
     }
 
@@ -188,29 +219,19 @@ impl Decoder {
             stdev: 0.02,
         };
         Decoder {
-            input: nn::linear(
-                p / "input_emb",
-                cfg.action_dim as i64,
-                d,
-                Default::default(),
-            ),
+            input: linear(p / "input_emb", cfg.action_dim as i64, d),
             pos: p.var("pos_emb", &[1, cfg.horizon as i64, d], init),
-            cond_obs: nn::linear(
-                p / "cond_obs_emb",
-                cfg.obs_dim as i64,
-                d,
-                Default::default(),
-            ),
+            cond_obs: linear(p / "cond_obs_emb", cfg.obs_dim as i64, d),
             cond_pos: p.var("cond_pos_emb", &[1, cfg.n_obs as i64 + 1, d], init),
             cond_mlp: (
-                nn::linear(p / "cond_mlp1", d, 4 * d, Default::default()),
-                nn::linear(p / "cond_mlp2", 4 * d, d, Default::default()),
+                linear(p / "cond_mlp1", d, 4 * d),
+                linear(p / "cond_mlp2", 4 * d, d),
             ),
             layers: (0..cfg.layers)
                 .map(|i| Layer::new(p / format!("layer{i}"), d, cfg.heads as i64))
                 .collect(),
             ln_f: nn::layer_norm(p / "ln_f", vec![d], Default::default()),
-            head: nn::linear(p / "head", d, cfg.action_dim as i64, Default::default()),
+            head: linear(p / "head", d, cfg.action_dim as i64),
             cfg,
         }
     }
@@ -244,5 +265,48 @@ impl Decoder {
             x = l.forward(&x, &mem, &causal, &mem_mask, self.cfg.dropout, train);
         }
         self.head.forward(&x.apply(&self.ln_f))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn initialisation_and_weight_decay_groups_are_dps() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let _d = Decoder::new(
+            &(vs.root() / "decoder"),
+            DecoderConfig::paper(10, 137, 16, 32),
+        );
+        let mut decayed = 0;
+        for (name, t) in vs.variables() {
+            let std = f64::try_from(t.std(true)).unwrap();
+            let mean = f64::try_from(t.mean(Kind::Float)).unwrap();
+            let last = name.rsplit('.').next().unwrap();
+            let module = name.rsplit('.').nth(1).unwrap();
+            let is_norm = module.starts_with("norm") || module == "ln_f";
+            if last == "bias" {
+                assert_eq!(
+                    f64::try_from(t.abs().max()).unwrap(),
+                    0.0,
+                    "{name} starts at 0"
+                );
+            } else if is_norm {
+                assert_eq!((mean, std), (1.0, 0.0), "{name} starts at 1");
+            } else {
+                // Linear weights and the position embeddings: N(0, 0.02)
+                assert!(
+                    (std - 0.02).abs() < 0.002 && mean.abs() < 0.002,
+                    "{name}: mean {mean} std {std}"
+                );
+            }
+            let exempt = last == "bias" || is_norm || last == "pos_emb" || last == "cond_pos_emb";
+            assert_eq!(no_weight_decay(&name), exempt, "{name}");
+            decayed += usize::from(!exempt);
+        }
+        // every Linear weight decays: input, cond_obs, 2 cond MLP, head + 8 layers x (q, kv, out) x 2 + ff1, ff2
+        assert_eq!(decayed, 5 + 8 * 8);
     }
 }

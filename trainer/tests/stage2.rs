@@ -136,6 +136,7 @@ fn data<'a>(f: &Fixture, train: &'a Sampler, val: Option<&'a Sampler>) -> Decode
         train,
         val,
         normalizer: normalizer(&f.store),
+        obs_normalizer: None,
         action_key: "actions".into(),
         cache_key: Some(f.entry.manifest.key.clone()),
         store_content_hash: f.store.manifest().content_hash.clone(),
@@ -422,7 +423,7 @@ fn bad_ptp_and_nan_loss_stop_with_a_message() {
         TrainOptions {
             lr: 1e30,
             warmup: 0,
-            grad_clip: 1e30,
+            grad_clip: Some(1e30),
             ..opts(40)
         },
         Device::Cpu,
@@ -523,6 +524,7 @@ fn stage1_loss_falls_and_its_encoder_builds_a_cache() {
         lowdim_dim: 0,
         lowdim_scale: vec![],
         lowdim_offset: vec![],
+        signed_images: true,
     };
     let image = ImageModel {
         encoder: encoder.clone(),
@@ -535,6 +537,7 @@ fn stage1_loss_falls_and_its_encoder_builds_a_cache() {
         train: &train,
         val: None,
         normalizer: normalizer(&store),
+        obs_normalizer: None,
         action_key: "actions".into(),
         cache_key: None,
         store_content_hash: store.manifest().content_hash.clone(),
@@ -554,6 +557,7 @@ fn stage1_loss_falls_and_its_encoder_builds_a_cache() {
         Some(image),
         TrainOptions {
             ptp: Ptp::None,
+            color_jitter: true,
             ..opts(80)
         },
         Device::Cpu,
@@ -571,4 +575,86 @@ fn stage1_loss_falls_and_its_encoder_builds_a_cache() {
     let r = build(&store, enc.as_mut(), &BuildOptions::default(), &mut |_| {}).unwrap();
     assert_eq!(r.embedding_dim, 8);
     assert_eq!(r.frames, store.manifest().num_frames);
+    // encoder.pt holds the live weights (what ldp caches), encoder_ema.pt the EMA: two
+    // different modules, so two different cache keys; the run directory means the live one
+    let ema = out.join("checkpoint/encoder_ema.pt");
+    assert!(ema.is_file() && out.join("checkpoint/encoder_ema.json").is_file());
+    let mut enc_ema = open_encoder(ema.to_str().unwrap(), None, Device::Cpu, &[]).unwrap();
+    let r_ema = build(
+        &store,
+        enc_ema.as_mut(),
+        &BuildOptions::default(),
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_ne!(r.key, r_ema.key, "live and EMA exports share a cache key");
+    let loader = ptpdata_trainer::stage1::Stage1Loader;
+    let mut by_run = open_encoder(out.to_str().unwrap(), None, Device::Cpu, &[&loader]).unwrap();
+    let r_run = build(
+        &store,
+        by_run.as_mut(),
+        &BuildOptions::default(),
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_eq!(
+        r_run.key, r.key,
+        "the run directory caches the live encoder"
+    );
+    // the live export computes what the live weights compute, the EMA one does not
+    let x = tch::Tensor::rand([2, 3, 10, 10], (tch::Kind::Float, Device::Cpu));
+    let live = tch::CModule::load(&pt).unwrap().forward_ts(&[&x]).unwrap();
+    let avg = tch::CModule::load(&ema).unwrap().forward_ts(&[&x]).unwrap();
+    assert!(f64::try_from((live - avg).abs().max()).unwrap() > 1e-6);
+    // the recipe is recorded
+    let cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("checkpoint/config.json")).unwrap())
+            .unwrap();
+    let recipe = &cfg["recipe"];
+    assert_eq!(recipe["color_jitter"], true);
+    assert_eq!(recipe["image_range"], "[-1, 1]");
+    assert!(recipe["grad_clip"].is_null());
+    assert_eq!(cfg["image"]["encoder"]["signed_images"], true);
+}
+
+#[test]
+fn gradients_are_not_clipped_unless_asked() {
+    assert_eq!(TrainOptions::default().grad_clip, None, "ldp does not clip");
+    let f = fixture();
+    let tr_s = sampler(&f, Selection::All);
+    let d = data(&f, &tr_s, None);
+    let mut batch = ptpdata_sampler::Batch::default();
+    tr_s.fill_batch(&(0..16).collect::<Vec<_>>(), &mut batch);
+    let step = |clip: Option<f64>| {
+        let mut t = DecoderTrainer::new(
+            cfg(),
+            TrainOptions {
+                grad_clip: clip,
+                ..opts(10)
+            },
+            Device::Cpu,
+        )
+        .unwrap();
+        let before: Vec<tch::Tensor> =
+            t.vs.trainable_variables()
+                .iter()
+                .map(|v| v.copy())
+                .collect();
+        let (_, norm, _) = t.train_step(&batch, &d.normalizer);
+        let moved: f64 =
+            t.vs.trainable_variables()
+                .iter()
+                .zip(&before)
+                .map(|(a, b)| f64::try_from((a - b).abs().sum(tch::Kind::Double)).unwrap())
+                .sum();
+        (norm, moved)
+    };
+    let (n0, free) = step(None);
+    let (n1, clipped) = step(Some(1e-12));
+    assert_eq!(n0, n1, "the reported norm is the norm before clipping");
+    // AdamW is scale-free until the gradients fall to its epsilon: clipped to 1e-12 they do
+    assert!(
+        clipped < 0.1 * free,
+        "clipping had no effect: {free} vs {clipped}"
+    );
 }

@@ -42,6 +42,10 @@ pub enum BenchCommand {
     /// Scripted MuJoCo collection (aloha-return, square-long; one 84x84 camera): seconds per episode on one
     /// worker (target <= 5 s per 400 steps) and the speed-up on all cores.
     Collect(super::bench_collect::CollectBench),
+    /// libtorch threads and OpenMP wait policy on a shared machine: the experiment's decoder
+    /// step at 1 and 2 threads, default (spinning) vs passive waiting, idle and beside one busy
+    /// process.
+    Threads(super::bench_threads::ThreadsBench),
 }
 
 impl BenchCommand {
@@ -54,6 +58,7 @@ impl BenchCommand {
             BenchCommand::Lerobot(b) => b.run(),
             BenchCommand::Collect(b) => b.run(),
             BenchCommand::Zarr(b) => b.run(),
+            BenchCommand::Threads(b) => b.run(),
         }
     }
 }

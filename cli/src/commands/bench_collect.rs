@@ -64,6 +64,7 @@ impl CollectBench {
                 only_success: false,
                 cameras: vec![camera.into()],
                 mode: WriteMode::Overwrite,
+                scene: Default::default(),
             };
             Ok(collect::<E>(
                 &self.dir.join("collect-bench.store"),

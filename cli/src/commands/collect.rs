@@ -70,9 +70,18 @@ pub struct Args {
     /// Seed of episode 0 (episode i uses seed + i): scene draw and policy noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Waypoint noise (metres, uniform ±).
+    /// Scripted-policy noise (metres, uniform ±).
     #[arg(long, default_value_t = 0.03)]
     pub noise: f64,
+    /// square-long: the nut's orientation at reset — fixed (ldp's runner: quaternion wxyz
+    /// (-0.984, 0, 0, 0.177)) or random (uniform yaw).
+    #[arg(long, default_value = "fixed")]
+    pub nut_yaw: ptpdata_sim::NutYaw,
+    /// aloha-return: per-waypoint (one offset per waypoint) or per-step (ldp's rule: fresh noise
+    /// on the end-effector target at every step; with this scene's joint-position arm it breaks
+    /// the scripted policy, 1 success in 20 — see docs/sim.md).
+    #[arg(long, default_value = "per-waypoint")]
+    pub noise_mode: ptpdata_sim::NoiseMode,
     /// Parallel workers (default: all cores).
     #[arg(long)]
     pub workers: Option<usize>,
@@ -120,6 +129,10 @@ impl CollectCommand {
             episodes: a.episodes,
             seed: a.seed,
             noise: a.noise,
+            scene: ptpdata_sim::SceneOptions {
+                nut_yaw: a.nut_yaw,
+                noise: a.noise_mode,
+            },
             workers: a
                 .workers
                 .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),

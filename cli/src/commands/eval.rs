@@ -39,9 +39,21 @@ pub struct Args {
     /// Steps per episode at most (default: the task's limit, 500).
     #[arg(long)]
     pub max_steps: Option<usize>,
-    /// Waypoint noise of the scripted policy (metres).
+    /// Noise of the scripted policy (metres).
     #[arg(long, default_value_t = 0.03)]
     pub noise: f64,
+    /// square-long's nut orientation at reset, fixed (ldp's) or random (default: what the
+    /// store given with --store or replay: was collected with, else fixed).
+    #[arg(long)]
+    pub nut_yaw: Option<ptpdata_sim::NutYaw>,
+    /// aloha-return's scripted noise, per-waypoint or per-step (default: as the store was
+    /// collected, else per-waypoint).
+    #[arg(long)]
+    pub noise_mode: Option<ptpdata_sim::NoiseMode>,
+    /// libtorch threads of a trained policy (default: all cores; 1 when evaluations run side by
+    /// side).
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// Samples drawn per plan by a trained policy once it has executed actions (self-verification
     /// keeps the one whose predicted past matches them best).
     #[arg(long, default_value_t = 8)]
@@ -142,7 +154,9 @@ impl Args {
                 )
             })?;
             ptpdata_trainer::tch::set_num_threads(
-                std::thread::available_parallelism().map_or(1, |n| n.get()) as i32,
+                self.threads
+                    .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+                    as i32,
             );
             let opts = SampleOptions {
                 samples: self.samples,
@@ -167,6 +181,7 @@ impl Args {
         };
         let mut env =
             E::open(cameras).with_context(|| format!("cannot set up the {} scene", E::NAME))?;
+        env.set_scene(self.scene()?);
         let quiet = self.json;
         let opts = EvalOptions {
             episodes: self.episodes,
@@ -215,6 +230,43 @@ impl Args {
             );
         }
         Ok(0)
+    }
+}
+
+impl Args {
+    /// The scene options: given ones, else the store's (`env.sim.scene`; a store collected
+    /// before they were recorded: the first collector's random yaw and per-waypoint noise),
+    /// else ldp's.
+    fn scene(&self) -> anyhow::Result<ptpdata_sim::SceneOptions> {
+        let store = self
+            .store
+            .clone()
+            .or_else(|| self.policy.strip_prefix("replay:").map(PathBuf::from));
+        let mut scene = match store {
+            Some(p) => {
+                let s = ptpdata_schemas::Store::open(&p)
+                    .with_context(|| format!("cannot open the store {}", p.display()))?;
+                let sim = &s.manifest().env["sim"];
+                match sim.get("scene") {
+                    Some(v) => serde_json::from_value(v.clone()).with_context(|| {
+                        format!("{}: env.sim.scene is not a scene description", p.display())
+                    })?,
+                    None if sim.is_object() => ptpdata_sim::SceneOptions {
+                        nut_yaw: ptpdata_sim::NutYaw::Random,
+                        noise: ptpdata_sim::NoiseMode::PerWaypoint,
+                    },
+                    None => ptpdata_sim::SceneOptions::default(),
+                }
+            }
+            None => ptpdata_sim::SceneOptions::default(),
+        };
+        if let Some(y) = self.nut_yaw {
+            scene.nut_yaw = y;
+        }
+        if let Some(n) = self.noise_mode {
+            scene.noise = n;
+        }
+        Ok(scene)
     }
 }
 

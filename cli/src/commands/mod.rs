@@ -5,12 +5,14 @@ mod bench_cache;
 mod bench_collect;
 mod bench_lerobot;
 mod bench_sampler;
+mod bench_threads;
 mod bench_train;
 mod bench_zarr;
 mod cache;
 mod collect;
 mod demo;
 mod eval;
+mod experiment;
 mod export;
 mod info;
 mod ingest;
@@ -59,6 +61,13 @@ enum Command {
     /// ptpdata eval --task square-long --policy runs/ptp --store stores/square-long (a trained
     /// stage-2 policy: live frames through its cache entry's encoder, self-verified samples)
     Eval(eval::Args),
+    /// The paper's comparison end to end on a dataset ptpdata collects: h2 vs h16 without and
+    /// with PTP (and an under-trained PTP checkpoint), offline decision accuracy on held-out
+    /// demonstrations and closed-loop success with 1 and 8 samples; results.{json,md,png}.
+    /// Resumable: rerunning skips finished steps.
+    ///
+    /// Example: ptpdata experiment square-long --obs lowdim --quick --out exp-quick
+    Experiment(experiment::Args),
     /// Write a store back out as a LeRobot v3.0 dataset (videos encoded) or a robomimic HDF5 file.
     ///
     /// Example: ptpdata export stores/square --to lerobot-v3 exports/square
@@ -125,6 +134,7 @@ impl Cli {
             Command::Export(a) => a.run(),
             Command::Collect(c) => c.run(),
             Command::Eval(a) => a.run(),
+            Command::Experiment(a) => a.run(),
             Command::Info(a) => a.run(),
             Command::Validate(a) => a.run(),
             Command::Stats(a) => a.run(),

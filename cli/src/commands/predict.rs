@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use ptpdata_cache_store::{cached_sampler, Access, CacheEntry};
-use ptpdata_sampler::{Batch, Selection, WindowSpec};
+use ptpdata_sampler::{Batch, Selection};
 use ptpdata_schemas::Store;
 use ptpdata_trainer::diffusion::SamplerKind;
 use ptpdata_trainer::policy::{Policy, Prediction, SampleOptions};
@@ -71,13 +71,7 @@ impl Args {
         let store = Store::open(&self.store)?;
         let entry = CacheEntry::open(&store, key)?;
         let d = &c.decoder;
-        let spec = WindowSpec {
-            n_obs: d.n_obs,
-            horizon: d.horizon,
-            subsample: c.subsample,
-            pad_before: (d.n_obs * c.subsample).saturating_sub(1),
-            pad_after: d.horizon.saturating_sub(d.n_obs),
-        };
+        let spec = c.window_spec();
         let sampler = cached_sampler(
             &store,
             &entry,

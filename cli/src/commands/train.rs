@@ -11,7 +11,7 @@ use ptpdata_sampler::{
 };
 use ptpdata_schemas::{FeatureKind, Store};
 use ptpdata_trainer::models::{Backbone, EncoderConfig};
-use ptpdata_trainer::policy::Normalizer;
+use ptpdata_trainer::policy::{ActionNorm, Normalizer};
 use ptpdata_trainer::ptp::Ptp;
 use ptpdata_trainer::train::{train_model, DecoderData, ImageModel, StepLog, TrainOptions};
 use ptpdata_trainer::transformer::DecoderConfig;
@@ -80,6 +80,10 @@ pub struct Common {
     /// Checkpoint every N steps (and at the end).
     #[arg(long, default_value_t = 500)]
     pub ckpt_every: u64,
+    /// Also keep a copy of the checkpoint at these steps as RUN/checkpoint-STEP/ (an
+    /// under-trained policy of this very run; comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub keep_checkpoint_at: Vec<u64>,
     /// Seed of initialisation, windows, noise and dropout.
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
@@ -101,6 +105,14 @@ pub struct Common {
     /// Attention / residual dropout.
     #[arg(long, default_value_t = 0.3)]
     pub dropout: f64,
+    /// Action normalisation: dp (Diffusion Policy's: absolute pose actions — position 3, rotation
+    /// 6D 6, gripper 1 per arm — scale only the positions to [-1, 1]; other layouts min-max; a
+    /// constant dimension maps to 0) or minmax (every dimension to [-1, 1]).
+    #[arg(long, default_value = "dp")]
+    pub action_norm: ActionNorm,
+    /// Clip the global gradient norm at this value (default: no clipping, as ldp).
+    #[arg(long)]
+    pub clip_grad: Option<f64>,
     /// cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -136,6 +148,10 @@ pub struct ImageArgs {
     /// Feature per camera.
     #[arg(long, default_value_t = 64)]
     feature_dim: usize,
+    /// ldp's colour jitter on the training images (brightness 0.2, contrast and saturation
+    /// 0.8–1.2, hue 0.05, one draw per window and camera): true or false.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    color_jitter: bool,
 }
 
 /// `train decoder` options.
@@ -146,6 +162,11 @@ pub struct DecoderArgs {
     /// Cache entry (key or prefix; `ptpdata cache list`).
     #[arg(long)]
     cache: String,
+    /// Observation normalisation: auto (minmax for an identity cache — low-dim observations, as
+    /// Diffusion Policy's low-dim policies normalise them — none for an encoder's embeddings,
+    /// which ldp uses as they are), none, or minmax (per dimension to [-1, 1] over the entry).
+    #[arg(long, default_value = "auto", value_parser = ["auto", "none", "minmax"])]
+    obs_norm: String,
 }
 
 /// `train policy` options.
@@ -216,6 +237,8 @@ impl Common {
             val_every: self.val_every,
             ckpt_every: self.ckpt_every,
             seed: self.seed,
+            grad_clip: self.clip_grad,
+            keep_at: self.keep_checkpoint_at.clone(),
             ..TrainOptions::default()
         }
     }
@@ -249,9 +272,11 @@ impl Common {
         image: Option<ImageModel>,
         ptp: Ptp,
         what: &str,
+        color_jitter: bool,
     ) -> anyhow::Result<i32> {
         let device = self.device()?;
-        let opts = self.options(ptp);
+        let mut opts = self.options(ptp);
+        opts.color_jitter = color_jitter;
         let bar = if self.quiet || self.json {
             ProgressBar::hidden()
         } else {
@@ -315,13 +340,13 @@ impl Common {
     }
 }
 
-fn normalizer(store: &Store, action: &str) -> anyhow::Result<Normalizer> {
+fn normalizer(store: &Store, action: &str, rule: ActionNorm) -> anyhow::Result<Normalizer> {
     let st = store.stats()?;
     let a = st
         .features
         .get(action)
         .with_context(|| format!("stats.json has no {action:?}"))?;
-    Ok(Normalizer::from_min_max(&a.min, &a.max))
+    Ok(Normalizer::from_stats(rule, &a.min, &a.max))
 }
 
 impl DecoderArgs {
@@ -353,16 +378,49 @@ impl DecoderArgs {
             dropout: c.dropout,
             ..DecoderConfig::paper(action_dim, dims[0], spec.n_obs, spec.horizon)
         };
+        let minmax = match self.obs_norm.as_str() {
+            "auto" => entry.manifest.encoder.kind == "identity",
+            m => m == "minmax",
+        };
+        let obs_normalizer = if minmax {
+            Some(obs_range(&entry)?)
+        } else {
+            None
+        };
         let data = DecoderData {
             train: &train,
             val: val.as_ref(),
-            normalizer: normalizer(&store, &action)?,
+            normalizer: normalizer(&store, &action, c.action_norm)?,
+            obs_normalizer,
             action_key: action,
             cache_key: Some(entry.manifest.key.clone()),
             store_content_hash: store.manifest().content_hash.clone(),
         };
-        c.train(&data, cfg, None, Ptp::Full, "stage 2")
+        c.train(&data, cfg, None, Ptp::Full, "stage 2", false)
     }
+}
+
+/// Diffusion Policy's range normaliser over every embedding of a cache entry.
+fn obs_range(entry: &CacheEntry) -> anyhow::Result<Normalizer> {
+    use ptpdata_sampler::Frames;
+    let frames = ptpdata_cache_store::CachedFrames::open(entry, Access::Mmap)?;
+    let d = frames.embedding_dim();
+    let (mut lo, mut hi) = (vec![f64::INFINITY; d], vec![f64::NEG_INFINITY; d]);
+    let n = entry.manifest.frames;
+    let mut buf = Vec::new();
+    for start in (0..n).step_by(4096) {
+        let rows: Vec<u64> = (start..(start + 4096).min(n)).collect();
+        buf.resize(rows.len() * d, 0.0);
+        frames.gather(0, &rows, &mut buf);
+        for row in buf.chunks_exact(d) {
+            for (k, &v) in row.iter().enumerate() {
+                lo[k] = lo[k].min(f64::from(v));
+                hi[k] = hi[k].max(f64::from(v));
+            }
+        }
+    }
+    anyhow::ensure!(n > 0, "cache entry {} has no frames", entry.manifest.key);
+    Ok(Normalizer::from_range(&lo, &hi))
 }
 
 /// The image model of a store and the frames it samples from: the cameras (`uint8` in memory)
@@ -436,6 +494,7 @@ pub fn image_model(
         lowdim_dim: lowdim_dims.iter().sum(),
         lowdim_scale: norm.scale,
         lowdim_offset: norm.offset,
+        signed_images: true,
     };
     let obs_cols: Vec<usize> = (0..image_keys.len() + lowdim_keys.len()).collect();
     Ok((
@@ -502,12 +561,13 @@ impl ImageArgs {
         let data = DecoderData {
             train: &train,
             val: val.as_ref(),
-            normalizer: normalizer(&store, &action)?,
+            normalizer: normalizer(&store, &action, c.action_norm)?,
+            obs_normalizer: None,
             action_key: action,
             cache_key: None,
             store_content_hash: store.manifest().content_hash.clone(),
         };
-        let code = c.train(&data, cfg, Some(model), ptp, what)?;
+        let code = c.train(&data, cfg, Some(model), ptp, what, self.color_jitter)?;
         if what == "stage 1" && !c.json {
             eprintln!(
                 "encode the store with it: ptpdata cache --encoder {} {}",

@@ -1,0 +1,1151 @@
+//! `ptpdata experiment TASK --obs lowdim|image --out DIR [--quick]`: the paper's comparison
+//! (Table 1's long-history rows) end to end on a dataset ptpdata collects itself.
+//!
+//! The steps are the CLI's own commands, run as child processes of this binary so that
+//! independent ones run side by side (`--jobs`, one libtorch thread each — on a 2-core machine
+//! two 1-thread trainings finish in the time of one, while a 2-thread one slows down several
+//! times as soon as anything else runs) and so that each is exactly what a user would type
+//! (`DIR/commands.txt` lists them). Every finished step leaves `DIR/done/NAME.json` (its report,
+//! wall time and peak RSS); a rerun skips those, and a training that was interrupted continues
+//! from its last checkpoint with the trainer's exact resume. The offline decision accuracy and
+//! the tables are computed in this process from the runs' checkpoints.
+//!
+//! Seeds are disjoint by construction: the training demonstrations are collection seeds
+//! `0..episodes`, the held-out demonstrations of the offline measure `100000..`, the closed-loop
+//! episodes `200000..`; nothing is tuned on either of the latter.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use anyhow::{bail, Context};
+use ptpdata_cache_store::{cached_sampler, Access, CacheEntry};
+use ptpdata_sampler::{Batch, Selection};
+use ptpdata_schemas::Store;
+use ptpdata_sim::decision::{self, DecisionSpec};
+use ptpdata_sim::eval::wilson;
+use ptpdata_trainer::diffusion::SamplerKind;
+use ptpdata_trainer::policy::Policy;
+use serde::Serialize;
+use serde_json::{json, Value};
+
+use super::bench::timed;
+use crate::util::print_json;
+
+/// Seed of the held-out demonstrations (offline decision accuracy).
+const TEST_SEED: u64 = 100_000;
+/// Seed of the closed-loop episodes.
+const EVAL_SEED: u64 = 200_000;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The task: square-long or aloha-return.
+    #[arg(value_parser = ["square-long", "aloha-return"])]
+    pub task: String,
+    /// What the policies observe: lowdim (the identity cache of the robot's own state — no object
+    /// pose, so only history can tell the target) or image (stage-1 encoder + its cache).
+    #[arg(long, default_value = "lowdim", value_parser = ["lowdim", "image"])]
+    pub obs: String,
+    /// Experiment directory (stores, runs, evaluations, results.{json,md,png}).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The same comparison sized to finish in under half an hour on a 2-core machine: a 2 x 64
+    /// decoder at lr 1e-3 for 4000 steps, 20 held-out demonstrations, 10 closed-loop episodes per
+    /// variant with DDIM — the smoke test of the pipeline and the decision signal.
+    #[arg(long)]
+    pub quick: bool,
+    /// Use this store instead of collecting one (its task must be TASK).
+    #[arg(long)]
+    pub store: Option<PathBuf>,
+    /// Steps run side by side (each with one libtorch thread).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// Training seed (initialisation, windows, noise, dropout) of every variant.
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    /// Optimisation steps per variant (default: 4000 quick, 40000 full — ~11 and ~115 epochs of
+    /// 100 square-long demonstrations).
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Closed-loop episodes per evaluation (default: 10 quick, 50 full).
+    #[arg(long)]
+    pub eval_episodes: Option<usize>,
+    /// History stride of the h16 variants (default: 8 for square-long; for aloha-return the
+    /// smallest stride whose 16-state history finds the target ≥ 90 % of the time in the
+    /// collection's memory statistic, else 4).
+    #[arg(long)]
+    pub subsample: Option<usize>,
+    /// Training demonstrations to collect (default 100, as the paper's datasets).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Held-out demonstrations for the offline measure (default: 20 quick, 50 full).
+    #[arg(long)]
+    pub test_episodes: Option<usize>,
+    /// Decoder layers (default: 2 quick, 4 full).
+    #[arg(long)]
+    pub layers: Option<usize>,
+    /// Decoder width (default: 64 quick, 128 full).
+    #[arg(long)]
+    pub width: Option<usize>,
+    /// Attention / residual dropout of every variant (default 0.3, the paper's).
+    #[arg(long)]
+    pub dropout: Option<f64>,
+    /// Peak learning rate of every variant (default: 1e-3 quick — chosen on held-out seeds
+    /// 300000.., see docs/results.md — and the paper's 1e-4 full).
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Seed of the held-out demonstrations (default 100000). Choose settings on another range
+    /// (say 300000) and report on the default one, so that nothing is tuned on what is reported.
+    #[arg(long, default_value_t = TEST_SEED)]
+    pub held_out_seed: u64,
+    /// Only some variants (comma-separated: h2, h16-noptp, h16-ptp).
+    #[arg(long, value_delimiter = ',')]
+    pub variants: Option<Vec<String>>,
+    /// Skip the closed-loop evaluations (the offline measure and the tables only).
+    #[arg(long)]
+    pub offline_only: bool,
+    /// Print results.json on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The experiment's size.
+#[derive(Clone, Debug, Serialize)]
+struct Plan {
+    task: String,
+    obs: String,
+    quick: bool,
+    episodes: usize,
+    test_episodes: usize,
+    steps: u64,
+    batch: usize,
+    layers: usize,
+    width: usize,
+    stage1_steps: u64,
+    eval_episodes: usize,
+    eval_sampler: String,
+    denoise_steps: usize,
+    action_steps: usize,
+    offline_draws: usize,
+    jobs: usize,
+    seed: u64,
+    lr: f64,
+    dropout: f64,
+    held_out_seed: u64,
+}
+
+/// One trained variant.
+#[derive(Clone, Debug, Serialize)]
+struct Variant {
+    name: &'static str,
+    label: &'static str,
+    n_obs: usize,
+    horizon: usize,
+    subsample: usize,
+    ptp: &'static str,
+}
+
+/// A policy to evaluate: a variant's final or kept checkpoint.
+#[derive(Clone, Debug)]
+struct Checkpoint {
+    name: String,
+    variant: &'static str,
+    dir: PathBuf,
+    steps: u64,
+}
+
+/// One step of the experiment.
+struct Job {
+    name: String,
+    args: Vec<String>,
+}
+
+impl Args {
+    fn plan(&self) -> Plan {
+        let q = self.quick;
+        Plan {
+            task: self.task.clone(),
+            obs: self.obs.clone(),
+            quick: q,
+            episodes: self.episodes.unwrap_or(100),
+            test_episodes: self.test_episodes.unwrap_or(if q { 20 } else { 50 }),
+            steps: self.steps.unwrap_or(if q { 4000 } else { 40_000 }),
+            batch: 64,
+            layers: self.layers.unwrap_or(if q { 2 } else { 4 }),
+            width: self.width.unwrap_or(if q { 64 } else { 128 }),
+            stage1_steps: if q { 500 } else { 5000 },
+            eval_episodes: self.eval_episodes.unwrap_or(if q { 10 } else { 50 }),
+            eval_sampler: "ddim".into(),
+            denoise_steps: if q { 10 } else { 16 },
+            action_steps: if q { 4 } else { 2 },
+            offline_draws: 8,
+            jobs: self.jobs.max(1),
+            seed: self.seed,
+            lr: self.lr.unwrap_or(if q { 1e-3 } else { 1e-4 }),
+            dropout: self.dropout.unwrap_or(0.3),
+            held_out_seed: self.held_out_seed,
+        }
+    }
+
+    pub fn run(&self) -> anyhow::Result<i32> {
+        let plan = self.plan();
+        let dir = &self.out;
+        std::fs::create_dir_all(dir.join("done"))
+            .with_context(|| format!("cannot create {}", dir.display()))?;
+        std::fs::create_dir_all(dir.join("logs"))?;
+        let exe = std::env::current_exe().context("cannot find the ptpdata binary")?;
+        let runner = Runner {
+            exe,
+            dir: dir.clone(),
+            jobs: plan.jobs,
+        };
+        write_json(&dir.join("plan.json"), &plan)?;
+        let t0 = std::time::Instant::now();
+
+        // 1. the demonstrations: training (or --store) and held-out
+        let store = match &self.store {
+            Some(s) => s.clone(),
+            None => dir.join("store"),
+        };
+        let test_store = dir.join("test-store");
+        let mut collect = Vec::new();
+        if self.store.is_none() {
+            collect.push(self.collect_job("collect", &store, plan.episodes, 0));
+        }
+        collect.push(self.collect_job(
+            "collect-test",
+            &test_store,
+            plan.test_episodes,
+            plan.held_out_seed,
+        ));
+        // collection uses every core itself: one at a time
+        runner.run_all(collect, 1)?;
+        let s = Store::open(&store)?;
+        let sim_task = s.manifest().env["sim"]["task"].as_str().unwrap_or_default();
+        if sim_task != self.task {
+            bail!(
+                "{} holds {:?} episodes (env.sim.task), not {}",
+                store.display(),
+                sim_task,
+                self.task
+            );
+        }
+        let stride = self.stride(&runner)?;
+
+        // 2. the embeddings
+        let lowdim = self.lowdim_keys();
+        let (key, test_key) = if self.obs == "lowdim" {
+            let enc = vec![
+                "cache".into(),
+                "--encoder".into(),
+                "identity".into(),
+                "--lowdim-keys".into(),
+                lowdim.join(","),
+                "--json".into(),
+            ];
+            let mut a = enc.clone();
+            a.push(path(&store));
+            let mut b = enc;
+            b.push(path(&test_store));
+            runner.run_all(
+                vec![
+                    Job {
+                        name: "cache".into(),
+                        args: a,
+                    },
+                    Job {
+                        name: "cache-test".into(),
+                        args: b,
+                    },
+                ],
+                1,
+            )?;
+            (runner.key("cache")?, runner.key("cache-test")?)
+        } else {
+            let stage1 = dir.join("runs/stage1");
+            runner.run_all(
+                vec![Job {
+                    name: "stage1".into(),
+                    args: strs(&[
+                        "train",
+                        "encoder",
+                        &path(&store),
+                        "--out",
+                        &path(&stage1),
+                        "--n-obs",
+                        "2",
+                        "--horizon",
+                        "16",
+                        "--steps",
+                        &plan.stage1_steps.to_string(),
+                        "--backbone",
+                        "resnet18",
+                        "--seed",
+                        &plan.seed.to_string(),
+                        "--threads",
+                        &plan.jobs.to_string(),
+                        "--resume",
+                        "--json",
+                        "--quiet",
+                    ]),
+                }],
+                1,
+            )?;
+            let enc =
+                |st: &Path| strs(&["cache", "--encoder", &path(&stage1), &path(st), "--json"]);
+            runner.run_all(
+                vec![
+                    Job {
+                        name: "cache".into(),
+                        args: enc(&store),
+                    },
+                    Job {
+                        name: "cache-test".into(),
+                        args: enc(&test_store),
+                    },
+                ],
+                1,
+            )?;
+            (runner.key("cache")?, runner.key("cache-test")?)
+        };
+
+        // 3. the variants, on the same cache and seed
+        let mut variants = variants(stride);
+        if let Some(only) = &self.variants {
+            for o in only {
+                if !variants.iter().any(|v| v.name == o) {
+                    bail!("--variants: unknown variant {o:?}; expected h2, h16-noptp or h16-ptp");
+                }
+            }
+            variants.retain(|v| only.iter().any(|o| o == v.name));
+        }
+        let mut train = Vec::new();
+        for v in &variants {
+            let run = dir.join("runs").join(v.name);
+            let mut a = strs(&[
+                "train",
+                "decoder",
+                &path(&store),
+                "--cache",
+                &key,
+                "--out",
+                &path(&run),
+                "--n-obs",
+                &v.n_obs.to_string(),
+                "--horizon",
+                &v.horizon.to_string(),
+                "--subsample",
+                &v.subsample.to_string(),
+                "--ptp",
+                v.ptp,
+                "--steps",
+                &plan.steps.to_string(),
+                "--lr",
+                &plan.lr.to_string(),
+                "--dropout",
+                &plan.dropout.to_string(),
+                "--batch",
+                &plan.batch.to_string(),
+                "--layers",
+                &plan.layers.to_string(),
+                "--width",
+                &plan.width.to_string(),
+                "--seed",
+                &plan.seed.to_string(),
+                "--ckpt-every",
+                &(plan.steps / 10).max(100).to_string(),
+                "--threads",
+                "1",
+                "--resume",
+                "--json",
+                "--quiet",
+            ]);
+            if v.name == "h16-ptp" {
+                a.push("--keep-checkpoint-at".into());
+                a.push((plan.steps / 4).to_string());
+            }
+            train.push(Job {
+                name: format!("train-{}", v.name),
+                args: a,
+            });
+        }
+        runner.run_all(train, plan.jobs)?;
+        let mut checkpoints: Vec<Checkpoint> = variants
+            .iter()
+            .map(|v| Checkpoint {
+                name: v.name.to_string(),
+                variant: v.name,
+                dir: dir.join("runs").join(v.name).join("checkpoint"),
+                steps: plan.steps,
+            })
+            .collect();
+        let quarter = plan.steps / 4;
+        if variants.iter().any(|v| v.name == "h16-ptp") {
+            checkpoints.push(Checkpoint {
+                name: "h16-ptp-quarter".into(),
+                variant: "h16-ptp",
+                dir: dir
+                    .join("runs/h16-ptp")
+                    .join(format!("checkpoint-{quarter}")),
+                steps: quarter,
+            });
+        }
+
+        // 4b. closed loop, on seeds neither training nor the offline measure saw
+        let mut evals = Vec::new();
+        for c in &checkpoints {
+            let samples: &[usize] = if c.variant == "h16-ptp" {
+                &[1, 8]
+            } else {
+                &[1]
+            };
+            for &n in samples {
+                evals.push(Job {
+                    name: format!("eval-{}-s{n}", c.name),
+                    args: strs(&[
+                        "eval",
+                        "--task",
+                        &self.task,
+                        "--policy",
+                        &path(&c.dir),
+                        "--store",
+                        &path(&store),
+                        "--episodes",
+                        &plan.eval_episodes.to_string(),
+                        "--seed",
+                        &EVAL_SEED.to_string(),
+                        "--samples",
+                        &n.to_string(),
+                        "--sampler",
+                        &plan.eval_sampler,
+                        "--denoise-steps",
+                        &plan.denoise_steps.to_string(),
+                        "--action-steps",
+                        &plan.action_steps.to_string(),
+                        "--threads",
+                        "1",
+                        "--out",
+                        &path(&dir.join("eval").join(format!("{}-s{n}", c.name))),
+                        "--json",
+                    ]),
+                });
+            }
+        }
+
+        // 4a. offline, on the held-out demonstrations (in this process, before the long evals)
+        ptpdata_trainer::tch::set_num_threads(plan.jobs as i32);
+        let off = Offline::new(&self.task, &store, &test_store, &lowdim)?;
+        let mut offline = BTreeMap::new();
+        for c in &checkpoints {
+            let p = dir.join("done").join(format!("offline-{}.json", c.name));
+            let r: Value = if p.is_file() {
+                serde_json::from_slice(&std::fs::read(&p)?)?
+            } else {
+                eprintln!("experiment: offline decision accuracy of {} …", c.name);
+                let r = serde_json::to_value(off.measure(
+                    &c.dir,
+                    &test_key,
+                    &key,
+                    plan.offline_draws,
+                )?)?;
+                write_json(&p, &r)?;
+                r
+            };
+            offline.insert(c.name.clone(), r);
+        }
+        if !self.offline_only {
+            runner.run_all(evals, plan.jobs)?;
+        }
+
+        // 5. results
+        let results = self.results(&plan, &runner, &variants, &checkpoints, &offline, &off, &s)?;
+        write_json(&dir.join("results.json"), &results)?;
+        std::fs::write(dir.join("results.md"), results_md(&results))?;
+        crate::plot::results_plot(&results, &dir.join("results.png"))?;
+        if self.json {
+            print_json(&results)?;
+        } else {
+            println!(
+                "experiment {} ({}{}) in {:.0} s: {}",
+                self.task,
+                self.obs,
+                if self.quick { ", quick" } else { "" },
+                t0.elapsed().as_secs_f64(),
+                dir.join("results.md").display()
+            );
+            print!("{}", results_md(&results));
+        }
+        Ok(0)
+    }
+
+    fn collect_job(&self, name: &str, out: &Path, episodes: usize, seed: u64) -> Job {
+        Job {
+            name: name.into(),
+            args: strs(&[
+                "collect",
+                &self.task,
+                "--episodes",
+                &episodes.to_string(),
+                "--out",
+                &path(out),
+                "--seed",
+                &seed.to_string(),
+                "--workers",
+                &self.jobs.max(1).to_string(),
+                "--overwrite",
+                "--json",
+                "--quiet",
+            ]),
+        }
+    }
+
+    /// The robot's own state (no object pose).
+    fn lowdim_keys(&self) -> Vec<String> {
+        if self.task == "square-long" {
+            vec![
+                "observation.eef_pos".into(),
+                "observation.eef_quat".into(),
+                "observation.gripper_qpos".into(),
+            ]
+        } else {
+            vec!["observation.state".into()]
+        }
+    }
+
+    fn stride(&self, runner: &Runner) -> anyhow::Result<usize> {
+        if let Some(s) = self.subsample {
+            return Ok(s.max(1));
+        }
+        if self.task == "square-long" {
+            return Ok(8);
+        }
+        let Ok(rep) = runner.done("collect") else {
+            return Ok(4);
+        };
+        let history = rep["report"]["memory"]["history"]
+            .as_array()
+            .cloned()
+            .unwrap_or_default();
+        Ok(history
+            .iter()
+            .filter(|h| h["nn_accuracy"].as_f64().unwrap_or(0.0) >= 0.9)
+            .filter_map(|h| h["stride"].as_u64())
+            .min()
+            .unwrap_or(4) as usize)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn results(
+        &self,
+        plan: &Plan,
+        runner: &Runner,
+        variants: &[Variant],
+        checkpoints: &[Checkpoint],
+        offline: &BTreeMap<String, Value>,
+        off: &Offline,
+        store: &Store,
+    ) -> anyhow::Result<Value> {
+        let train_frames = store.manifest().num_frames as f64 * 0.9;
+        let mut rows = Vec::new();
+        for c in checkpoints {
+            let v = variants
+                .iter()
+                .find(|v| v.name == c.variant)
+                .expect("a variant");
+            let train = runner.done(&format!("train-{}", v.name))?;
+            let mut evals = serde_json::Map::new();
+            for n in [1usize, 8] {
+                if let Ok(e) = runner.done(&format!("eval-{}-s{n}", c.name)) {
+                    let r = &e["report"];
+                    evals.insert(
+                        format!("samples_{n}"),
+                        json!({
+                            "success": r["success_rate"],
+                            "ci95": r["ci95"],
+                            "episodes": r["episodes"],
+                            "successes": r["successes"],
+                            "outcomes": r["outcomes"],
+                            "seconds": e["seconds"],
+                            "episodes_jsonl": path(&self.out.join("eval").join(format!("{}-s{n}", c.name)).join("episodes.jsonl")),
+                        }),
+                    );
+                }
+            }
+            let cfg: Value = serde_json::from_slice(
+                &std::fs::read(c.dir.join("config.json"))
+                    .with_context(|| format!("{}: no config.json", c.dir.display()))?,
+            )?;
+            rows.push(json!({
+                "name": c.name,
+                "label": if c.name.ends_with("quarter") { "h16 PTP, ¼ of the steps" } else { v.label },
+                "n_obs": v.n_obs,
+                "horizon": v.horizon,
+                "subsample": v.subsample,
+                "ptp": v.ptp,
+                "steps": c.steps,
+                "epochs": c.steps as f64 * plan.batch as f64 / train_frames,
+                "train_seconds": train["seconds"],
+                "train_resumed_from": train["report"]["resumed_from"],
+                "peak_rss_mib": train["peak_rss_mib"],
+                // the run's last validation loss: not the kept quarter checkpoint's (its held-out
+                // losses are in `offline`)
+                "final_val_loss": if c.steps == plan.steps { train["report"]["last_val_loss"].clone() } else { Value::Null },
+                "checkpoint": path(&c.dir),
+                "recipe": cfg["recipe"],
+                "offline": offline.get(&c.name),
+                "closed_loop": evals,
+            }));
+        }
+        Ok(json!({
+            "task": self.task,
+            "obs": self.obs,
+            "plan": plan,
+            "seeds": {
+                "training_demonstrations": format!("0..{}", plan.episodes),
+                "held_out_demonstrations": format!("{}..{}", plan.held_out_seed, plan.held_out_seed + plan.test_episodes as u64),
+                "closed_loop": format!("{EVAL_SEED}..{}", EVAL_SEED + plan.eval_episodes as u64),
+                "training": plan.seed,
+            },
+            "decision": {
+                "spec": off.spec,
+                "demonstration_ceiling": off.ceiling,
+                "memory_nn_at_decision": off.memory_nn,
+                "memory_chance": off.chance,
+                "held_out_episodes_with_a_decision": off.points.len(),
+                "held_out_episodes": off.test_episodes,
+            },
+            "collection": runner.done("collect").ok().map(|d| d["report"].clone()),
+            "end_to_end": if self.obs == "image" {
+                json!("not run: the closed-loop agent and the offline measure run policies on a cache (stage 2); an end-to-end policy's encoder-in-the-loop inference is not wired into them yet")
+            } else { Value::Null },
+            "variants": rows,
+        }))
+    }
+}
+
+/// The paper's comparison at history stride `stride`.
+fn variants(stride: usize) -> Vec<Variant> {
+    vec![
+        Variant {
+            name: "h2",
+            label: "h2 (2 obs, dense)",
+            n_obs: 2,
+            horizon: 16,
+            subsample: 1,
+            ptp: "none",
+        },
+        Variant {
+            name: "h16-noptp",
+            label: "h16, no PTP",
+            n_obs: 16,
+            horizon: 32,
+            subsample: stride,
+            ptp: "none",
+        },
+        Variant {
+            name: "h16-ptp",
+            label: "h16, PTP",
+            n_obs: 16,
+            horizon: 32,
+            subsample: stride,
+            ptp: "full",
+        },
+    ]
+}
+
+fn strs(v: &[&str]) -> Vec<String> {
+    v.iter().map(|s| s.to_string()).collect()
+}
+
+fn path(p: &Path) -> String {
+    p.display().to_string()
+}
+
+fn write_json<T: Serialize>(p: &Path, v: &T) -> anyhow::Result<()> {
+    let b = serde_json::to_vec_pretty(v)?;
+    ptpdata_schemas::fsutil::write_synced(p, &b)
+        .with_context(|| format!("cannot write {}", p.display()))
+}
+
+/// Runs the experiment's steps as child processes and remembers which finished.
+struct Runner {
+    exe: PathBuf,
+    dir: PathBuf,
+    jobs: usize,
+}
+
+impl Runner {
+    fn marker(&self, name: &str) -> PathBuf {
+        self.dir.join("done").join(format!("{name}.json"))
+    }
+
+    /// The record of a finished step.
+    fn done(&self, name: &str) -> anyhow::Result<Value> {
+        let p = self.marker(name);
+        let b = std::fs::read(&p)
+            .with_context(|| format!("{} has not finished ({} missing)", name, p.display()))?;
+        Ok(serde_json::from_slice(&b)?)
+    }
+
+    fn key(&self, name: &str) -> anyhow::Result<String> {
+        let d = self.done(name)?;
+        d["report"]["key"]
+            .as_str()
+            .map(str::to_string)
+            .with_context(|| format!("{name}: the cache report names no key"))
+    }
+
+    /// Runs the unfinished ones of `jobs`, `n` at a time.
+    fn run_all(&self, jobs: Vec<Job>, n: usize) -> anyhow::Result<()> {
+        let todo: Vec<Job> = jobs
+            .into_iter()
+            .filter(|j| !self.marker(&j.name).is_file())
+            .collect();
+        if todo.is_empty() {
+            return Ok(());
+        }
+        {
+            let mut f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(self.dir.join("commands.txt"))?;
+            for j in &todo {
+                writeln!(f, "ptpdata {}", shell_words(&j.args))?;
+            }
+        }
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let errors = std::sync::Mutex::new(Vec::new());
+        std::thread::scope(|s| {
+            for _ in 0..n.clamp(1, self.jobs.max(1)).min(todo.len()) {
+                s.spawn(|| loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                    let Some(j) = todo.get(i) else { return };
+                    eprintln!("experiment: {} …", j.name);
+                    if let Err(e) = self.run_one(j) {
+                        eprintln!("experiment: {} failed", j.name);
+                        errors
+                            .lock()
+                            .expect("not poisoned")
+                            .push(format!("{}: {e:#}", j.name));
+                    }
+                });
+            }
+        });
+        let errors = errors.into_inner().expect("not poisoned");
+        if !errors.is_empty() {
+            bail!(
+                "{} step(s) failed (logs in {}; rerun the same command to retry them):\n{}",
+                errors.len(),
+                self.dir.join("logs").display(),
+                errors.join("\n")
+            );
+        }
+        Ok(())
+    }
+
+    fn run_one(&self, j: &Job) -> anyhow::Result<()> {
+        let mut cmd = Command::new(&self.exe);
+        cmd.args(&j.args).env("OMP_NUM_THREADS", "1");
+        let res = timed(&mut cmd);
+        let (run, out) = match res {
+            Ok(r) => r,
+            Err(e) => {
+                std::fs::write(
+                    self.dir.join("logs").join(format!("{}.err", j.name)),
+                    format!("{e:#}"),
+                )?;
+                return Err(e);
+            }
+        };
+        std::fs::write(self.dir.join("logs").join(format!("{}.out", j.name)), &out)?;
+        let report: Value = serde_json::from_str(&out).unwrap_or(Value::String(out.clone()));
+        eprintln!("experiment: {} done in {:.0} s", j.name, run.seconds);
+        write_json(
+            &self.marker(&j.name),
+            &json!({
+                "command": format!("ptpdata {}", shell_words(&j.args)),
+                "seconds": run.seconds,
+                "peak_rss_mib": run.peak_rss_bytes as f64 / (1024.0 * 1024.0),
+                "report": report,
+            }),
+        )
+    }
+}
+
+fn shell_words(args: &[String]) -> String {
+    args.iter()
+        .map(|a| {
+            if a.is_empty() || a.contains(|c: char| c.is_whitespace() || "'\"$\\".contains(c)) {
+                format!("'{}'", a.replace('\'', "'\\''"))
+            } else {
+                a.clone()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// A decision point of a held-out demonstration.
+#[derive(Clone, Debug, Serialize)]
+struct Point {
+    episode: u64,
+    t: usize,
+    target: usize,
+    demo_choice: usize,
+}
+
+/// What the offline measure needs, computed once.
+struct Offline {
+    spec: DecisionSpec,
+    sigs: [Vec<f64>; 2],
+    store: Store,
+    test: Store,
+    points: Vec<Point>,
+    ceiling: f64,
+    memory_nn: f64,
+    chance: f64,
+    test_episodes: usize,
+}
+
+/// The offline measure of one policy.
+#[derive(Debug, Serialize)]
+struct OfflineReport {
+    /// Fraction of (episode, draw) whose predicted future heads for the demonstration's target.
+    decision_accuracy: f64,
+    /// Episodes whose draws mostly head for the target, and their Wilson 95 % interval.
+    episodes_correct: usize,
+    episodes: usize,
+    episode_accuracy: f64,
+    ci95: (f64, f64),
+    draws: usize,
+    /// Denoising loss of the past tokens (before the current action) and of the current +
+    /// future ones, on held-out windows and on training-store windows.
+    val_loss_past: Option<f64>,
+    val_loss_future: f64,
+    train_loss_past: Option<f64>,
+    train_loss_future: f64,
+    per_episode: Vec<Value>,
+}
+
+/// Per episode its actions (`[steps][action_dim]`), and per episode its target mode.
+type Demonstrations = (Vec<Vec<Vec<f32>>>, Vec<usize>);
+
+fn actions_and_modes(task: &str, s: &Store) -> anyhow::Result<Demonstrations> {
+    let (ai, f) = s
+        .feature("action")
+        .context("the store has no feature \"action\"")?;
+    let dim = f.elements();
+    let mut eps = Vec::new();
+    let mut modes = Vec::new();
+    for (k, e) in s.episodes().iter().enumerate() {
+        let mut v = Vec::new();
+        s.read_episode_values(k, &[ai])?[0].extend_f32(&mut v);
+        eps.push(v.chunks(dim).map(|c| c.to_vec()).collect());
+        let m: Value = serde_json::from_str(&e.metadata).unwrap_or(Value::Null);
+        let mode = if task == "square-long" {
+            m["target_peg"]
+                .as_str()
+                .and_then(|p| ptpdata_sim::square::PEG_NAMES.iter().position(|n| *n == p))
+        } else {
+            m["target"][1].as_f64().map(|y| usize::from(y > 0.5))
+        };
+        modes.push(mode.with_context(|| format!("episode {k}: its metadata names no target"))?);
+    }
+    Ok((eps, modes))
+}
+
+fn states_at(s: &Store, keys: &[String], at: &[(usize, usize)]) -> anyhow::Result<Vec<Vec<f32>>> {
+    let idx: Vec<(usize, usize)> = keys
+        .iter()
+        .map(|k| {
+            s.feature(k)
+                .map(|(i, f)| (i, f.elements()))
+                .with_context(|| format!("no feature {k:?}"))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let cols: Vec<usize> = idx.iter().map(|c| c.0).collect();
+    let mut out = Vec::new();
+    for &(e, t) in at {
+        let vals = s.read_episode_values(e, &cols)?;
+        let mut row = Vec::new();
+        for (v, &(_, d)) in vals.iter().zip(&idx) {
+            let mut x = Vec::new();
+            v.extend_f32(&mut x);
+            row.extend_from_slice(&x[t * d..(t + 1) * d]);
+        }
+        out.push(row);
+    }
+    Ok(out)
+}
+
+impl Offline {
+    fn new(task: &str, store: &Path, test: &Path, lowdim: &[String]) -> anyhow::Result<Offline> {
+        let spec = DecisionSpec::for_task(task);
+        let store = Store::open(store)?;
+        let test = Store::open(test)?;
+        let (train_eps, train_modes) = actions_and_modes(task, &store)?;
+        let sigs = decision::signatures(&spec, &train_eps, &train_modes)
+            .context("the training demonstrations do not have both targets")?;
+        let (test_eps, test_modes) = actions_and_modes(task, &test)?;
+        let mut points = Vec::new();
+        for (k, (ep, &m)) in test_eps.iter().zip(&test_modes).enumerate() {
+            if let Some((t, c)) = decision::decision_step(&spec, &sigs, ep) {
+                points.push(Point {
+                    episode: k as u64,
+                    t,
+                    target: m,
+                    demo_choice: c,
+                });
+            }
+        }
+        let ceiling = points.iter().filter(|p| p.demo_choice == p.target).count() as f64
+            / points.len().max(1) as f64;
+        // the memory statistic at the same steps: held-out states against training states at
+        // the training demonstrations' own decision steps
+        let ref_at: Vec<(usize, usize, usize)> = train_eps
+            .iter()
+            .zip(&train_modes)
+            .enumerate()
+            .filter_map(|(k, (ep, &m))| {
+                decision::decision_step(&spec, &sigs, ep).map(|(t, _)| (k, t, m))
+            })
+            .collect();
+        let reference = states_at(
+            &store,
+            lowdim,
+            &ref_at.iter().map(|r| (r.0, r.1)).collect::<Vec<_>>(),
+        )?;
+        let ref_labels: Vec<usize> = ref_at.iter().map(|r| r.2).collect();
+        let query = states_at(
+            &test,
+            lowdim,
+            &points
+                .iter()
+                .map(|p| (p.episode as usize, p.t))
+                .collect::<Vec<_>>(),
+        )?;
+        let labels: Vec<usize> = points.iter().map(|p| p.target).collect();
+        let memory_nn = decision::nn_accuracy(&query, &labels, &reference, &ref_labels);
+        let ones = labels.iter().filter(|&&l| l == 1).count();
+        let chance = ones.max(labels.len() - ones) as f64 / labels.len().max(1) as f64;
+        Ok(Offline {
+            spec,
+            sigs,
+            store,
+            test,
+            points,
+            ceiling,
+            memory_nn,
+            chance,
+            test_episodes: test_eps.len(),
+        })
+    }
+
+    fn measure(
+        &self,
+        ckpt: &Path,
+        test_key: &str,
+        train_key: &str,
+        draws: usize,
+    ) -> anyhow::Result<OfflineReport> {
+        let policy = Policy::load(ckpt, ptpdata_trainer::tch::Device::Cpu)
+            .with_context(|| format!("cannot load {}", ckpt.display()))?;
+        let c = &policy.config;
+        let d = &c.decoder;
+        let spec = c.window_spec();
+        let entry = CacheEntry::open(&self.test, test_key)?;
+        let sampler = cached_sampler(
+            &self.test,
+            &entry,
+            spec,
+            &c.action_key,
+            &Selection::All,
+            Access::Mmap,
+        )?;
+        let mut at: HashMap<(u64, i64), usize> = HashMap::new();
+        for i in 0..sampler.len() {
+            let w = sampler.window_info(i);
+            at.insert((w.episode_index, w.t), i);
+        }
+        let ad = d.action_dim;
+        let now = d.n_obs - 1;
+        let la = self.spec.lookahead;
+        if now + la >= d.horizon {
+            bail!(
+                "the policy predicts {} actions ahead, the measure looks {la} ahead",
+                d.horizon - now - 1
+            );
+        }
+        let mut b = Batch::default();
+        let (mut hits, mut n, mut ep_ok) = (0usize, 0usize, 0usize);
+        let mut per_episode = Vec::new();
+        for p in &self.points {
+            let w = *at
+                .get(&(p.episode, p.t as i64))
+                .with_context(|| format!("no window at episode {} step {}", p.episode, p.t))?;
+            sampler.fill_batch(&[w], &mut b);
+            let from = &b.actions[now * ad..(now + 1) * ad];
+            let mut samples = policy.sample(&b.obs[0], draws, 100, SamplerKind::Ddpm, p.episode)?;
+            c.normalizer.unnormalize(&mut samples);
+            let mut k = 0;
+            for s in samples.chunks(d.horizon * ad) {
+                let to = &s[(now + la) * ad..(now + la + 1) * ad];
+                let (choice, _) = decision::choose(&self.spec, &self.sigs, from, to);
+                k += usize::from(choice == p.target);
+            }
+            hits += k;
+            n += draws;
+            ep_ok += usize::from(2 * k > draws);
+            per_episode.push(json!({"episode": p.episode, "t": p.t, "target": p.target, "draws_correct": k, "draws": draws}));
+        }
+        let (vp, vf) = token_losses(&policy, &sampler)?;
+        let train_entry = CacheEntry::open(&self.store, train_key)?;
+        let train_sampler = cached_sampler(
+            &self.store,
+            &train_entry,
+            spec,
+            &c.action_key,
+            &Selection::All,
+            Access::Mmap,
+        )?;
+        let (tp, tf) = token_losses(&policy, &train_sampler)?;
+        Ok(OfflineReport {
+            decision_accuracy: hits as f64 / n.max(1) as f64,
+            episodes_correct: ep_ok,
+            episodes: self.points.len(),
+            episode_accuracy: ep_ok as f64 / self.points.len().max(1) as f64,
+            ci95: wilson(ep_ok, self.points.len()),
+            draws,
+            val_loss_past: vp,
+            val_loss_future: vf,
+            train_loss_past: tp,
+            train_loss_future: tf,
+            per_episode,
+        })
+    }
+}
+
+/// Mean denoising loss of the past tokens and of the current + future ones over up to 1024
+/// windows spread evenly over the sampler (fixed noise seed).
+fn token_losses(
+    policy: &Policy,
+    s: &ptpdata_sampler::Sampler,
+) -> anyhow::Result<(Option<f64>, f64)> {
+    let d = &policy.config.decoder;
+    let n = s.len().min(1024);
+    if n == 0 {
+        bail!("no windows to measure the loss on");
+    }
+    let ids: Vec<usize> = (0..n).map(|i| i * s.len() / n).collect();
+    let mut sum = vec![0.0; d.horizon];
+    let mut b = Batch::default();
+    for (k, chunk) in ids.chunks(64).enumerate() {
+        s.fill_batch(chunk, &mut b);
+        let l = policy.token_losses(&b.obs[0], &b.actions, chunk.len(), 0xD1CE + k as u64)?;
+        for (acc, v) in sum.iter_mut().zip(l) {
+            *acc += v * chunk.len() as f64;
+        }
+    }
+    let now = d.n_obs - 1;
+    let past = (now > 0).then(|| sum[..now].iter().sum::<f64>() / (now * n) as f64);
+    let future = sum[now..].iter().sum::<f64>() / ((d.horizon - now) * n) as f64;
+    Ok((past, future))
+}
+
+fn pct(v: &Value) -> String {
+    v.as_f64()
+        .map(|x| format!("{:.0} %", 100.0 * x))
+        .unwrap_or_else(|| "–".into())
+}
+
+fn ci(v: &Value) -> String {
+    match (v[0].as_f64(), v[1].as_f64()) {
+        (Some(a), Some(b)) => format!("[{:.0}, {:.0}]", 100.0 * a, 100.0 * b),
+        _ => String::new(),
+    }
+}
+
+fn num(v: &Value, digits: usize) -> String {
+    v.as_f64()
+        .map(|x| format!("{x:.digits$}"))
+        .unwrap_or_else(|| "–".into())
+}
+
+/// `results.md`: the table in the shape of the paper's Table 1, and the measures beside it.
+pub fn results_md(r: &Value) -> String {
+    let mut s = String::new();
+    let plan = &r["plan"];
+    s += &format!(
+        "# {} ({} observations{})\n\n",
+        r["task"].as_str().unwrap_or(""),
+        r["obs"].as_str().unwrap_or(""),
+        if plan["quick"].as_bool() == Some(true) {
+            ", --quick"
+        } else {
+            ""
+        }
+    );
+    s += &format!(
+        "Decoder {} layers × width {}, batch {}, {} steps; closed loop: {} episodes per row (seeds {}), {} {} steps, {} actions per plan. Held-out demonstrations: seeds {}.\n\n",
+        plan["layers"], plan["width"], plan["batch"], plan["steps"], plan["eval_episodes"],
+        r["seeds"]["closed_loop"].as_str().unwrap_or(""), plan["eval_sampler"].as_str().unwrap_or(""),
+        plan["denoise_steps"], plan["action_steps"], r["seeds"]["held_out_demonstrations"].as_str().unwrap_or("")
+    );
+    s += "| policy | history | steps (epochs) | decision accuracy (episodes, 95 % CI) | success, 1 sample (95 % CI) | success, 8 samples (95 % CI) | loss past / future (held out) | train time |\n|---|---|---|---|---|---|---|---|\n";
+    for v in r["variants"].as_array().into_iter().flatten() {
+        let off = &v["offline"];
+        let cl = |k: &str| {
+            let e = &v["closed_loop"][k];
+            if e.is_null() {
+                "–".to_string()
+            } else {
+                format!(
+                    "{} {} ({}/{})",
+                    pct(&e["success"]),
+                    ci(&e["ci95"]),
+                    e["successes"],
+                    e["episodes"]
+                )
+            }
+        };
+        s += &format!(
+            "| {} | {} × {} | {} ({:.1}) | {} ({}/{}, {}) | {} | {} | {} / {} | {:.0} s |\n",
+            v["label"].as_str().unwrap_or(""),
+            v["n_obs"],
+            v["subsample"],
+            v["steps"],
+            v["epochs"].as_f64().unwrap_or(0.0),
+            pct(&off["decision_accuracy"]),
+            off["episodes_correct"],
+            off["episodes"],
+            ci(&off["ci95"]),
+            cl("samples_1"),
+            cl("samples_8"),
+            num(&off["val_loss_past"], 4),
+            num(&off["val_loss_future"], 4),
+            v["train_seconds"].as_f64().unwrap_or(0.0),
+        );
+    }
+    let d = &r["decision"];
+    s += &format!(
+        "\nDecision points: {} of {} held-out demonstrations; there the demonstrations' own next actions head for their target {} of the time (the measure's ceiling), and the robot's state alone finds it by 1-NN {} of the time (chance {}).\n",
+        d["held_out_episodes_with_a_decision"], d["held_out_episodes"], pct(&d["demonstration_ceiling"]),
+        pct(&d["memory_nn_at_decision"]), pct(&d["memory_chance"])
+    );
+    s += "\nFailures (closed loop, per outcome):\n\n";
+    for v in r["variants"].as_array().into_iter().flatten() {
+        for k in ["samples_1", "samples_8"] {
+            let e = &v["closed_loop"][k];
+            if !e.is_null() {
+                s += &format!(
+                    "- {} ({}): {}\n",
+                    v["label"].as_str().unwrap_or(""),
+                    k.replace('_', " "),
+                    e["outcomes"]
+                );
+            }
+        }
+    }
+    s
+}

@@ -1,0 +1,81 @@
+//! `ptpdata experiment`: the whole comparison on a tiny square-long set — every variant gets a
+//! decision accuracy, closed-loop successes with intervals and outcomes; a rerun redoes nothing.
+
+use crate::util::*;
+
+#[test]
+fn a_tiny_experiment_reports_every_variant_and_a_rerun_redoes_nothing() {
+    let d = tmp();
+    let out = d.path().join("exp");
+    let args: Vec<std::ffi::OsString> = [
+        "experiment",
+        "square-long",
+        "--obs",
+        "lowdim",
+        "--quick",
+        "--episodes",
+        "6",
+        "--test-episodes",
+        "4",
+        "--steps",
+        "24",
+        "--eval-episodes",
+        "1",
+        "--layers",
+        "1",
+        "--width",
+        "32",
+        "--json",
+        "--out",
+    ]
+    .iter()
+    .map(Into::into)
+    .chain([out.clone().into_os_string()])
+    .collect();
+    let o = ptpdata(&args).ok();
+    let r: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let names: Vec<&str> = r["variants"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["h2", "h16-noptp", "h16-ptp", "h16-ptp-quarter"]);
+    for v in r["variants"].as_array().unwrap() {
+        let off = &v["offline"];
+        let acc = off["decision_accuracy"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&acc), "{v}");
+        assert!(off["ci95"][0].as_f64().unwrap() <= off["ci95"][1].as_f64().unwrap());
+        assert!(off["val_loss_future"].as_f64().unwrap() > 0.0);
+        let s1 = &v["closed_loop"]["samples_1"];
+        assert_eq!(s1["episodes"], 1, "{v}");
+        assert!(s1["ci95"].is_array() && s1["outcomes"].is_object());
+        let ptp = v["name"].as_str().unwrap().starts_with("h16-ptp");
+        assert_eq!(v["closed_loop"]["samples_8"].is_object(), ptp, "{v}");
+        assert!(v["recipe"]["grad_clip"].is_null());
+        assert_eq!(v["recipe"]["action_norm"], "dp-abs-pose");
+    }
+    assert_eq!(r["variants"][3]["steps"], 6, "the quarter checkpoint");
+    assert_eq!(r["variants"][1]["subsample"], 8);
+    // per-episode outcome and target in the closed-loop records
+    let ep = std::fs::read_to_string(out.join("eval/h16-ptp-s8/episodes.jsonl")).unwrap();
+    let line: serde_json::Value = serde_json::from_str(ep.lines().next().unwrap()).unwrap();
+    assert!(
+        line["outcome"].is_string() && line["target_peg"].is_string(),
+        "{line}"
+    );
+    for f in ["results.json", "results.md", "results.png", "commands.txt"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(md.contains("| h16, PTP |"), "{md}");
+    // everything is done: the rerun runs no step and gives the same table
+    let commands = std::fs::read_to_string(out.join("commands.txt")).unwrap();
+    let again = ptpdata(&args).ok();
+    assert_eq!(
+        std::fs::read_to_string(out.join("commands.txt")).unwrap(),
+        commands
+    );
+    let r2: serde_json::Value = serde_json::from_str(&again.stdout).unwrap();
+    assert_eq!(r2["variants"], r["variants"]);
+}
