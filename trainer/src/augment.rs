@@ -182,6 +182,9 @@ mod tests {
 
     #[test]
     fn one_draw_per_window_shared_by_its_frames_and_reproducible() {
+        let _lock = crate::TEST_TORCH_RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         // two identical frames in a window stay identical; two windows get different draws
         let f = Tensor::rand([1, 1, 3, 8, 8], (Kind::Float, tch::Device::Cpu));
         let x = Tensor::cat(&[&f, &f], 1).repeat([2, 1, 1, 1, 1]);

@@ -84,5 +84,10 @@ impl Error {
     }
 }
 
+/// libtorch's random generator is process-global: unit tests that seed it and compare what it
+/// drew take turns through this lock.
+#[cfg(test)]
+pub(crate) static TEST_TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Result with this crate's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -8,6 +8,14 @@
 //! LayerNorm and a linear head predict the noise of every token. Attention dropout is the
 //! paper's 0.3.
 //!
+//! Dropout in training draws its masks from [`MaskRng`], a counter-based generator in Rust seeded
+//! from libtorch's generator at each forward pass (so a step stays a function of its seed, and
+//! resume stays exact): libtorch's CPU `bernoulli_` draws its numbers one at a time through
+//! mt19937 and took ~24 % of a training step (`perf`, 4 layers × 128, batch 64); the masks have
+//! the same distribution (keep with probability `1 - p` to 2^-32, kept values scaled by
+//! `1 / (1 - p)`), and attention dropout is applied to the attention weights as PyTorch's math
+//! attention does. Evaluation uses libtorch's fused attention without dropout, unchanged.
+//!
 //! Initialisation is DP's `_init_weights`: every Linear weight N(0, 0.02) and bias 0, LayerNorm
 //! 1 / 0, `pos_emb` and `cond_pos_emb` N(0, 0.02) (libtorch's default Kaiming-uniform Linear
 //! init trains differently at this depth).
@@ -80,6 +88,76 @@ pub fn no_weight_decay(name: &str) -> bool {
         || (last == "weight" && (module.starts_with("norm") || module == "ln_f"))
 }
 
+static TORCH_DROPOUT: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Makes training forward passes use libtorch's dropout (`bernoulli_` masks, dropout inside
+/// fused attention) instead of [`MaskRng`]'s — the reference of `ptpdata bench threads`.
+pub fn use_torch_dropout(on: bool) {
+    TORCH_DROPOUT.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The dropout masks' generator (splitmix64; two 32-bit draws per step of the state).
+#[derive(Debug)]
+pub struct MaskRng(u64);
+
+impl MaskRng {
+    /// Seeded.
+    pub fn new(seed: u64) -> MaskRng {
+        MaskRng(seed ^ 0x6A09_E667_F3BC_C909)
+    }
+
+    /// Seeded from libtorch's generator (one draw).
+    pub fn from_torch() -> MaskRng {
+        let s = i64::try_from(Tensor::randint(
+            i64::MAX,
+            [1],
+            (Kind::Int64, tch::Device::Cpu),
+        ))
+        .unwrap_or(0);
+        MaskRng::new(s as u64)
+    }
+
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// `x` with each element zeroed with probability `p`, the others scaled by `1 / (1 - p)`
+    /// (PyTorch's `dropout` in training).
+    pub fn dropout(&mut self, x: &Tensor, p: f64) -> Tensor {
+        if p <= 0.0 {
+            return x.shallow_clone();
+        }
+        if p >= 1.0 {
+            return x.zeros_like();
+        }
+        let n = x.numel();
+        let keep = ((1.0 - p) * 4_294_967_296.0) as u64;
+        let scale = (1.0 / (1.0 - p)) as f32;
+        let mut m = vec![0f32; n];
+        let mut pairs = m.chunks_exact_mut(2);
+        for pair in &mut pairs {
+            let r = self.next();
+            pair[0] = if (r & 0xFFFF_FFFF) < keep { scale } else { 0.0 };
+            pair[1] = if (r >> 32) < keep { scale } else { 0.0 };
+        }
+        for v in pairs.into_remainder() {
+            *v = if (self.next() & 0xFFFF_FFFF) < keep {
+                scale
+            } else {
+                0.0
+            };
+        }
+        let mask = Tensor::from_slice(&m)
+            .view(x.size().as_slice())
+            .to_device(x.device());
+        x * mask
+    }
+}
+
 #[derive(Debug)]
 struct Attention {
     q: nn::Linear,
@@ -98,14 +176,15 @@ impl Attention {
         }
     }
 
-    /// `x` `[B, T, d]` attends to `mem` `[B, S, d]`; `mask` `[T, S]` bool (true = allowed).
+    /// `x` `[B, T, d]` attends to `mem` `[B, S, d]`; `mask` `[T, S]` bool (true = allowed);
+    /// attention dropout `p` with masks from `rng` in training.
     fn forward(
         &self,
         x: &Tensor,
         mem: &Tensor,
         mask: &Tensor,
-        dropout: f64,
-        train: bool,
+        p: f64,
+        rng: Option<&mut MaskRng>,
     ) -> Tensor {
         let (b, t, d) = x.size3().expect("[B, T, d]");
         let s = mem.size()[1];
@@ -117,16 +196,25 @@ impl Attention {
             split(kv[0].shallow_clone(), s),
             split(kv[1].shallow_clone(), s),
         );
-        let y = Tensor::scaled_dot_product_attention(
-            &q,
-            &k,
-            &v,
-            Some(mask),
-            if train { dropout } else { 0.0 },
-            false,
-            None::<f64>,
-            false,
-        );
+        let y = match rng.filter(|_| p > 0.0) {
+            // PyTorch's math attention: softmax(q k^T / sqrt(dh) + mask), dropout, times v
+            Some(rng) => {
+                let scores = q.matmul(&k.transpose(-2, -1)) / ((d / h) as f64).sqrt();
+                let scores = scores.masked_fill(&mask.logical_not(), f64::NEG_INFINITY);
+                let att = scores.softmax(-1, Kind::Float);
+                rng.dropout(&att, p).matmul(&v)
+            }
+            None => Tensor::scaled_dot_product_attention(
+                &q,
+                &k,
+                &v,
+                Some(mask),
+                0.0,
+                false,
+                None::<f64>,
+                false,
+            ),
+        };
         y.transpose(1, 2)
             .contiguous()
             .view([b, t, d])
@@ -159,7 +247,6 @@ impl Layer {
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
         x: &Tensor,
@@ -167,23 +254,66 @@ impl Layer {
         causal: &Tensor,
         mem_mask: &Tensor,
         p: f64,
-        train: bool,
+        mut rng: Option<&mut MaskRng>,
+    ) -> Tensor {
+        let drop = |y: Tensor, rng: &mut Option<&mut MaskRng>| match rng {
+            Some(r) => r.dropout(&y, p),
+            None => y,
+        };
+        let h = x.apply(&self.n1);
+        let a = self.sa.forward(&h, &h, causal, p, rng.as_deref_mut());
+        let x = x + drop(a, &mut rng);
+        let h = x.apply(&self.n2);
+        let a = self.ca.forward(&h, mem, mem_mask, p, rng.as_deref_mut());
+        let x = &x + drop(a, &mut rng);
+        let h = x.apply(&self.n3);
+        let f = drop(h.apply(&self.f1).gelu("none"), &mut rng).apply(&self.f2);
+        x + drop(f, &mut rng)
+    }
+}
+
+impl Layer {
+    /// [`Layer::forward`] in training with libtorch's dropout (the benchmark's reference).
+    fn forward_torch_dropout(
+        &self,
+        x: &Tensor,
+        mem: &Tensor,
+        causal: &Tensor,
+        mem_mask: &Tensor,
+        p: f64,
     ) -> Tensor {
         let h = x.apply(&self.n1);
-        let x = x + self.sa.forward(&h, &h, causal, p, train).dropout(p, train);
+        let x = x + self.sa.forward_sdpa(&h, &h, causal, p).dropout(p, true);
         let h = x.apply(&self.n2);
-        let x = &x
-            + self
-                .ca
-                .forward(&h, mem, mem_mask, p, train)
-                .dropout(p, train);
+        let x = &x + self.ca.forward_sdpa(&h, mem, mem_mask, p).dropout(p, true);
         let h = x.apply(&self.n3);
         let ff = h
             .apply(&self.f1)
             .gelu("none")
-            .dropout(p, train)
+            .dropout(p, true)
             .apply(&self.f2);
-        x + ff.dropout(p, train)
+        x + ff.dropout(p, true)
+    }
+}
+
+impl Attention {
+    /// Fused attention with its own dropout `p` (libtorch's).
+    fn forward_sdpa(&self, x: &Tensor, mem: &Tensor, mask: &Tensor, p: f64) -> Tensor {
+        let (b, t, d) = x.size3().expect("[B, T, d]");
+        let s = mem.size()[1];
+        let h = self.heads;
+        let split = |y: Tensor, n: i64| y.view([b, n, h, d / h]).transpose(1, 2);
+        let q = split(x.apply(&self.q), t);
+        let kv = mem.apply(&self.kv).chunk(2, -1);
+        let (k, v) = (
+            split(kv[0].shallow_clone(), s),
+            split(kv[1].shallow_clone(), s),
+        );
+        Tensor::scaled_dot_product_attention(&q, &k, &v, Some(mask), p, false, None::<f64>, false)
+            .transpose(1, 2)
+            .contiguous()
+            .view([b, t, d])
+            .apply(&self.out)
     }
 }
 
@@ -261,8 +391,16 @@ impl Decoder {
         let si = Tensor::arange(to + 1, (Kind::Int64, dev));
         let causal = ti.unsqueeze(1).ge_tensor(&ti.unsqueeze(0));
         let mem_mask = ti.unsqueeze(1).ge_tensor(&(si.unsqueeze(0) - 1));
+        if train && TORCH_DROPOUT.load(std::sync::atomic::Ordering::Relaxed) {
+            // the reference: libtorch's own dropout (bernoulli_) and SDPA's attention dropout
+            for l in &self.layers {
+                x = l.forward_torch_dropout(&x, &mem, &causal, &mem_mask, self.cfg.dropout);
+            }
+            return self.head.forward(&x.apply(&self.ln_f));
+        }
+        let mut rng = (train && self.cfg.dropout > 0.0).then(MaskRng::from_torch);
         for l in &self.layers {
-            x = l.forward(&x, &mem, &causal, &mem_mask, self.cfg.dropout, train);
+            x = l.forward(&x, &mem, &causal, &mem_mask, self.cfg.dropout, rng.as_mut());
         }
         self.head.forward(&x.apply(&self.ln_f))
     }
@@ -273,7 +411,50 @@ mod tests {
     use super::*;
 
     #[test]
+    fn dropout_masks_keep_1_minus_p_scaled_and_repeat_with_the_seed() {
+        let _lock = crate::TEST_TORCH_RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        let x = Tensor::ones([1000, 101], (Kind::Float, tch::Device::Cpu));
+        let y = MaskRng::new(5).dropout(&x, 0.3);
+        let kept = f64::try_from(y.ne(0.0).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
+        assert!((kept - 0.7).abs() < 0.005, "kept {kept}");
+        let mx = f64::try_from(y.max()).unwrap();
+        assert!(
+            (mx - 1.0 / 0.7).abs() < 1e-6,
+            "kept values scaled by 1/(1-p): {mx}"
+        );
+        // the expectation is preserved, the same seed gives the same mask, another seed another
+        assert!((f64::try_from(y.mean(Kind::Float)).unwrap() - 1.0).abs() < 0.01);
+        assert!(y.equal(&MaskRng::new(5).dropout(&x, 0.3)));
+        assert!(!y.equal(&MaskRng::new(6).dropout(&x, 0.3)));
+        assert!(MaskRng::new(1).dropout(&x, 0.0).equal(&x));
+        // in training the decoder's output depends on the seed of libtorch's generator only
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let dec = Decoder::new(
+            &vs.root(),
+            DecoderConfig {
+                layers: 2,
+                width: 32,
+                ..DecoderConfig::paper(3, 4, 4, 8)
+            },
+        );
+        let run = |seed: i64| {
+            tch::manual_seed(seed);
+            let s = Tensor::randn([2, 8, 3], (Kind::Float, tch::Device::Cpu));
+            let o = Tensor::randn([2, 4, 4], (Kind::Float, tch::Device::Cpu));
+            let t = Tensor::from_slice(&[3i64, 50]);
+            dec.forward(&s, &t, &o, true)
+        };
+        assert!(run(9).equal(&run(9)));
+        assert!(!run(9).equal(&run(10)));
+    }
+
+    #[test]
     fn initialisation_and_weight_decay_groups_are_dps() {
+        let _lock = crate::TEST_TORCH_RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         tch::manual_seed(0);
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let _d = Decoder::new(

@@ -32,6 +32,9 @@ pub struct ThreadsBench {
     /// Timed steps per configuration (after two warm-up steps); the median is reported.
     #[arg(long, default_value_t = 7)]
     pub steps: usize,
+    /// Only the idle 1-thread step with libtorch's and with ptpdata's dropout masks.
+    #[arg(long)]
+    pub dropout_only: bool,
     /// Rounds over all configurations (interleaved, so that machine noise spreads evenly); the
     /// median over rounds is reported.
     #[arg(long, default_value_t = 2)]
@@ -45,6 +48,9 @@ pub struct ThreadsBench {
     /// Internal: spin forever (the competing load).
     #[arg(long, hide = true)]
     pub spin: bool,
+    /// Internal: the worker uses libtorch's dropout (the reference of the dropout rows).
+    #[arg(long, hide = true)]
+    pub torch_dropout: bool,
 }
 
 #[derive(Serialize)]
@@ -67,6 +73,8 @@ struct Report {
     loaded_2_over_1: Vec<(&'static str, f64)>,
     /// Idle: passive / default wait at 2 threads (the price of sleeping instead of spinning).
     idle_passive_over_default_2t: f64,
+    /// Idle, 1 thread: step time with libtorch's dropout / with ptpdata's masks.
+    torch_dropout_over_ptpdata: f64,
 }
 
 /// The wait policies compared: libgomp's default (spin 300,000 times at a barrier), a short
@@ -85,6 +93,7 @@ fn median(v: &mut [f64]) -> f64 {
 impl ThreadsBench {
     fn worker(&self, threads: usize) -> anyhow::Result<i32> {
         tch::set_num_threads(threads as i32);
+        ptpdata_trainer::transformer::use_torch_dropout(self.torch_dropout);
         let (b, n_obs, horizon, od, ad) = (64usize, 16usize, 32usize, 9usize, 10usize);
         let cfg = DecoderConfig {
             layers: 4,
@@ -152,6 +161,13 @@ impl ThreadsBench {
             "--steps",
             &self.steps.to_string(),
         ]);
+        let policy = match policy.strip_suffix("+torch-dropout") {
+            Some(p) => {
+                cmd.arg("--torch-dropout");
+                p
+            }
+            None => policy,
+        };
         // "default": libgomp's own (an empty value is ignored by libgomp and stops main's
         // re-execution); "spin-Nk": spin N thousand times at a barrier, then sleep
         match policy {
@@ -203,7 +219,19 @@ impl ThreadsBench {
                         .map(move |l| (t, p, l))
                 })
             })
+            .chain(
+                // the dropout masks: libtorch's bernoulli_ (the reference) vs ptpdata's, 1 thread
+                [(1, "default+torch-dropout", "idle")],
+            )
             .collect();
+        let configs: Vec<_> = if self.dropout_only {
+            configs
+                .into_iter()
+                .filter(|c| c.0 == 1 && c.1.starts_with("default") && c.2 == "idle")
+                .collect()
+        } else {
+            configs
+        };
         let mut times: Vec<Vec<f64>> = vec![Vec::new(); configs.len()];
         for round in 0..self.rounds.max(1) {
             for (i, &(t, p, l)) in configs.iter().enumerate() {
@@ -256,6 +284,8 @@ impl ThreadsBench {
                 })
                 .collect(),
             idle_passive_over_default_2t: get(2, "passive", "idle") / get(2, "default", "idle"),
+            torch_dropout_over_ptpdata: get(1, "default+torch-dropout", "idle")
+                / get(1, "default", "idle"),
             rows,
         };
         if self.json {
@@ -272,12 +302,18 @@ impl ThreadsBench {
                     r.threads, r.wait_policy, r.load, r.step_seconds
                 );
             }
-            for (p, x) in &rep.loaded_2_over_1 {
+            for (p, x) in rep.loaded_2_over_1.iter().filter(|r| r.1.is_finite()) {
                 println!("beside a busy process, 2 threads / 1 thread with {p} wait: {x:.2}x");
             }
+            if rep.idle_passive_over_default_2t.is_finite() {
+                println!(
+                    "idle, 2 threads, passive / default wait: {:.2}x",
+                    rep.idle_passive_over_default_2t
+                );
+            }
             println!(
-                "idle, 2 threads, passive / default wait: {:.2}x",
-                rep.idle_passive_over_default_2t
+                "idle, 1 thread, libtorch's dropout / ptpdata's dropout masks: {:.2}x",
+                rep.torch_dropout_over_ptpdata
             );
         }
         Ok(0)
