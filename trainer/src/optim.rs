@@ -101,11 +101,16 @@ impl AdamW {
                         continue;
                     }
                     let (m, v) = (&mut self.m[gi][pi], &mut self.v[gi][pi]);
-                    let _ = m.g_mul_scalar_(b1).g_add_(&(&gr * (1.0 - b1)));
-                    let _ = v.g_mul_scalar_(b2).g_add_(&(gr.square() * (1.0 - b2)));
-                    let _ = p.g_mul_scalar_(1.0 - lr * g.weight_decay);
-                    let upd = (&*m / c1) / ((&*v / c2).sqrt() + self.eps) * lr;
-                    let _ = p.g_sub_(&upd);
+                    // m += (1 - b1)(g - m), v += (1 - b2)(g² - v): one kernel each
+                    let _ = m.lerp_(&gr, 1.0 - b1);
+                    let _ = v.lerp_(&gr.square(), 1.0 - b2);
+                    if g.weight_decay != 0.0 {
+                        let _ = p.g_mul_scalar_(1.0 - lr * g.weight_decay);
+                    }
+                    // p -= lr/c1 · m / (sqrt(v / c2) + eps)
+                    let mut denom = v.sqrt();
+                    let _ = denom.g_div_scalar_(c2.sqrt()).g_add_scalar_(self.eps);
+                    let _ = p.addcdiv_(&(&*m * (-lr / c1)), &denom);
                 }
             }
         });
@@ -201,7 +206,8 @@ impl Ema {
         tch::no_grad(|| {
             for (n, s) in &mut self.shadow {
                 if let Some(p) = vars.get(n) {
-                    let _ = s.g_mul_scalar_(d).g_add_(&(p * (1.0 - d)));
+                    // s = d·s + (1 - d)·p in one kernel
+                    let _ = s.lerp_(p, 1.0 - d);
                 }
             }
         });
