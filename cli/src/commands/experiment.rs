@@ -88,6 +88,9 @@ pub struct Args {
     /// Decoder width (default: 64 quick, 128 full).
     #[arg(long)]
     pub width: Option<usize>,
+    /// Stage-1 steps of `--obs image` (default: 500 quick, 5000 full).
+    #[arg(long)]
+    pub stage1_steps: Option<u64>,
     /// Attention / residual dropout of every variant (default 0.3, the paper's).
     #[arg(long)]
     pub dropout: Option<f64>,
@@ -123,6 +126,7 @@ struct Plan {
     layers: usize,
     width: usize,
     stage1_steps: u64,
+    backbone: String,
     eval_episodes: usize,
     eval_sampler: String,
     denoise_steps: usize,
@@ -174,7 +178,9 @@ impl Args {
             batch: 64,
             layers: self.layers.unwrap_or(if q { 2 } else { 4 }),
             width: self.width.unwrap_or(if q { 64 } else { 128 }),
-            stage1_steps: if q { 500 } else { 5000 },
+            stage1_steps: self.stage1_steps.unwrap_or(if q { 500 } else { 5000 }),
+            // the paper's ResNet-18 for the full run; a small CNN keeps --quick in minutes
+            backbone: if q { "small-cnn" } else { "resnet18" }.into(),
             eval_episodes: self.eval_episodes.unwrap_or(if q { 10 } else { 50 }),
             eval_sampler: "ddim".into(),
             denoise_steps: if q { 10 } else { 16 },
@@ -280,7 +286,7 @@ impl Args {
                         "--steps",
                         &plan.stage1_steps.to_string(),
                         "--backbone",
-                        "resnet18",
+                        &plan.backbone,
                         "--seed",
                         &plan.seed.to_string(),
                         "--threads",
