@@ -79,3 +79,46 @@ fn a_tiny_experiment_reports_every_variant_and_a_rerun_redoes_nothing() {
     let r2: serde_json::Value = serde_json::from_str(&again.stdout).unwrap();
     assert_eq!(r2["variants"], r["variants"]);
 }
+
+#[test]
+fn bad_arguments_are_refused_before_anything_is_collected_or_written() {
+    let d = tmp();
+    let out = d.path().join("exp");
+    let o = ptpdata(&[
+        "experiment".as_ref(),
+        "square-long".as_ref(),
+        "--variants".as_ref(),
+        "h16-ptp,h32".as_ref(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(
+        o.stderr.contains("\"h32\"") && o.stderr.contains("h16-noptp"),
+        "{}",
+        o.stderr
+    );
+    assert!(
+        !out.exists(),
+        "a refused experiment wrote {}",
+        out.display()
+    );
+    // a store that is not a square-long collection (a robomimic ingest) is named and refused
+    let store = d.path().join("store");
+    ingest(&demo_hdf5(d.path(), 2), &store, &[]).ok();
+    let o = ptpdata(&[
+        "experiment".as_ref(),
+        "square-long".as_ref(),
+        "--store".as_ref(),
+        store.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(
+        o.stderr.contains(&store.display().to_string()) && o.stderr.contains("env.sim.task"),
+        "{}",
+        o.stderr
+    );
+    assert!(!out.exists());
+}

@@ -186,20 +186,12 @@ impl Attention {
         p: f64,
         rng: Option<&mut MaskRng>,
     ) -> Tensor {
-        let (b, t, d) = x.size3().expect("[B, T, d]");
-        let s = mem.size()[1];
-        let h = self.heads;
-        let split = |y: Tensor, n: i64| y.view([b, n, h, d / h]).transpose(1, 2);
-        let q = split(x.apply(&self.q), t);
-        let kv = mem.apply(&self.kv).chunk(2, -1);
-        let (k, v) = (
-            split(kv[0].shallow_clone(), s),
-            split(kv[1].shallow_clone(), s),
-        );
+        let (q, k, v) = self.heads_of(x, mem);
+        let d = k.size()[3];
         let y = match rng.filter(|_| p > 0.0) {
             // PyTorch's math attention: softmax(q k^T / sqrt(dh) + mask), dropout, times v
             Some(rng) => {
-                let scores = q.matmul(&k.transpose(-2, -1)) / ((d / h) as f64).sqrt();
+                let scores = q.matmul(&k.transpose(-2, -1)) / (d as f64).sqrt();
                 let scores = scores.masked_fill(&mask.logical_not(), f64::NEG_INFINITY);
                 let att = scores.softmax(-1, Kind::Float);
                 rng.dropout(&att, p).matmul(&v)
@@ -215,9 +207,30 @@ impl Attention {
                 false,
             ),
         };
+        self.merge(&y)
+    }
+
+    /// Queries of `x` and keys, values of `mem`, split into heads: `[B, heads, T|S, d/heads]`.
+    fn heads_of(&self, x: &Tensor, mem: &Tensor) -> (Tensor, Tensor, Tensor) {
+        let (b, t, d) = x.size3().expect("[B, T, d]");
+        let s = mem.size()[1];
+        let h = self.heads;
+        let split = |y: Tensor, n: i64| y.view([b, n, h, d / h]).transpose(1, 2);
+        let q = split(x.apply(&self.q), t);
+        let kv = mem.apply(&self.kv).chunk(2, -1);
+        let (k, v) = (
+            split(kv[0].shallow_clone(), s),
+            split(kv[1].shallow_clone(), s),
+        );
+        (q, k, v)
+    }
+
+    /// Heads `[B, heads, T, d/heads]` back to `[B, T, d]`, through the output projection.
+    fn merge(&self, y: &Tensor) -> Tensor {
+        let (b, h, t, dh) = y.size4().expect("[B, heads, T, d/heads]");
         y.transpose(1, 2)
             .contiguous()
-            .view([b, t, d])
+            .view([b, t, h * dh])
             .apply(&self.out)
     }
 }
@@ -299,21 +312,17 @@ impl Layer {
 impl Attention {
     /// Fused attention with its own dropout `p` (libtorch's).
     fn forward_sdpa(&self, x: &Tensor, mem: &Tensor, mask: &Tensor, p: f64) -> Tensor {
-        let (b, t, d) = x.size3().expect("[B, T, d]");
-        let s = mem.size()[1];
-        let h = self.heads;
-        let split = |y: Tensor, n: i64| y.view([b, n, h, d / h]).transpose(1, 2);
-        let q = split(x.apply(&self.q), t);
-        let kv = mem.apply(&self.kv).chunk(2, -1);
-        let (k, v) = (
-            split(kv[0].shallow_clone(), s),
-            split(kv[1].shallow_clone(), s),
-        );
-        Tensor::scaled_dot_product_attention(&q, &k, &v, Some(mask), p, false, None::<f64>, false)
-            .transpose(1, 2)
-            .contiguous()
-            .view([b, t, d])
-            .apply(&self.out)
+        let (q, k, v) = self.heads_of(x, mem);
+        self.merge(&Tensor::scaled_dot_product_attention(
+            &q,
+            &k,
+            &v,
+            Some(mask),
+            p,
+            false,
+            None::<f64>,
+            false,
+        ))
     }
 }
 

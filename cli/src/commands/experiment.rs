@@ -196,6 +196,15 @@ impl Args {
 
     pub fn run(&self) -> anyhow::Result<i32> {
         let plan = self.plan();
+        // refuse bad arguments before anything is collected or written
+        for o in self.variants.iter().flatten() {
+            if !variants(1).iter().any(|v| v.name == o) {
+                bail!("--variants: unknown variant {o:?}; expected h2, h16-noptp or h16-ptp");
+            }
+        }
+        if let Some(st) = &self.store {
+            check_task(st, &self.task)?;
+        }
         let dir = &self.out;
         std::fs::create_dir_all(dir.join("done"))
             .with_context(|| format!("cannot create {}", dir.display()))?;
@@ -227,16 +236,7 @@ impl Args {
         ));
         // collection uses every core itself: one at a time
         runner.run_all(collect, 1)?;
-        let s = Store::open(&store)?;
-        let sim_task = s.manifest().env["sim"]["task"].as_str().unwrap_or_default();
-        if sim_task != self.task {
-            bail!(
-                "{} holds {:?} episodes (env.sim.task), not {}",
-                store.display(),
-                sim_task,
-                self.task
-            );
-        }
+        let s = check_task(&store, &self.task)?;
         let stride = self.stride(&runner)?;
 
         // 2. the embeddings
@@ -319,11 +319,6 @@ impl Args {
         // 3. the variants, on the same cache and seed
         let mut variants = variants(stride);
         if let Some(only) = &self.variants {
-            for o in only {
-                if !variants.iter().any(|v| v.name == o) {
-                    bail!("--variants: unknown variant {o:?}; expected h2, h16-noptp or h16-ptp");
-                }
-            }
             variants.retain(|v| only.iter().any(|o| o == v.name));
         }
         let mut train = Vec::new();
@@ -628,6 +623,20 @@ impl Args {
             "variants": rows,
         }))
     }
+}
+
+/// Opens `store` and checks that it holds `task`'s episodes (its `env.sim.task`).
+fn check_task(store: &Path, task: &str) -> anyhow::Result<Store> {
+    let s = Store::open(store).with_context(|| format!("--store {}", store.display()))?;
+    let sim_task = s.manifest().env["sim"]["task"].as_str().unwrap_or_default();
+    if sim_task != task {
+        bail!(
+            "--store {}: it holds {:?} episodes (manifest env.sim.task), not {task}; collect them with `ptpdata collect {task}`",
+            store.display(),
+            if sim_task.is_empty() { "non-simulated" } else { sim_task },
+        );
+    }
+    Ok(s)
 }
 
 /// The paper's comparison at history stride `stride`.
