@@ -8,7 +8,8 @@
 #   - .cache/mujoco/: libmujoco 3.17.0, gym-aloha's ALOHA and robosuite's Panda/nut/pegs assets,
 #     from the PyPI wheels
 #   - .venv/: the project-local Python with h5py, numpy, pyarrow and the mcap writers (test oracles,
-#     fixtures, bench reference)
+#     fixtures, bench reference), PyTorch 2.11.0, pytest and maturin; and the `ptpdata` Python
+#     package itself (python/), built by maturin into .venv
 #   - .cache/libtorch/: the CPU part of libtorch 2.11.0 (what tch 0.24 links against), unzipped from
 #     the PyPI torch wheel (headers + CPU libraries only, ~0.5 GB; no 4.7 GB Python install)
 set -euo pipefail
@@ -19,7 +20,11 @@ APT_PACKAGES=(libhdf5-dev pkg-config build-essential python3-venv
   libegl1 libegl-mesa0 libgl1-mesa-dri)
 PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap-ros2-support==0.6.0"
   "mcap-protobuf-support==0.6.0" "foxglove-schemas-protobuf==0.4.0" "protobuf==7.37.0" "pillow==12.0.0"
-  "zarr==2.18.7" "numcodecs==0.15.2")
+  "zarr==2.18.7" "numcodecs==0.15.2"
+  # The Python package's build and tests: maturin builds python/ into .venv; real PyTorch for its
+  # pytest suite (the registry's torch 2.11.0 wheel needs its CUDA runtime packages to import:
+  # ~5 GB installed, ~90 s here).
+  "maturin==1.16.0" "pytest==9.2.0" "torch==2.11.0")
 
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
@@ -84,7 +89,7 @@ stamp=".venv/.ptpdata-$(printf '%s ' "${PY_PACKAGES[@]}" | sha256sum | cut -c1-1
 if [ ! -f "$stamp" ]; then
   echo "setup: creating .venv with ${PY_PACKAGES[*]}" >&2
   [ -x .venv/bin/python ] || python3 -m venv .venv
-  need_space 600 "the .venv packages"
+  need_space 6500 "the .venv packages (PyTorch with its CUDA runtime is ~5 GB)"
   .venv/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "${PY_PACKAGES[@]}" >&2
   rm -f .venv/.ptpdata-*; touch "$stamp"
 fi
@@ -200,4 +205,9 @@ PY
   rm -rf "$RS_DIR"; mv "$tmp" "$RS_DIR"
   rm -rf "$dl"
 fi
+# The Python package (python/: PyO3, abi3), built in release mode and installed into .venv as an
+# editable package; cargo makes the rebuild a no-op when nothing changed. It links no libtorch.
+echo "setup: building the ptpdata Python package into .venv (maturin)" >&2
+(cd python && VIRTUAL_ENV="$PWD/../.venv" PATH="$PWD/../.venv/bin:$PATH" \
+  ../.venv/bin/maturin develop --release --quiet >&2)
 echo "setup: ok" >&2

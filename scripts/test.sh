@@ -5,3 +5,5 @@ cd "$(dirname "$0")/.."
 scripts/setup.sh
 export PTPDATA_PYTHON="$PWD/.venv/bin/python"
 cargo test --workspace --all-targets -- --test-threads 2
+# The Python package's suite (real PyTorch; includes a 2-process torchrun test).
+.venv/bin/python -m pytest -q python/tests

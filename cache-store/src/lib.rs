@@ -24,34 +24,43 @@
 //! once complete.
 //!
 //! Modules: [`spec`] (what the encoder takes, the preprocessing that enters the key), [`prep`]
-//! (image resize / crop / normalisation), [`encoder`] (the [`Encoder`] trait: TorchScript,
-//! identity, and the [`EncoderLoader`] hook through which the trainer's stage-1 checkpoints plug
-//! in), [`builder`] (the parallel build), [`entry`] (layout, list, verify, gc) and [`frames`]
-//! (the sampler backends: memory-mapped, in memory, streaming); [`live`] encodes single frames
-//! the way an entry was built, for closed-loop inference.
+//! (image resize / crop / normalisation), [`encoder`] (the `Encoder` trait, the identity encoder,
+//! and the `EncoderLoader` hook through which the trainer's stage-1 checkpoints plug in),
+//! `torchscript` (TorchScript modules through libtorch), [`builder`] (the parallel build),
+//! [`entry`] (layout, list, verify, gc) and [`frames`] (the sampler backends: memory-mapped, in
+//! memory, streaming); `live` encodes single frames the way an entry was built, for closed-loop
+//! inference.
+//!
+//! Feature `torch` (default) brings libtorch: the TorchScript encoder, device parsing, the loader
+//! hook and `live`. Without it the crate still lists, verifies, reads and builds caches with any
+//! [`Encoder`] — the Python package builds it that way and runs PyTorch modules of its own.
 #![warn(missing_docs)]
 
 pub mod builder;
 pub mod encoder;
 pub mod entry;
 pub mod frames;
+#[cfg(feature = "torch")]
 pub mod live;
 pub mod prep;
 pub mod spec;
+#[cfg(feature = "torch")]
+pub mod torchscript;
 
 use std::path::{Path, PathBuf};
 
 pub use builder::{build, for_each_batch, BuildOptions, BuildOutcome, BuildReport, Progress};
-pub use encoder::{
-    open_encoder, Encoder, EncoderInfo, EncoderLoader, IdentityEncoder, PreparedBatch,
-    TorchScriptEncoder, TorchScriptLoader,
-};
+#[cfg(feature = "torch")]
+pub use encoder::{open_encoder, EncoderLoader, TorchScriptEncoder, TorchScriptLoader};
+pub use encoder::{Encoder, EncoderInfo, IdentityEncoder, PreparedBatch};
 pub use entry::{
     gc, list, verify, CacheEntry, CacheManifest, EntryListing, GcReport, VerifyReport,
 };
 pub use frames::{cached_sampler, cached_streaming_sampler, Access, CacheEpisodes, CachedFrames};
+#[cfg(feature = "torch")]
 pub use live::{LiveEncoder, LiveFrame};
 pub use spec::{EmbeddingDtype, EncoderSpec, ImageInput, Preprocessing};
+#[cfg(feature = "torch")]
 pub use tch;
 
 /// Errors of the cache store.

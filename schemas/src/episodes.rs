@@ -60,8 +60,9 @@ pub fn episodes_schema() -> SchemaRef {
     ]))
 }
 
-/// Writes the episode table to `root/episodes.parquet` (fsynced) and returns its file entry.
-pub fn write_episodes(root: &Path, eps: &[EpisodeRecord]) -> Result<FileEntry> {
+/// The episode table as one Arrow batch ([`episodes_schema`]): what `episodes.parquet` holds, and
+/// what the Python package hands to pyarrow.
+pub fn episodes_batch(eps: &[EpisodeRecord]) -> Result<RecordBatch> {
     let i64s = |f: &dyn Fn(&EpisodeRecord) -> u64| -> ArrayRef {
         Arc::new(Int64Array::from_iter_values(
             eps.iter().map(|e| f(e) as i64),
@@ -74,7 +75,7 @@ pub fn write_episodes(root: &Path, eps: &[EpisodeRecord]) -> Result<FileEntry> {
         }
         splits.append(true);
     }
-    let batch = RecordBatch::try_new(
+    Ok(RecordBatch::try_new(
         episodes_schema(),
         vec![
             i64s(&|e| e.episode_index),
@@ -95,7 +96,12 @@ pub fn write_episodes(root: &Path, eps: &[EpisodeRecord]) -> Result<FileEntry> {
                 eps.iter().map(|e| e.metadata.as_str()),
             )),
         ],
-    )?;
+    )?)
+}
+
+/// Writes the episode table to `root/episodes.parquet` (fsynced) and returns its file entry.
+pub fn write_episodes(root: &Path, eps: &[EpisodeRecord]) -> Result<FileEntry> {
+    let batch = episodes_batch(eps)?;
     let path = root.join(EPISODES_FILE);
     let file = File::create(&path).map_err(|e| Error::io(&path, e))?;
     let mut w = ArrowWriter::try_new(

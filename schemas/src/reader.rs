@@ -189,12 +189,15 @@ impl Store {
             .collect()
     }
 
-    fn read_episode_projected(
+    /// Reads the columns at root positions `columns` of the frame parts' schema (0
+    /// `episode_index`, 1 `frame_index`, 2 `timestamp`, then `3 + feature position`) of episode
+    /// `index`, in that schema's order; `None`: every column.
+    pub fn read_episode_columns(
         &self,
         index: usize,
-        features: Option<&[usize]>,
+        columns: Option<&[usize]>,
     ) -> Result<RecordBatch> {
-        crate::pq::guard(|| self.read_episode_unguarded(index, features)).unwrap_or_else(|what| {
+        crate::pq::guard(|| self.read_episode_unguarded(index, columns)).unwrap_or_else(|what| {
             Err(Error::Corrupt {
                 file: self
                     .episodes
@@ -205,10 +208,19 @@ impl Store {
         })
     }
 
-    fn read_episode_unguarded(
+    fn read_episode_projected(
         &self,
         index: usize,
         features: Option<&[usize]>,
+    ) -> Result<RecordBatch> {
+        let roots: Option<Vec<usize>> = features.map(|f| f.iter().map(|&i| 3 + i).collect());
+        self.read_episode_columns(index, roots.as_deref())
+    }
+
+    fn read_episode_unguarded(
+        &self,
+        index: usize,
+        columns: Option<&[usize]>,
     ) -> Result<RecordBatch> {
         let e = self
             .episodes
@@ -219,11 +231,9 @@ impl Store {
         let file = File::open(&path).map_err(|err| Error::io(&path, err))?;
         let meta = self.part_metadata(e.part, &file)?;
         let builder = ParquetRecordBatchReaderBuilder::new_with_metadata(file, meta);
-        let builder = match features {
-            // By root position, as in for_each_column_values.
-            Some(f) => {
-                let mask =
-                    ProjectionMask::roots(builder.parquet_schema(), f.iter().map(|&i| 3 + i));
+        let builder = match columns {
+            Some(c) => {
+                let mask = ProjectionMask::roots(builder.parquet_schema(), c.iter().copied());
                 builder.with_projection(mask)
             }
             None => builder,
