@@ -38,6 +38,7 @@ __all__ = [
     "module_hash",
     "images_to_float",
     "to_torch",
+    "load_policy",
 ]
 
 
@@ -342,3 +343,11 @@ def build_cache(
     finally:
         module.train(was_training)
     return json.loads(report)
+
+
+def load_policy(run, device="cpu"):
+    """A trained run of ``ptpdata train decoder`` as a ``torch.nn.Module``; see
+    :mod:`ptpdata.policy`."""
+    from ptpdata.policy import load_policy as _load
+
+    return _load(run, device)

@@ -355,6 +355,41 @@ impl Policy {
         Ok(out)
     }
 
+    /// The denoiser's noise prediction for `n` noisy action sequences `x` (`[n, horizon,
+    /// action_dim]`, normalised units) at diffusion step `t` given one observation history `obs`
+    /// (as [`Policy::sample`] takes it): one forward pass in evaluation mode. What another
+    /// implementation of the decoder (the Python package's) is checked against.
+    pub fn denoise(&self, x: &[f32], n: usize, t: i64, obs: &[f32]) -> Result<Vec<f32>> {
+        let c = &self.config.decoder;
+        let len = n * c.horizon * c.action_dim;
+        if x.len() != len || obs.len() != c.n_obs * c.obs_dim {
+            return Err(Error::Input(format!(
+                "denoise: {} action and {} observation values; the policy takes {n} x {} x {} and {} x {}",
+                x.len(),
+                obs.len(),
+                c.horizon,
+                c.action_dim,
+                c.n_obs,
+                c.obs_dim
+            )));
+        }
+        let o = Tensor::from_slice(&self.normalized_obs(obs))
+            .view([1, c.n_obs as i64, c.obs_dim as i64])
+            .to_device(self.device)
+            .repeat([n as i64, 1, 1]);
+        let xt = Tensor::from_slice(x)
+            .view([n as i64, c.horizon as i64, c.action_dim as i64])
+            .to_device(self.device);
+        let tt = Tensor::full([n as i64], t, (Kind::Int64, self.device));
+        let eps = tch::no_grad(|| self.decoder.forward(&xt, &tt, &o, false))
+            .to_device(Device::Cpu)
+            .contiguous();
+        let mut out = vec![0f32; len];
+        eps.f_copy_data(&mut out, len)
+            .map_err(|e| Error::Input(e.to_string()))?;
+        Ok(out)
+    }
+
     /// `obs` through the policy's observation normaliser (a copy; as given without one).
     pub fn normalized_obs(&self, obs: &[f32]) -> Vec<f32> {
         let mut o = obs.to_vec();

@@ -46,6 +46,32 @@ pub struct Args {
     /// Machine-readable output.
     #[arg(long)]
     pub json: bool,
+    /// Also write what another implementation of the policy (the Python package's
+    /// `ptpdata.torch.load_policy`) is checked against, as JSON: the observation history, the
+    /// executed past, every sample drawn with the verification scores and choice, and the
+    /// denoiser's output on fixed inputs at the first and last diffusion steps.
+    #[arg(long, value_name = "FILE")]
+    pub dump: Option<PathBuf>,
+}
+
+#[derive(Serialize)]
+struct Probe {
+    t: i64,
+    n: usize,
+    x: Vec<f32>,
+    eps: Vec<f32>,
+}
+
+#[derive(Serialize)]
+struct Dump<'a> {
+    obs: &'a [f32],
+    past: &'a [f32],
+    options: &'a SampleOptions,
+    samples: Vec<f32>,
+    scores: &'a [f32],
+    chosen: usize,
+    actions: &'a [Vec<f32>],
+    probes: Vec<Probe>,
 }
 
 #[derive(Serialize)]
@@ -112,6 +138,53 @@ impl Args {
                 seed: self.seed,
             },
         )?;
+        if let Some(path) = &self.dump {
+            let opts = SampleOptions {
+                samples: prediction.samples,
+                action_steps: self.action_steps,
+                steps: self.steps,
+                kind: self.sampler,
+                seed: self.seed,
+            };
+            // the same seed draws the same samples predict scored
+            let samples = policy.sample(
+                &b.obs[0],
+                prediction.samples,
+                opts.steps,
+                opts.kind,
+                opts.seed,
+            )?;
+            let n = 3;
+            let len = n * d.horizon * ad;
+            // fixed, spread inputs: a golden-ratio sequence over [-2, 2)
+            let x: Vec<f32> = (0..len)
+                .map(|j| ((j as f64 * 0.618_033_988_7).fract() * 4.0 - 2.0) as f32)
+                .collect();
+            let mut probes = Vec::new();
+            for t in [c.diffusion_steps as i64 - 1, 0] {
+                let eps = policy.denoise(&x, n, t, &b.obs[0])?;
+                probes.push(Probe {
+                    t,
+                    n,
+                    x: x.clone(),
+                    eps,
+                });
+            }
+            let dump = Dump {
+                obs: &b.obs[0],
+                past,
+                options: &opts,
+                samples,
+                scores: &prediction.scores,
+                chosen: prediction.chosen,
+                actions: &prediction.actions,
+                probes,
+            };
+            let f = std::fs::File::create(path)
+                .with_context(|| format!("cannot write {}", path.display()))?;
+            serde_json::to_writer(std::io::BufWriter::new(f), &dump)
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
         let from = d.n_obs - 1;
         let recorded: Vec<Vec<f32>> = (from..from + prediction.actions.len())
             .map(|i| b.actions[i * ad..(i + 1) * ad].to_vec())

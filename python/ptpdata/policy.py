@@ -1,0 +1,287 @@
+"""A trained ptpdata policy in PyTorch: the decoder as Diffusion Policy's
+``TransformerForDiffusion`` (obs as condition, time as condition, causal attention,
+``n_cond_layers = 0``), the noise schedule, the normalisers, sampling (DDPM / DDIM) and PTP's
+self-verification — loaded from a run's ``checkpoint/weights.safetensors`` and ``config.json``.
+
+It is the same computation as the Rust trainer's (``trainer/src/transformer.rs``,
+``diffusion.rs``, ``policy.rs``), written with ``torch.nn.TransformerDecoderLayer`` as DP writes
+it, so a DP user can drop it into their own code; ``python/tests/test_policy.py`` checks it
+against ``ptpdata predict --dump``: the denoiser's output on the same inputs to ~1e-5, and the
+same verified choice from the same candidates.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["TransformerForDiffusion", "Normalizer", "Schedule", "PTPPolicy", "load_policy",
+           "read_safetensors"]
+
+
+def read_safetensors(path: "str | os.PathLike[str]") -> Dict[str, torch.Tensor]:
+    """The tensors of a safetensors file (8-byte header length, JSON header, raw little-endian
+    data), without the ``safetensors`` package."""
+    dtypes = {"F32": np.float32, "F64": np.float64, "F16": np.float16, "I64": np.int64,
+              "I32": np.int32, "U8": np.uint8, "BOOL": np.bool_}
+    with open(path, "rb") as f:
+        data = f.read()
+    if len(data) < 8:
+        raise ValueError(f"{path}: not a safetensors file (too short)")
+    (n,) = struct.unpack("<Q", data[:8])
+    try:
+        header = json.loads(data[8 : 8 + n])
+    except ValueError as e:
+        raise ValueError(f"{path}: not a safetensors file ({e})") from None
+    base = 8 + n
+    out = {}
+    for name, meta in header.items():
+        if name == "__metadata__":
+            continue
+        if meta["dtype"] not in dtypes:
+            raise ValueError(f"{path}: tensor {name!r} has dtype {meta['dtype']}, not supported here")
+        a, b = meta["data_offsets"]
+        arr = np.frombuffer(data, dtype=dtypes[meta["dtype"]], count=(b - a) // np.dtype(dtypes[meta["dtype"]]).itemsize,
+                            offset=base + a).reshape(meta["shape"])
+        out[name] = torch.from_numpy(arr.copy())
+    return out
+
+
+class SinusoidalPosEmb(nn.Module):
+    """DP's time embedding: ``[sin(t f), cos(t f)]``, ``f = exp(-ln(10000) k / (half - 1))``."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        scale = math.log(10000) / (half - 1)
+        freqs = torch.exp(torch.arange(half, device=x.device, dtype=torch.float32) * -scale)
+        args = x.float()[:, None] * freqs[None, :]
+        return torch.cat((args.sin(), args.cos()), dim=-1)
+
+
+class TransformerForDiffusion(nn.Module):
+    """Diffusion Policy's ``TransformerForDiffusion`` in the configuration PTP uses."""
+
+    def __init__(self, input_dim: int, output_dim: int, horizon: int, n_obs_steps: int,
+                 cond_dim: int, n_layer: int = 8, n_head: int = 4, n_emb: int = 256,
+                 p_drop_attn: float = 0.3):
+        super().__init__()
+        self.horizon, self.n_obs_steps = horizon, n_obs_steps
+        t_cond = 1 + n_obs_steps
+        self.input_emb = nn.Linear(input_dim, n_emb)
+        self.pos_emb = nn.Parameter(torch.zeros(1, horizon, n_emb))
+        self.time_emb = SinusoidalPosEmb(n_emb)
+        self.cond_obs_emb = nn.Linear(cond_dim, n_emb)
+        self.cond_pos_emb = nn.Parameter(torch.zeros(1, t_cond, n_emb))
+        self.encoder = nn.Sequential(nn.Linear(n_emb, 4 * n_emb), nn.Mish(), nn.Linear(4 * n_emb, n_emb))
+        layer = nn.TransformerDecoderLayer(d_model=n_emb, nhead=n_head, dim_feedforward=4 * n_emb,
+                                           dropout=p_drop_attn, activation="gelu", batch_first=True,
+                                           norm_first=True)
+        self.decoder = nn.TransformerDecoder(decoder_layer=layer, num_layers=n_layer)
+        # causal self-attention; action token i sees the time token and observations s - 1 <= i
+        causal = torch.tril(torch.ones(horizon, horizon, dtype=torch.bool))
+        t, s = torch.meshgrid(torch.arange(horizon), torch.arange(t_cond), indexing="ij")
+        memory = t >= (s - 1)
+        neg = lambda m: torch.zeros(m.shape).masked_fill(~m, float("-inf"))
+        self.register_buffer("mask", neg(causal), persistent=False)
+        self.register_buffer("memory_mask", neg(memory), persistent=False)
+        self.ln_f = nn.LayerNorm(n_emb)
+        self.head = nn.Linear(n_emb, output_dim)
+
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """``sample [B, horizon, action_dim]``, ``timestep [B]`` (or a scalar), ``cond
+        [B, n_obs, obs_dim]`` → predicted noise ``[B, horizon, action_dim]``."""
+        if not torch.is_tensor(timestep) or timestep.dim() == 0:
+            timestep = torch.as_tensor(timestep, device=sample.device).expand(sample.shape[0])
+        cond_emb = torch.cat([self.time_emb(timestep).unsqueeze(1), self.cond_obs_emb(cond.float())], dim=1)
+        memory = self.encoder(cond_emb + self.cond_pos_emb[:, : cond_emb.shape[1]])
+        x = self.input_emb(sample) + self.pos_emb[:, : sample.shape[1]]
+        x = self.decoder(tgt=x, memory=memory, tgt_mask=self.mask, memory_mask=self.memory_mask)
+        return self.head(self.ln_f(x))
+
+    def load_ptpdata_weights(self, weights: Dict[str, torch.Tensor], prefix: str = "decoder.") -> None:
+        """Loads the Rust trainer's tensors (``layerK.self_attn.q`` / ``.kv`` / ``.out``,
+        ``ff1``/``ff2``, ``cond_mlp1``/``cond_mlp2``, …) into DP's module names."""
+        w = {k[len(prefix):]: v for k, v in weights.items() if k.startswith(prefix)}
+        sd = {}
+        for a, b in [("input_emb", "input_emb"), ("cond_obs_emb", "cond_obs_emb"), ("encoder.0", "cond_mlp1"),
+                     ("encoder.2", "cond_mlp2"), ("ln_f", "ln_f"), ("head", "head")]:
+            sd[f"{a}.weight"], sd[f"{a}.bias"] = w.pop(f"{b}.weight"), w.pop(f"{b}.bias")
+        sd["pos_emb"], sd["cond_pos_emb"] = w.pop("pos_emb"), w.pop("cond_pos_emb")
+        for i in range(len(self.decoder.layers)):
+            p, q = f"decoder.layers.{i}", f"layer{i}"
+            for att, mine in (("self_attn", "self_attn"), ("multihead_attn", "cross_attn")):
+                for kind in ("weight", "bias"):
+                    sd[f"{p}.{att}.in_proj_{kind}"] = torch.cat(
+                        [w.pop(f"{q}.{mine}.q.{kind}"), w.pop(f"{q}.{mine}.kv.{kind}")], 0)
+                    sd[f"{p}.{att}.out_proj.{kind}"] = w.pop(f"{q}.{mine}.out.{kind}")
+            for a, b in (("linear1", "ff1"), ("linear2", "ff2"), ("norm1", "norm1"), ("norm2", "norm2"),
+                         ("norm3", "norm3")):
+                sd[f"{p}.{a}.weight"], sd[f"{p}.{a}.bias"] = w.pop(f"{q}.{b}.weight"), w.pop(f"{q}.{b}.bias")
+        if w:
+            raise ValueError(f"tensors of the checkpoint this module has no place for: {sorted(w)}")
+        self.load_state_dict(sd, strict=True)
+
+
+class Normalizer(nn.Module):
+    """``normalised = x * scale + offset`` per dimension (DP's ``SingleFieldLinearNormalizer``)."""
+
+    def __init__(self, scale: Sequence[float], offset: Sequence[float], layout: str = "minmax"):
+        super().__init__()
+        self.register_buffer("scale", torch.tensor(scale, dtype=torch.float32))
+        self.register_buffer("offset", torch.tensor(offset, dtype=torch.float32))
+        self.layout = layout
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.scale + self.offset
+
+    def unnormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.offset) / self.scale
+
+
+class Schedule:
+    """``squaredcos_cap_v2`` (diffusers' cosine schedule, betas capped at 0.999), DDPM and DDIM
+    (eta 0) steps with diffusers' "leading" spacing, ``x0`` clipped to [-1, 1]."""
+
+    def __init__(self, steps: int = 100):
+        ab = lambda t: math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+        acc, self.alphas_cumprod = 1.0, []
+        for i in range(steps):
+            beta = min(1 - ab((i + 1) / steps) / ab(i / steps), 0.999)
+            acc *= 1 - beta
+            self.alphas_cumprod.append(acc)
+        self.steps = steps
+
+    def ac(self, t: int) -> float:
+        return 1.0 if t < 0 else self.alphas_cumprod[t]
+
+    def timesteps(self, k: int) -> list:
+        k = max(1, min(k, self.steps))
+        ratio = self.steps // k
+        return [i * ratio for i in reversed(range(k))]
+
+    def step(self, kind: str, eps, t: int, prev: int, x_t, noise):
+        ac_t, ac_prev = self.ac(t), self.ac(prev)
+        x0 = ((x_t - eps * math.sqrt(1 - ac_t)) / math.sqrt(ac_t)).clamp(-1.0, 1.0)
+        if kind == "ddim":
+            return x0 * math.sqrt(ac_prev) + eps * math.sqrt(1 - ac_prev)
+        alpha = ac_t / ac_prev
+        beta = 1 - alpha
+        c0 = math.sqrt(ac_prev) * beta / (1 - ac_t)
+        ct = math.sqrt(alpha) * (1 - ac_prev) / (1 - ac_t)
+        mean = x0 * c0 + x_t * ct
+        if t > 0:
+            var = max((1 - ac_prev) / (1 - ac_t) * beta, 1e-20)
+            return mean + noise * math.sqrt(var)
+        return mean
+
+
+class PTPPolicy(nn.Module):
+    """A trained PTP policy: decoder, normalisers, schedule, self-verified prediction."""
+
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = config
+        d = config["decoder"]
+        self.n_obs, self.horizon, self.action_dim, self.obs_dim = d["n_obs"], d["horizon"], d["action_dim"], d["obs_dim"]
+        self.model = TransformerForDiffusion(d["action_dim"], d["action_dim"], d["horizon"], d["n_obs"],
+                                             d["obs_dim"], d["layers"], d["heads"], d["width"], d["dropout"])
+        n = config["normalizer"]
+        self.normalizer = Normalizer(n["scale"], n["offset"], n.get("layout", "minmax"))
+        o = config.get("obs_normalizer")
+        self.obs_normalizer = Normalizer(o["scale"], o["offset"], o.get("layout", "minmax")) if o else None
+        self.schedule = Schedule(config["diffusion_steps"])
+        self.eval()
+
+    @property
+    def device(self) -> torch.device:
+        return self.model.head.weight.device
+
+    def _obs(self, obs) -> torch.Tensor:
+        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(self.n_obs, self.obs_dim)
+        return self.obs_normalizer.normalize(o) if self.obs_normalizer is not None else o
+
+    def forward(self, sample, timestep, obs):
+        """The denoiser on normalised actions, with ``obs [B, n_obs, obs_dim]`` as the trainer saw
+        it (the observation normaliser applied here)."""
+        o = obs.float()
+        if self.obs_normalizer is not None:
+            o = self.obs_normalizer.normalize(o)
+        return self.model(sample, timestep, o)
+
+    @torch.no_grad()
+    def sample(self, obs, n: int = 1, steps: int = 100, sampler: str = "ddpm", seed: int = 0) -> torch.Tensor:
+        """``n`` normalised action sequences ``[n, horizon, action_dim]`` for one observation
+        history ``obs [n_obs, obs_dim]`` (store units), from ``seed`` (the global generator, as the
+        Rust side seeds libtorch's)."""
+        torch.manual_seed(seed)
+        o = self._obs(obs).unsqueeze(0).repeat(n, 1, 1)
+        shape = (n, self.horizon, self.action_dim)
+        x = torch.randn(shape, device=self.device)
+        ts = self.schedule.timesteps(steps)
+        for i, t in enumerate(ts):
+            prev = ts[i + 1] if i + 1 < len(ts) else -1
+            tt = torch.full((n,), t, dtype=torch.int64, device=self.device)
+            eps = self.model(x, tt, o)
+            noise = torch.randn(shape, device=self.device)
+            x = self.schedule.step(sampler, eps, t, prev, x, noise)
+        return x
+
+    def verify(self, samples: torch.Tensor, past_normalized: torch.Tensor):
+        """PTP's self-verification: the MSE of each sample's predicted past (the tokens just before
+        the current one) against the executed past (normalised, ``[k, action_dim]``, oldest
+        first); returns ``(scores [n], chosen)``."""
+        k = past_normalized.shape[0]
+        if k == 0:
+            return torch.zeros(samples.shape[0]), 0
+        first = self.n_obs - 1 - k
+        pred = samples[:, first : first + k]
+        scores = ((pred - past_normalized.unsqueeze(0)) ** 2).mean(dim=(1, 2))
+        return scores, int(torch.argmin(scores))
+
+    @torch.no_grad()
+    def predict(self, obs_history, executed_past=None, samples: int = 8, steps: int = 100,
+                sampler: str = "ddpm", action_steps: int = 1, seed: int = 0) -> dict:
+        """Self-verified inference (REFERENCE §3): ``samples`` sequences in one batch, the one whose
+        predicted past best matches ``executed_past`` (store units ``[k, action_dim]``, oldest
+        first, ``k <= n_obs - 1``) is kept; returns its next ``action_steps`` actions (store
+        units), the choice and every score. With no past yet one sample is drawn."""
+        past = torch.as_tensor(executed_past if executed_past is not None else np.zeros((0, self.action_dim)),
+                               dtype=torch.float32, device=self.device).reshape(-1, self.action_dim)
+        k = past.shape[0]
+        if k > self.n_obs - 1:
+            raise ValueError(f"the executed past has {k} actions; this policy compares at most {self.n_obs - 1}")
+        n = 1 if k == 0 else max(1, samples)
+        xs = self.sample(obs_history, n, steps, sampler, seed)
+        scores, chosen = self.verify(xs, self.normalizer.normalize(past))
+        start = self.n_obs - 1
+        end = min(start + max(1, action_steps), self.horizon)
+        actions = self.normalizer.unnormalize(xs[chosen, start:end])
+        return {"actions": actions, "chosen": chosen, "scores": scores, "samples": n, "candidates": xs}
+
+
+def load_policy(run: "str | os.PathLike[str]", device: "str | torch.device" = "cpu") -> PTPPolicy:
+    """Loads a run of ``ptpdata train decoder`` (its directory or its ``checkpoint/``): the EMA
+    weights, the normalisers and the schedule, as a :class:`PTPPolicy` in eval mode."""
+    run = os.fspath(run)
+    d = os.path.join(run, "checkpoint") if os.path.isfile(os.path.join(run, "checkpoint", "config.json")) else run
+    cfg_path = os.path.join(d, "config.json")
+    if not os.path.isfile(cfg_path):
+        raise FileNotFoundError(f"{run}: no config.json (expected a run directory of `ptpdata train` or its checkpoint/)")
+    with open(cfg_path) as f:
+        config = json.load(f)
+    if config.get("format") != "ptpdata-policy":
+        raise ValueError(f"{cfg_path}: format {config.get('format')!r}, expected 'ptpdata-policy'")
+    policy = PTPPolicy(config)
+    policy.model.load_ptpdata_weights(read_safetensors(os.path.join(d, "weights.safetensors")))
+    return policy.to(device).eval()

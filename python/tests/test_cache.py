@@ -1,0 +1,110 @@
+"""Caches built by PyTorch modules: the entry equals encoding the frames by hand, a second call is
+a hit, a changed weight is a new key, the CLI lists, verifies and trains from it, and an exception
+in the module comes back as itself with nothing left visible."""
+
+import numpy as np
+import pytest
+import torch
+
+import ptpdata
+import ptpdata.torch as pt
+from conftest import cli
+
+
+class TinyNet(torch.nn.Module):
+    """A torchvision-style convnet: conv, ReLU, global average pool, linear."""
+
+    def __init__(self, out=8):
+        super().__init__()
+        torch.manual_seed(0)
+        self.conv = torch.nn.Conv2d(3, 4, 3, stride=2)
+        self.fc = torch.nn.Linear(4, out)
+
+    def forward(self, x):
+        return self.fc(torch.relu(self.conv(x)).mean(dim=(2, 3)))
+
+
+def image_feature(store):
+    return next(f["name"] for f in ptpdata.Store(store).info()["features"] if f["name"].endswith("agentview_image"))
+
+
+def test_build_cache_equals_encoding_by_hand_and_the_cli_uses_it(fresh_store):
+    img = image_feature(fresh_store)
+    net = TinyNet()
+    mean, std = [0.5, 0.4, 0.3], [0.2, 0.25, 0.3]
+    r = pt.build_cache(fresh_store, net, images=[img], preprocess=dict(crop=[28, 28], mean=mean, std=std),
+                       append=["obs.robot0_eef_pos"], batch_size=7, progress=False)
+    assert r["outcome"] == "built" and r["embedding_dim"] == 8 + 3
+    # by hand: pixels / 255, centre crop (offsets (32 - 28) / 2), normalise, the module, append
+    s = ptpdata.Store(fresh_store)
+    t = s.frames(columns=[img, "obs.robot0_eef_pos"])
+    px = np.stack([np.frombuffer(v, np.uint8).reshape(32, 32, 3) for v in t[img].to_pylist()])
+    x = torch.from_numpy(px).permute(0, 3, 1, 2).float() / 255
+    x = x[:, :, 2:30, 2:30]
+    x = (x - torch.tensor(mean)[:, None, None]) / torch.tensor(std)[:, None, None]
+    with torch.no_grad():
+        want = torch.cat([net(x), torch.tensor(np.asarray(t["obs.robot0_eef_pos"].to_pylist(), np.float32))], 1)
+    w = s.windows(cache=r["key"][:8], n_obs=1, horizon=1, pad_before=0, pad_after=0)
+    got = w.get(range(len(w)))["embedding"][:, 0, :]
+    rows = [w.window_info(i)["obs_rows"][0] for i in range(len(w))]
+    np.testing.assert_allclose(got, want.numpy()[rows], rtol=1e-5, atol=1e-6)
+    # listed, verified and trained from by the CLI
+    listed = {e["key"]: e for e in cli("cache", "list", fresh_store, "--json", json_out=True)}
+    assert listed[r["key"]]["encoder_kind"] == "pytorch" and listed[r["key"]]["status"] == "complete"
+    cli("cache", "verify", fresh_store, r["key"])
+    run = fresh_store.parent / "run"
+    cli("train", "decoder", fresh_store, "--cache", r["key"], "--out", run, "--steps", "3",
+        "--n-obs", "2", "--horizon", "4", "--layers", "1", "--width", "16", "--heads", "2",
+        "--batch", "4", "--threads", "1", "--val-ratio", "0", "--json")
+    assert (run / "checkpoint").exists()
+    # the same module again: a hit; one weight changed: another key
+    again = pt.build_cache(fresh_store, net, images=[img], preprocess=dict(crop=[28, 28], mean=mean, std=std),
+                           append=["obs.robot0_eef_pos"], progress=False)
+    assert again["outcome"] == "hit" and again["key"] == r["key"]
+    with torch.no_grad():
+        net.fc.bias[0] += 1e-3
+    other = pt.build_cache(fresh_store, net, images=[img], preprocess=dict(crop=[28, 28], mean=mean, std=std),
+                           append=["obs.robot0_eef_pos"], progress=False)
+    assert other["outcome"] == "built" and other["key"] != r["key"]
+    # other preprocessing: another key
+    third = pt.build_cache(fresh_store, net, images=[img], preprocess=dict(crop=[26, 26]), progress=False)
+    assert third["key"] not in (r["key"], other["key"]) and third["embedding_dim"] == 8
+
+
+class Boom(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def forward(self, x):
+        self.calls += 1
+        if self.calls == 2:
+            raise RuntimeError("boom in forward")
+        return x.mean(dim=(2, 3))
+
+
+def test_an_exception_in_the_module_is_raised_as_itself_and_leaves_no_entry(fresh_store):
+    img = image_feature(fresh_store)
+    before = ptpdata.Store(fresh_store).caches()
+    with pytest.raises(RuntimeError, match="boom in forward"):
+        pt.build_cache(fresh_store, Boom(), images=[img], batch_size=4, progress=False)
+    after = [e for e in ptpdata.Store(fresh_store).caches() if e["status"] == "complete"]
+    assert len(after) == len([e for e in before if e["status"] == "complete"])
+    # a module returning the wrong thing is named
+    class Bad(torch.nn.Module):
+        def forward(self, x):
+            return (x,)
+
+    with pytest.raises(TypeError, match="Bad.forward returned tuple"):
+        pt.build_cache(fresh_store, Bad(), images=[img], progress=False)
+    with pytest.raises(ptpdata.PtpdataError, match="nope"):
+        pt.build_cache(fresh_store, TinyNet(), images=["nope"], progress=False)
+
+
+def test_module_hash_sees_class_architecture_and_weights():
+    a, b = TinyNet(), TinyNet()
+    assert pt.module_hash(a) == pt.module_hash(b)
+    assert pt.module_hash(TinyNet(out=9)) != pt.module_hash(a)
+    with torch.no_grad():
+        b.conv.weight[0, 0, 0, 0] += 1
+    assert pt.module_hash(b) != pt.module_hash(a)
