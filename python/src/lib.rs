@@ -20,6 +20,7 @@ use pyo3::prelude::*;
 
 mod cache;
 mod errors;
+mod pool;
 mod prefetch;
 mod store;
 mod windows;
@@ -33,6 +34,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<windows::Windows>()?;
     m.add_class::<windows::BatchIter>()?;
     m.add_class::<cache::Hasher>()?;
+    m.add_class::<pool::Lease>()?;
     m.add_function(wrap_pyfunction!(cache::build_cache, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

@@ -30,13 +30,20 @@ impl<T: Send + 'static> Prefetcher<T> {
         for w in 0..w_count {
             let (tx, rx) = sync_channel::<T>(depth.max(1));
             let fill = fill.clone();
-            threads.push(std::thread::spawn(move || {
-                for k in (w..jobs).step_by(w_count) {
-                    if tx.send(fill(k)).is_err() {
-                        return;
+            let spawned = std::thread::Builder::new()
+                .name(format!("ptpdata-fill-{w}"))
+                .spawn(move || {
+                    for k in (w..jobs).step_by(w_count) {
+                        if tx.send(fill(k)).is_err() {
+                            return;
+                        }
                     }
-                }
-            }));
+                });
+            // a thread that cannot be started leaves its queue closed: the consumer's `recv`
+            // fails and the iteration ends early instead of hanging
+            if let Ok(t) = spawned {
+                threads.push(t);
+            }
             queues.push(rx);
         }
         Prefetcher {

@@ -15,6 +15,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use crate::errors::{err, err_ctx, value_err};
+use crate::pool::{lend, Pool};
 use crate::prefetch::Prefetcher;
 use crate::store::Store;
 
@@ -36,6 +37,8 @@ pub struct Windows {
     spec: WindowSpec,
     /// Dict keys of the observation columns (feature names, or `embedding` for a cache).
     obs_names: Vec<String>,
+    /// Buffers of batches Python has freed, for the next ones.
+    pool: Arc<Pool>,
 }
 
 /// One filled batch: the sampler's buffers plus the image bytes.
@@ -227,6 +230,7 @@ impl Windows {
             images: Arc::new(image_cols),
             spec,
             obs_names,
+            pool: Arc::new(Pool::default()),
         })
     }
 
@@ -277,7 +281,8 @@ impl Windows {
         let sampler = self.sampler.clone();
         let images = self.images.clone();
         let spec = self.spec;
-        let f = py.detach(move || fill(&sampler, &images, &spec, &ids, 0));
+        let pool = self.pool.clone();
+        let f = py.detach(move || fill(&sampler, &images, &spec, &pool, &ids, 0));
         self.to_dict(py, f, None)
     }
 
@@ -339,6 +344,7 @@ impl Windows {
         let mine = Arc::new(mine);
         let jobs = mine.len();
         let (sampler, images, spec) = (me.sampler.clone(), me.images.clone(), me.spec);
+        let pool = me.pool.clone();
         let job_list = mine.clone();
         let prefetch = Prefetcher::start(
             jobs,
@@ -346,7 +352,7 @@ impl Windows {
             depth,
             Arc::new(move |k: usize| {
                 let (j, ids) = &job_list[k];
-                fill(&sampler, &images, &spec, ids, *j)
+                fill(&sampler, &images, &spec, &pool, ids, *j)
             }),
         );
         Ok(BatchIter {
@@ -395,21 +401,18 @@ impl Windows {
         let (n_obs, h) = (self.spec.n_obs, self.spec.horizon);
         let d = PyDict::new(py);
         let (obs_dims, a_dim) = self.sampler.dims();
+        let pool = &self.pool;
         if !self.obs_keys.is_empty() {
             for ((name, buf), dim) in self.obs_names.iter().zip(batch.obs).zip(obs_dims) {
-                let a = PyArray1::from_vec(py, buf).reshape(vec![b, n_obs, dim])?;
-                d.set_item(name, a)?;
+                d.set_item(name, lend(py, pool, buf, &[b, n_obs, dim])?)?;
             }
         }
         for (col, px) in self.images.iter().zip(images) {
             let mut shape = vec![b, n_obs];
             shape.extend_from_slice(&col.shape);
-            d.set_item(&col.name, PyArray1::from_vec(py, px).reshape(shape)?)?;
+            d.set_item(&col.name, lend(py, pool, px, &shape)?)?;
         }
-        d.set_item(
-            "action",
-            PyArray1::from_vec(py, batch.actions).reshape(vec![b, h, a_dim])?,
-        )?;
+        d.set_item("action", lend(py, pool, batch.actions, &[b, h, a_dim])?)?;
         let as_bool = |v: Vec<u8>| -> Vec<bool> { v.into_iter().map(|x| x != 0).collect() };
         d.set_item(
             "obs_is_pad",
@@ -458,10 +461,19 @@ fn fill(
     sampler: &Sampler,
     images: &[ImageColumn],
     spec: &WindowSpec,
+    pool: &Pool,
     ids: &[usize],
     index: usize,
 ) -> Filled {
+    let (obs_dims, a_dim) = sampler.dims();
+    let b = ids.len();
     let mut batch = Batch::default();
+    // buffers of exactly the sizes fill_batch gives them, so that it neither zeroes nor grows
+    batch.obs = obs_dims
+        .iter()
+        .map(|d| pool.take(b * spec.n_obs * d))
+        .collect();
+    batch.actions = pool.take(b * spec.horizon * a_dim);
     sampler.fill_batch(ids, &mut batch);
     let mut out: Vec<Vec<u8>> = Vec::with_capacity(images.len());
     if !images.is_empty() {
@@ -470,7 +482,7 @@ fn fill(
         let episodes = sampler.episodes();
         for col in images {
             let fb = col.frame_bytes;
-            let mut buf = vec![0u8; ids.len() * positions.len() * fb];
+            let mut buf: Vec<u8> = pool.take(ids.len() * positions.len() * fb);
             let mut k = 0;
             for &i in ids {
                 let w = windows[i];

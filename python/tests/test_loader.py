@@ -116,3 +116,19 @@ def test_images_to_float_is_torchvisions_layout():
     y = pt.images_to_float(x)
     assert y.shape == (2, 3, 4, 5) and y.dtype == torch.float32
     assert torch.allclose(y[1, 2, 3, 4], x[1, 3, 4, 2].float() / 255)
+
+
+def test_buffers_return_to_the_pool_only_when_the_last_view_is_gone(store_path):
+    w = ptpdata.Windows(store_path, **SPEC)
+    b = w.get([0, 1, 2])
+    ptr = b["action"].__array_interface__["data"][0]
+    t = torch.from_numpy(b["action"])
+    want = t.clone()
+    del b  # the tensor still views the buffer: it must not be reused
+    other = w.get([3, 4, 5])
+    assert other["action"].__array_interface__["data"][0] != ptr
+    assert torch.equal(t, want)
+    del t
+    again = w.get([0, 1, 2])  # now the buffer is free and comes back
+    assert again["action"].__array_interface__["data"][0] == ptr
+    assert torch.equal(torch.from_numpy(again["action"]), want)
