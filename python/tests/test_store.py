@@ -86,3 +86,14 @@ def test_bad_input_raises_with_the_file_and_what_was_expected(store_path, tmp_pa
         f.write(bytes([b[0] ^ 0xFF]))
     with pytest.raises(ptpdata.PtpdataError, match="part-00000"):
         ptpdata.Store(bad).frames()
+
+
+def test_the_extension_links_no_libtorch_and_no_libpython():
+    import shutil
+    import subprocess
+
+    if shutil.which("readelf") is None:
+        pytest.skip("readelf (binutils) is not installed")
+    out = subprocess.run(["readelf", "-d", ptpdata._native.__file__], capture_output=True, text=True, check=True).stdout
+    needed = [l.split("[")[1].rstrip("]") for l in out.splitlines() if "(NEEDED)" in l]
+    assert needed and not [n for n in needed if "torch" in n or "c10" in n or "python" in n], needed

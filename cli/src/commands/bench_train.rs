@@ -1,7 +1,9 @@
 //! `ptpdata bench train`: one training step of the PTP decoder at history 16 on cached
 //! embeddings, against the same decoder trained end to end with the image encoder in the loop,
 //! on the same windows — step time and peak memory, each in its own child process (so that peak
-//! RSS is that configuration's alone), in one run.
+//! RSS is that configuration's alone), in one run; and, as the side-by-side reference, PyTorch
+//! eager on the same decoder and batch (`bench/train_reference.py`, embedded, run with the project
+//! venv's Python and the ptpdata package's `TransformerForDiffusion`).
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -44,6 +46,10 @@ pub struct TrainBench {
     /// Print the results as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Python with torch and the ptpdata package for the PyTorch eager reference (default:
+    /// .venv/bin/python, made by scripts/setup.sh); skipped, with a note, when it cannot run.
+    #[arg(long, env = "PTPDATA_PYTHON", default_value = ".venv/bin/python")]
+    pub python: PathBuf,
     /// Internal: run one configuration (`cached` or `end-to-end`) and print its step times.
     #[arg(long, hide = true)]
     pub worker: Option<String>,
@@ -78,6 +84,28 @@ struct Results {
     end_to_end: Side,
     speedup: f64,
     memory_ratio: f64,
+    /// PyTorch eager, same decoder and batch (none when the venv's Python could not run it).
+    pytorch_eager: Option<Side>,
+    /// PyTorch's step time over ptpdata's cached step (above 1: ptpdata is faster).
+    pytorch_over_ptpdata: Option<f64>,
+    /// Why there is no PyTorch figure.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pytorch_note: Option<String>,
+}
+
+/// The PyTorch eager reference (see the module docs).
+const TRAIN_REFERENCE: &str = include_str!("../../../bench/train_reference.py");
+
+fn median_side(w: &WorkerOut, peak_rss_bytes: u64) -> Side {
+    let mut t = w.step_seconds.clone();
+    t.sort_by(f64::total_cmp);
+    let med = t.get(t.len() / 2).copied().unwrap_or(f64::NAN);
+    Side {
+        median_step_seconds: med,
+        steps_per_s: 1.0 / med,
+        peak_rss_bytes,
+        loss: w.loss,
+    }
 }
 
 const SPEC: WindowSpec = WindowSpec::PTP_LONG;
@@ -239,18 +267,43 @@ impl TrainBench {
             let (run, out) = super::bench::timed(&mut cmd)?;
             let w: WorkerOut =
                 serde_json::from_str(&out).with_context(|| format!("worker output: {out}"))?;
-            let mut t = w.step_seconds.clone();
-            t.sort_by(f64::total_cmp);
-            let med = t[t.len() / 2];
-            Ok(Side {
-                median_step_seconds: med,
-                steps_per_s: 1.0 / med,
-                peak_rss_bytes: run.peak_rss_bytes,
-                loss: w.loss,
-            })
+            Ok(median_side(&w, run.peak_rss_bytes))
         };
         let cached = side("cached")?;
         let end_to_end = side("end-to-end")?;
+        let pytorch = || -> anyhow::Result<Side> {
+            anyhow::ensure!(
+                self.python.exists(),
+                "{} not found: run scripts/setup.sh or pass --python",
+                self.python.display()
+            );
+            eprintln!(
+                "pytorch eager: {} timed steps at batch {} …",
+                self.steps, self.batch
+            );
+            let script = self.dir.join("train_reference.py");
+            std::fs::write(&script, TRAIN_REFERENCE)
+                .with_context(|| format!("cannot write {}", script.display()))?;
+            let mut cmd = Command::new(&self.python);
+            cmd.arg(&script)
+                .arg(self.dir.join("store"))
+                .args([
+                    r.key.as_str(),
+                    &self.batch.to_string(),
+                    &self.steps.to_string(),
+                    &threads.to_string(),
+                ])
+                .env("OMP_NUM_THREADS", threads.to_string());
+            let (run, out) = super::bench::timed(&mut cmd)?;
+            let line = out.lines().last().unwrap_or("");
+            let w: WorkerOut = serde_json::from_str(line)
+                .with_context(|| format!("pytorch reference output: {out}"))?;
+            Ok(median_side(&w, run.peak_rss_bytes))
+        };
+        let (pytorch_eager, pytorch_note) = match pytorch() {
+            Ok(s) => (Some(s), None),
+            Err(e) => (None, Some(format!("{e:#}"))),
+        };
         let res = Results {
             n_obs: SPEC.n_obs,
             horizon: SPEC.horizon,
@@ -263,8 +316,13 @@ impl TrainBench {
             ),
             speedup: end_to_end.median_step_seconds / cached.median_step_seconds,
             memory_ratio: end_to_end.peak_rss_bytes as f64 / cached.peak_rss_bytes as f64,
+            pytorch_over_ptpdata: pytorch_eager
+                .as_ref()
+                .map(|p| p.median_step_seconds / cached.median_step_seconds),
             cached,
             end_to_end,
+            pytorch_eager,
+            pytorch_note,
         };
         if self.json {
             print_json(&res)?;
@@ -273,10 +331,14 @@ impl TrainBench {
                 "training step at n_obs {} / horizon {}, batch {}, {} threads; decoder {}; encoder {}",
                 res.n_obs, res.horizon, res.batch, res.threads, res.decoder, res.encoder
             );
-            for (name, s) in [
+            let mut rows = vec![
                 ("decoder on cached embeddings", &res.cached),
                 ("end to end (encoder in the loop)", &res.end_to_end),
-            ] {
+            ];
+            if let Some(p) = &res.pytorch_eager {
+                rows.push(("PyTorch eager, same decoder + batch", p));
+            }
+            for (name, s) in rows {
                 println!(
                     "  {name:<34} {:>9.3} s/step  ({:>7.2} steps/s)  peak RSS {:>10}",
                     s.median_step_seconds,
@@ -285,6 +347,13 @@ impl TrainBench {
                 );
             }
             println!("  speed-up per step {:.1}x (target >= 50x); peak memory {:.1}x lower (target >= 10x)", res.speedup, res.memory_ratio);
+            match (res.pytorch_over_ptpdata, &res.pytorch_note) {
+                (Some(r), _) => println!(
+                    "  PyTorch eager step / ptpdata's: {r:.2} (target >= 1: at least as fast)"
+                ),
+                (None, Some(n)) => println!("  PyTorch eager reference not run: {n}"),
+                _ => {}
+            }
         }
         Ok(0)
     }
