@@ -8,8 +8,8 @@ to horizon tokens), through a shuffling `DataLoader` as LeRobot's train script b
 one JSON line: windows/s after the first batch (worker start-up not counted).
 """
 import json
+import os
 import sys
-import time
 
 
 def main(root, obs_key, action_key, fps, n_obs, horizon, batch, workers, seconds):
@@ -24,21 +24,14 @@ def main(root, obs_key, action_key, fps, n_obs, horizon, batch, workers, seconds
     ds = LeRobotDataset(repo_id="ptpdata/bench", root=root, delta_timestamps=delta)
     loader = torch.utils.data.DataLoader(ds, batch_size=batch, shuffle=True, num_workers=workers,
                                          drop_last=True, persistent_workers=workers > 0)
-    it = iter(loader)
-    first = next(it)
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from python_loader import time_loader  # the same timing loop as ptpdata's side
+
+    rate, first = time_loader(loader, seconds, key=action_key)
     shapes = {k: list(first[k].shape) for k in (obs_key, action_key)}
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        try:
-            b = next(it)
-        except StopIteration:
-            it = iter(loader)
-            continue
-        n += b[action_key].shape[0]
-    dt = time.perf_counter() - t0
     import lerobot
 
-    print(json.dumps({"windows_per_second": n / dt, "windows": n, "seconds": dt, "shapes": shapes,
+    print(json.dumps({"windows_per_second": rate, "shapes": shapes,
                       "lerobot_version": getattr(lerobot, "__version__", "?"), "workers": workers}))
 
 

@@ -35,9 +35,11 @@ def ptpdata_bin():
     sys.exit("no target/release/ptpdata: run `cargo build --release` (or set PTPDATA_BIN)")
 
 
-def time_loader(loader, seconds):
+def time_loader(loader, seconds, key="action"):
+    """Windows/s of ``loader`` over ``seconds`` after its first batch (worker start-up is not
+    counted), epochs restarted as needed; also returns the first batch."""
     it = iter(loader)
-    first = next(it)  # worker start-up is not counted
+    first = next(it)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         try:
@@ -45,7 +47,7 @@ def time_loader(loader, seconds):
         except StopIteration:
             it = iter(loader)
             continue
-        n += b["action"].shape[0]
+        n += b[key].shape[0]
     return n / (time.perf_counter() - t0), first
 
 

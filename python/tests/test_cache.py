@@ -48,6 +48,16 @@ def test_build_cache_equals_encoding_by_hand_and_the_cli_uses_it(fresh_store):
     got = w.get(range(len(w)))["embedding"][:, 0, :]
     rows = [w.window_info(i)["obs_rows"][0] for i in range(len(w))]
     np.testing.assert_allclose(got, want.numpy()[rows], rtol=1e-5, atol=1e-6)
+    # the same windows over it as the CLI's sampler
+    want = cli("sample", fresh_store, "--cache", r["key"], "--n-obs", "3", "--horizon", "4", "--json", "--all",
+               "--contents", json_out=True)
+    w3 = s.windows(cache=r["key"], n_obs=3, horizon=4)
+    b3 = w3.get(range(len(w3)))
+    assert len(w3) == want["windows"]
+    for i, sh in enumerate(want["shown"]):
+        assert (int(b3["episode_index"][i]), int(b3["t"][i])) == (sh["episode_index"], sh["t"])
+        np.testing.assert_array_equal(b3["embedding"][i].reshape(-1), np.float32(sh["obs"][0]))
+        np.testing.assert_array_equal(b3["action"][i].reshape(-1), np.float32(sh["actions"]))
     # listed, verified and trained from by the CLI
     listed = {e["key"]: e for e in cli("cache", "list", fresh_store, "--json", json_out=True)}
     assert listed[r["key"]]["encoder_kind"] == "pytorch" and listed[r["key"]]["status"] == "complete"

@@ -132,3 +132,12 @@ def test_buffers_return_to_the_pool_only_when_the_last_view_is_gone(store_path):
     again = w.get([0, 1, 2])  # now the buffer is free and comes back
     assert again["action"].__array_interface__["data"][0] == ptr
     assert torch.equal(torch.from_numpy(again["action"]), want)
+
+
+def test_spawned_workers_reopen_the_store_and_cover_the_epoch(store_path):
+    # macOS and Windows start DataLoader workers by spawning: the dataset travels pickled
+    ds = pt.WindowBatches(store_path, batch_size=4, seed=1, **SPEC)
+    loader = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=2, multiprocessing_context="spawn")
+    got, idx = epoch(loader)
+    assert idx == list(range(len(ds)))
+    assert sorted(got) == sorted(all_anchors(store_path)) and len(got) == len(set(got))
