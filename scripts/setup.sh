@@ -24,7 +24,9 @@ PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap
   # The Python package's build and tests: maturin builds python/ into .venv; real PyTorch for its
   # pytest suite (the registry's torch 2.11.0 wheel needs its CUDA runtime packages to import:
   # ~5 GB installed, ~90 s here).
-  "maturin==1.16.0" "pytest==9.2.0" "torch==2.11.0")
+  "maturin==1.16.0" "pytest==9.2.0" "torch==2.11.0"
+  # The readers the README says open a store unchanged, tested (python/tests/test_readers.py).
+  "polars==2.2.0" "duckdb==2.0.1")
 
 missing=()
 for p in "${APT_PACKAGES[@]}"; do

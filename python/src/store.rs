@@ -1,7 +1,6 @@
 //! `Store`: a committed ptpdata store, its metadata as JSON and its tables as Arrow streams.
 
 use std::path::PathBuf;
-use std::sync::Mutex;
 
 use arrow_array::ffi_stream::FFI_ArrowArrayStream;
 use arrow_array::{RecordBatch, RecordBatchIterator, RecordBatchReader};
@@ -65,10 +64,15 @@ impl Store {
         let batch =
             ptpdata_schemas::episodes::episodes_batch(self.inner.episodes()).map_err(err)?;
         let schema = batch.schema();
-        Ok(ArrowStream::new(Box::new(RecordBatchIterator::new(
-            vec![Ok(batch)],
-            schema,
-        ))))
+        Ok(ArrowStream::new(
+            schema.clone(),
+            Box::new(move || {
+                Box::new(RecordBatchIterator::new(
+                    vec![Ok(batch.clone())],
+                    schema.clone(),
+                ))
+            }),
+        ))
     }
 
     /// Frames of `episodes` (default: all, in the given order) with `columns` (default: all;
@@ -138,15 +142,20 @@ impl Store {
             .detach(|| store.read_episode_columns(first_idx, roots.as_deref()))
             .map_err(err)?;
         let schema = first.schema();
-        let reader = EpisodeReader {
-            store,
-            roots,
-            episodes: eps,
-            next: 0,
-            first: Some(first),
+        let make_schema = schema.clone();
+        Ok(ArrowStream::new(
             schema,
-        };
-        Ok(ArrowStream::new(Box::new(reader)))
+            Box::new(move || {
+                Box::new(EpisodeReader {
+                    store: store.clone(),
+                    roots: roots.clone(),
+                    episodes: eps.clone(),
+                    next: 0,
+                    first: Some(first.clone()),
+                    schema: make_schema.clone(),
+                })
+            }),
+        ))
     }
 
     fn __repr__(&self) -> String {
@@ -194,21 +203,22 @@ impl RecordBatchReader for EpisodeReader {
     }
 }
 
-/// A one-shot Arrow stream, exported through the Arrow PyCapsule interface: `pyarrow.table(s)`,
-/// `polars.from_arrow(s)`, `duckdb` and `pyarrow.RecordBatchReader.from_stream(s)` read it
-/// without a copy.
+/// Makes a fresh reader of the same data.
+type MakeReader = Box<dyn Fn() -> Box<dyn RecordBatchReader + Send> + Send + Sync>;
+
+/// An Arrow stream, exported through the Arrow PyCapsule interface: `pyarrow.table(s)`,
+/// `polars.DataFrame(s)`, `duckdb.from_arrow(s)` and `pyarrow.RecordBatchReader.from_stream(s)`
+/// read it without a copy. Every export starts a new pass over the data (duckdb asks twice: once
+/// for the schema, once for the rows).
 #[pyclass(module = "ptpdata._native", frozen)]
 pub struct ArrowStream {
-    reader: Mutex<Option<Box<dyn RecordBatchReader + Send>>>,
+    make: MakeReader,
     schema: SchemaRef,
 }
 
 impl ArrowStream {
-    pub fn new(reader: Box<dyn RecordBatchReader + Send>) -> Self {
-        ArrowStream {
-            schema: reader.schema(),
-            reader: Mutex::new(Some(reader)),
-        }
+    pub fn new(schema: SchemaRef, make: MakeReader) -> Self {
+        ArrowStream { make, schema }
     }
 }
 
@@ -223,13 +233,7 @@ impl ArrowStream {
         requested_schema: Option<Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyCapsule>> {
         let _ = requested_schema;
-        let reader = self
-            .reader
-            .lock()
-            .map_err(|_| err("the stream's lock is poisoned"))?
-            .take()
-            .ok_or_else(|| err("this Arrow stream was consumed already; ask the store again"))?;
-        let stream = FFI_ArrowArrayStream::new(reader);
+        let stream = FFI_ArrowArrayStream::new((self.make)());
         PyCapsule::new_with_value(py, stream, c"arrow_array_stream")
     }
 

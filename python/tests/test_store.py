@@ -54,15 +54,13 @@ def test_frames_equal_pyarrow_reading_the_parts(store_path):
     assert t[action].to_pylist() == want[action].take(pa.array(rows)).to_pylist()
 
 
-def test_streams_feed_pyarrow_readers_lazily_and_once(store_path):
+def test_streams_feed_pyarrow_readers_lazily_and_again(store_path):
     s = ptpdata.Store(store_path)
     r = s.frame_stream(columns=["episode_index"])
     batches = list(r)
     assert len(batches) == 5  # one batch per episode
     raw = s._native.frames(["episode_index"], None)
-    pa.table(raw)
-    with pytest.raises(ptpdata.PtpdataError, match="consumed already"):
-        pa.table(raw)
+    assert pa.table(raw).equals(pa.table(raw))  # every export is a new pass
 
 
 def test_bad_input_raises_with_the_file_and_what_was_expected(store_path, tmp_path):
