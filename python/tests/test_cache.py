@@ -118,3 +118,64 @@ def test_module_hash_sees_class_architecture_and_weights():
     with torch.no_grad():
         b.conv.weight[0, 0, 0, 0] += 1
     assert pt.module_hash(b) != pt.module_hash(a)
+
+
+
+KILLABLE = r"""
+import json, os, sys, time, torch
+import ptpdata.torch as pt
+
+class Slow(torch.nn.Module):
+    # slows down (outside its hash) once the first part is encoded, so the test can kill it
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(1)
+        self.lin = torch.nn.Linear(3, 4)
+        self.calls = 0
+
+    def forward(self, x):
+        self.calls += 1
+        if os.environ.get("SLOW") and self.calls > 20:
+            time.sleep(0.5)
+        return self.lin(x.mean(dim=(2, 3)))
+
+r = pt.build_cache(sys.argv[1], Slow(), images=[sys.argv[2]], batch_size=2, progress=False)
+print(json.dumps(r))
+"""
+
+
+def test_a_killed_build_resumes_from_its_finished_shards(tmp_path):
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from conftest import REPO
+
+    h5 = tmp_path / "good.hdf5"
+    subprocess.run([sys.executable, str(REPO / "tests/e2e/py/make_robomimic.py"), str(h5), "good"], check=True)
+    store = tmp_path / "two-parts"
+    cli("ingest", h5, "--out", store, "-q")
+    cli("ingest", h5, "--out", store, "--append", "-q")  # a second part: two row groups, two shards
+    img = image_feature(store)
+    frames = ptpdata.Store(store).info()["num_frames"]
+    script = tmp_path / "build.py"
+    script.write_text(KILLABLE)
+    child = subprocess.Popen([sys.executable, str(script), str(store), img], env=dict(os.environ, SLOW="1"))
+    t0 = time.monotonic()
+    staged = []
+    while time.monotonic() - t0 < 120 and not staged:
+        staged = list((store / "cache").glob(".building-*/shards/*.parquet"))
+        time.sleep(0.05)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    assert staged, "no shard was staged before the kill"
+    listed = ptpdata.Store(store).caches()
+    assert [e["status"] for e in listed] == ["interrupted"]
+    p = subprocess.run([sys.executable, str(script), str(store), img], capture_output=True, text=True, check=True)
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    assert r["outcome"] == "built" and r["key"] == listed[0]["key"]
+    assert r["resumed_frames"] == frames // 2 and r["encoded_frames"] == frames - frames // 2
+    cli("cache", "verify", store, r["key"])
