@@ -5,6 +5,7 @@
 
 mod bad_input;
 mod cache;
+mod cli_docs;
 mod experiment;
 mod export;
 mod lerobot;

@@ -10,6 +10,7 @@ mod bench_train;
 mod bench_zarr;
 mod cache;
 mod collect;
+mod completions;
 mod demo;
 mod eval;
 mod experiment;
@@ -23,7 +24,7 @@ mod stats;
 mod train;
 mod validate;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, Parser, Subcommand};
 
 /// ptpdata: robot demonstrations in, a columnar episode store out — ready for long-context
 /// policy training.
@@ -115,6 +116,15 @@ enum Command {
     /// Example: ptpdata bench ingest
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell).
+    ///
+    /// Example: ptpdata completions bash > ~/.local/share/bash-completion/completions/ptpdata
+    Completions(completions::Args),
+    /// Write the manual pages (roff): `ptpdata.1` and one per subcommand, into a directory, or the
+    /// top-level page to standard output.
+    ///
+    /// Example: ptpdata man --out man/ && man -l man/ptpdata.1
+    Man(completions::ManArgs),
 }
 
 impl Cli {
@@ -145,6 +155,8 @@ impl Cli {
             Command::Predict(a) => a.run(),
             Command::Mcap(m) => m.run(),
             Command::Bench(b) => b.run(),
+            Command::Completions(a) => a.run(Self::command()),
+            Command::Man(a) => a.run(Self::command()),
         }
     }
 }
