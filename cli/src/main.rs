@@ -28,6 +28,7 @@ fn main() {
         std::env::set_var("LP_NUM_THREADS", "0");
     }
     let cli = commands::Cli::parse();
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
     if cli.ingests() {
         // Ingest allocates and frees episode-sized buffers (megabytes) in a loop. glibc would map
         // and unmap each one, paying a page fault per 4 KiB every time; keeping freed memory (up

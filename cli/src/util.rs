@@ -95,8 +95,23 @@ impl ptpdata_ingest::Progress for EpisodeBar {
     }
 }
 
-/// This process's peak resident set size so far (`VmHWM` of /proc/self/status), MiB.
+/// `ru_maxrss` in bytes: Linux reports KiB, macOS bytes.
+pub(crate) fn maxrss_bytes(ru_maxrss: libc::c_long) -> u64 {
+    let v = ru_maxrss.max(0) as u64;
+    if cfg!(target_os = "macos") {
+        v
+    } else {
+        v * 1024
+    }
+}
+
+/// This process's peak resident set size so far, MiB: `VmHWM` of /proc/self/status where there
+/// is one (Linux), `getrusage`'s `ru_maxrss` elsewhere (macOS).
 pub fn peak_rss_mib() -> Option<f64> {
+    proc_peak_rss_mib().or_else(rusage_peak_rss_mib)
+}
+
+fn proc_peak_rss_mib() -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     let kb: f64 = s
         .lines()
@@ -107,4 +122,30 @@ pub fn peak_rss_mib() -> Option<f64> {
         .parse()
         .ok()?;
     Some(kb / 1024.0)
+}
+
+fn rusage_peak_rss_mib() -> Option<f64> {
+    // SAFETY: rusage is plain old data that getrusage fills.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
+        return None;
+    }
+    Some(maxrss_bytes(usage.ru_maxrss) as f64 / (1024.0 * 1024.0))
+}
+
+#[cfg(test)]
+mod tests {
+    /// Both ways of reading the peak RSS agree (the second is what macOS takes).
+    #[test]
+    fn peak_rss_from_proc_and_from_getrusage_agree() {
+        let big: Vec<u8> = vec![1; 64 << 20];
+        std::hint::black_box(&big);
+        let (a, b) = (
+            super::proc_peak_rss_mib().unwrap(),
+            super::rusage_peak_rss_mib().unwrap(),
+        );
+        // Both see the 64 MiB; they count the rest of the process (the test harness's threads,
+        // what the kernel charged before exec) a little differently.
+        assert!(a >= 64.0 && b >= 64.0 && (a - b).abs() < 0.25 * a, "{a} vs {b}");
+    }
 }

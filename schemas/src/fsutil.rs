@@ -11,10 +11,8 @@
 //! did not read: [`rename_noreplace`] for a new target, and for a replacement the caller checks
 //! the target against what it saw at the start (compare-and-swap) before [`swap_into_place`].
 
-use std::ffi::CString;
 use std::fs::{self, File};
 use std::io::{self, Write};
-use std::os::unix::ffi::OsStrExt;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -159,7 +157,8 @@ impl Drop for TempDir {
 
 fn process_alive(pid: i32) -> bool {
     // SAFETY: kill with signal 0 only checks for existence and permission.
-    unsafe { libc::kill(pid, 0) == 0 || *libc::__errno_location() == libc::EPERM }
+    let rc = unsafe { libc::kill(pid, 0) };
+    rc == 0 || io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
 }
 
 /// Recreates the tree `src` at `dst` with hard links to its files (copies where linking fails,
@@ -189,69 +188,134 @@ pub fn parent_of(p: &Path) -> PathBuf {
 /// Moves the finished directory `src` to `dst`.
 ///
 /// If `dst` does not exist this is one `rename`. If it does, the two are exchanged atomically
-/// with `renameat2(RENAME_EXCHANGE)` and the old tree (now at `src`) is removed, so a reader sees
-/// either the old store or the new one, never a mix. File systems without `RENAME_EXCHANGE` fall
-/// back to rename-aside-then-rename, which has a short window where `dst` is missing.
+/// (`renameat2(RENAME_EXCHANGE)` on Linux, `renamex_np(RENAME_SWAP)` on macOS) and the old tree
+/// (now at `src`) is removed, so a reader sees either the old store or the new one, never a mix.
+/// File systems (and platforms) without an atomic exchange fall back to rename-aside-then-rename,
+/// which has a short window where `dst` is missing.
 pub fn swap_into_place(src: &Path, dst: &Path) -> io::Result<()> {
     if !dst.exists() {
         fs::rename(src, dst)?;
     } else {
-        if let Err(err) = renameat2(src, dst, libc::RENAME_EXCHANGE) {
-            if !unsupported(&err) {
-                return Err(err);
-            }
-            let aside = src.with_extension("old");
-            fs::rename(dst, &aside)?;
-            fs::rename(src, dst)?;
-            fs::remove_dir_all(&aside)?;
-        } else {
-            fs::remove_dir_all(src)?;
+        match rename_flags::exchange(src, dst) {
+            Ok(()) => fs::remove_dir_all(src)?,
+            Err(err) if rename_flags::unsupported(&err) => swap_by_renames(src, dst)?,
+            Err(err) => return Err(err),
         }
     }
     fsync_dir(&parent_of(dst))
 }
 
-/// `renameat2(src, dst, flags)` on paths relative to the working directory.
-fn renameat2(src: &Path, dst: &Path, flags: libc::c_uint) -> io::Result<()> {
-    let a = CString::new(src.as_os_str().as_bytes())?;
-    let b = CString::new(dst.as_os_str().as_bytes())?;
-    // SAFETY: both are valid NUL-terminated paths; the syscall only reads them.
-    let rc = unsafe {
-        libc::renameat2(
-            libc::AT_FDCWD,
-            a.as_ptr(),
-            libc::AT_FDCWD,
-            b.as_ptr(),
-            flags,
-        )
-    };
-    if rc == 0 {
-        Ok(())
-    } else {
-        Err(io::Error::last_os_error())
-    }
+/// The portable replacement: `dst` aside, `src` into its place, the old tree removed.
+fn swap_by_renames(src: &Path, dst: &Path) -> io::Result<()> {
+    let aside = src.with_extension("old");
+    fs::rename(dst, &aside)?;
+    fs::rename(src, dst)?;
+    fs::remove_dir_all(&aside)
 }
 
-/// Whether a `renameat2` error means the file system lacks the flag.
-fn unsupported(err: &io::Error) -> bool {
-    matches!(err.raw_os_error(), Some(libc::EINVAL) | Some(libc::ENOSYS))
-}
-
-/// Moves `src` to `dst` only if nothing is at `dst` (`renameat2(RENAME_NOREPLACE)`): a directory
-/// made at the target while the writer ran is never replaced, even an empty one. Fails with
-/// `ErrorKind::AlreadyExists` when `dst` exists. File systems without `RENAME_NOREPLACE` fall back
-/// to a check followed by `rename`.
+/// Moves `src` to `dst` only if nothing is at `dst` (`renameat2(RENAME_NOREPLACE)` on Linux,
+/// `renamex_np(RENAME_EXCL)` on macOS): a directory made at the target while the writer ran is
+/// never replaced, even an empty one. Fails with `ErrorKind::AlreadyExists` when `dst` exists.
+/// File systems (and platforms) without such a flag fall back to a check followed by `rename`.
 pub fn rename_noreplace(src: &Path, dst: &Path) -> io::Result<()> {
-    if let Err(err) = renameat2(src, dst, libc::RENAME_NOREPLACE) {
-        if !unsupported(&err) {
-            return Err(err);
-        }
-        if fs::symlink_metadata(dst).is_ok() {
-            return Err(io::Error::from(io::ErrorKind::AlreadyExists));
-        }
-        fs::rename(src, dst)?;
+    match rename_flags::noreplace(src, dst) {
+        Ok(()) => {}
+        Err(err) if rename_flags::unsupported(&err) => rename_checked(src, dst)?,
+        Err(err) => return Err(err),
     }
     fsync_dir(&parent_of(dst))
+}
+
+/// The portable no-replace move: a check, then `rename` (a race window between the two).
+fn rename_checked(src: &Path, dst: &Path) -> io::Result<()> {
+    if fs::symlink_metadata(dst).is_ok() {
+        return Err(io::Error::from(io::ErrorKind::AlreadyExists));
+    }
+    fs::rename(src, dst)
+}
+
+/// Renames with an exchange or no-replace flag, where the platform has one. Everything outside
+/// this module is portable POSIX; these are the only calls that differ between Linux and macOS,
+/// and elsewhere both report "unsupported" so the callers take their portable fallbacks.
+mod rename_flags {
+    use std::io;
+    use std::path::Path;
+
+    /// Whether an error means the file system (or platform) lacks the flag.
+    pub(super) fn unsupported(err: &io::Error) -> bool {
+        err.kind() == io::ErrorKind::Unsupported
+            || matches!(
+                err.raw_os_error(),
+                Some(libc::EINVAL) | Some(libc::ENOSYS) | Some(libc::ENOTSUP)
+            )
+    }
+
+    #[cfg(any(target_os = "linux", target_os = "macos"))]
+    fn c_paths(src: &Path, dst: &Path) -> io::Result<(std::ffi::CString, std::ffi::CString)> {
+        use std::os::unix::ffi::OsStrExt;
+        Ok((
+            std::ffi::CString::new(src.as_os_str().as_bytes())?,
+            std::ffi::CString::new(dst.as_os_str().as_bytes())?,
+        ))
+    }
+
+    #[cfg(any(target_os = "linux", target_os = "macos"))]
+    fn check(rc: libc::c_int) -> io::Result<()> {
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(io::Error::last_os_error())
+        }
+    }
+
+    /// `renameat2(src, dst, flags)` on paths relative to the working directory.
+    #[cfg(target_os = "linux")]
+    fn rename(src: &Path, dst: &Path, flags: libc::c_uint) -> io::Result<()> {
+        let (a, b) = c_paths(src, dst)?;
+        // SAFETY: both are valid NUL-terminated paths; the syscall only reads them.
+        check(unsafe {
+            libc::renameat2(
+                libc::AT_FDCWD,
+                a.as_ptr(),
+                libc::AT_FDCWD,
+                b.as_ptr(),
+                flags,
+            )
+        })
+    }
+
+    /// `renamex_np(src, dst, flags)`.
+    #[cfg(target_os = "macos")]
+    fn rename(src: &Path, dst: &Path, flags: libc::c_uint) -> io::Result<()> {
+        let (a, b) = c_paths(src, dst)?;
+        // SAFETY: both are valid NUL-terminated paths; the call only reads them.
+        check(unsafe { libc::renamex_np(a.as_ptr(), b.as_ptr(), flags) })
+    }
+
+    #[cfg(target_os = "linux")]
+    const EXCHANGE: libc::c_uint = libc::RENAME_EXCHANGE;
+    #[cfg(target_os = "linux")]
+    const NOREPLACE: libc::c_uint = libc::RENAME_NOREPLACE;
+    #[cfg(target_os = "macos")]
+    const EXCHANGE: libc::c_uint = libc::RENAME_SWAP;
+    #[cfg(target_os = "macos")]
+    const NOREPLACE: libc::c_uint = libc::RENAME_EXCL;
+
+    /// Exchanges `src` and `dst` atomically.
+    pub(super) fn exchange(src: &Path, dst: &Path) -> io::Result<()> {
+        #[cfg(any(target_os = "linux", target_os = "macos"))]
+        return rename(src, dst, EXCHANGE);
+        #[cfg(not(any(target_os = "linux", target_os = "macos")))]
+        return Err(io::Error::from(io::ErrorKind::Unsupported));
+    }
+
+    /// Moves `src` to `dst`, failing with `AlreadyExists` if `dst` exists.
+    pub(super) fn noreplace(src: &Path, dst: &Path) -> io::Result<()> {
+        #[cfg(any(target_os = "linux", target_os = "macos"))]
+        return rename(src, dst, NOREPLACE);
+        #[cfg(not(any(target_os = "linux", target_os = "macos")))]
+        return Err(io::Error::from(io::ErrorKind::Unsupported));
+    }
 }
 
 /// The directory a write to `target` really replaces: a symlink's target (so that appending
@@ -357,5 +421,70 @@ impl PathLock {
             }
             std::thread::sleep(Duration::from_millis(50));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tree(dir: &Path, file: &str, text: &str) {
+        fs::create_dir_all(dir).unwrap();
+        fs::write(dir.join(file), text).unwrap();
+    }
+
+    /// The flagged moves and the portable fallbacks the other platforms take give the same
+    /// result: both are run here, on Linux, where only the first is otherwise reached.
+    #[test]
+    fn swap_and_noreplace_with_and_without_the_platform_flags() {
+        let tmp = tempfile::tempdir().unwrap();
+        type Swap = fn(&Path, &Path) -> io::Result<()>;
+        let swaps: [(&str, Swap); 2] = [
+            ("flag", |s, d| swap_into_place(s, d)),
+            ("fallback", |s, d| swap_by_renames(s, d)),
+        ];
+        for (name, swap) in swaps {
+            let (new, old) = (
+                tmp.path().join(format!("{name}.new")),
+                tmp.path().join(name),
+            );
+            tree(&old, "a", "old");
+            tree(&new, "b", "new");
+            swap(&new, &old).unwrap();
+            assert!(!new.exists(), "{name}: the replaced tree is removed");
+            assert!(!old.join("a").exists() && old.join("b").exists(), "{name}");
+            assert!(
+                !new.with_extension("old").exists(),
+                "{name}: nothing left aside"
+            );
+        }
+        type Move = fn(&Path, &Path) -> io::Result<()>;
+        let moves: [(&str, Move); 2] = [
+            ("nr-flag", |s, d| rename_noreplace(s, d)),
+            ("nr-fallback", |s, d| rename_checked(s, d)),
+        ];
+        for (name, mv) in moves {
+            let (src, dst) = (
+                tmp.path().join(format!("{name}.src")),
+                tmp.path().join(name),
+            );
+            tree(&src, "x", "1");
+            fs::create_dir(&dst).unwrap();
+            let err = mv(&src, &dst).unwrap_err();
+            assert_eq!(err.kind(), io::ErrorKind::AlreadyExists, "{name}: {err}");
+            assert!(src.join("x").exists(), "{name}: the source is kept");
+            fs::remove_dir(&dst).unwrap();
+            mv(&src, &dst).unwrap();
+            assert!(dst.join("x").exists() && !src.exists(), "{name}");
+        }
+    }
+
+    #[test]
+    fn process_alive_tells_a_live_pid_from_a_gone_one() {
+        assert!(process_alive(std::process::id() as i32));
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let pid = child.id() as i32;
+        child.wait().unwrap();
+        assert!(!process_alive(pid));
     }
 }

@@ -130,14 +130,21 @@ pub(crate) fn timed(cmd: &mut Command) -> anyhow::Result<(Run, String)> {
     Ok((
         Run {
             seconds,
-            peak_rss_bytes: usage.ru_maxrss as u64 * 1024,
+            peak_rss_bytes: crate::util::maxrss_bytes(usage.ru_maxrss),
         },
         out,
     ))
 }
 
 /// Restricts the child to the first CPU this process may use, so that "one core" means one
+/// core (ptpdata overlaps reading and encoding on two threads even with `--threads 1`). Linux
+/// only: macOS has no CPU affinity, and there the child runs unpinned.
+#[cfg(not(target_os = "linux"))]
+pub(crate) fn pin_to_one_cpu(_cmd: &mut Command) {}
+
+/// Restricts the child to the first CPU this process may use, so that "one core" means one
 /// core (ptpdata overlaps reading and encoding on two threads even with `--threads 1`).
+#[cfg(target_os = "linux")]
 pub(crate) fn pin_to_one_cpu(cmd: &mut Command) {
     use std::os::unix::process::CommandExt;
     // SAFETY: the closure only calls async-signal-safe sched_{get,set}affinity between fork and exec.

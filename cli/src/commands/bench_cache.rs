@@ -78,7 +78,14 @@ const LOWDIM: [&str; 3] = [
 ];
 
 /// Asks the kernel to drop the entry's files from the page cache, so that opening measures the
+/// disk read a fresh process pays (best effort: `posix_fadvise(DONTNEED)`; platforms without it,
+/// macOS among them, measure a warm page cache instead).
+#[cfg(not(target_os = "linux"))]
+fn drop_page_cache(_entry: &CacheEntry) {}
+
+/// Asks the kernel to drop the entry's files from the page cache, so that opening measures the
 /// disk read a fresh process pays (best effort: `posix_fadvise(DONTNEED)`).
+#[cfg(target_os = "linux")]
 fn drop_page_cache(entry: &CacheEntry) {
     use std::os::fd::AsRawFd;
     let files = entry

@@ -130,6 +130,7 @@ enum Command {
 impl Cli {
     /// Whether the command ingests (and benefits from a heap that keeps freed episode buffers;
     /// training commands do not: libtorch's large tensors would then stay resident).
+    #[cfg_attr(not(all(target_os = "linux", target_env = "gnu")), allow(dead_code))]
     pub fn ingests(&self) -> bool {
         matches!(
             self.command,
