@@ -398,27 +398,39 @@ impl VerifyReport {
 /// Recomputes every hash of `entry` and checks that its shards cover the store's episodes and
 /// frames, in order, with rows that match the episode table.
 pub fn verify(store: &Store, entry: &CacheEntry) -> VerifyReport {
+    verify_with_progress(store, entry, &ptpdata_schemas::NoProgress)
+}
+
+/// [`verify`], reporting the bytes hashed (every shard and the raw file, once).
+pub fn verify_with_progress(
+    store: &Store,
+    entry: &CacheEntry,
+    progress: &dyn ptpdata_schemas::ByteProgress,
+) -> VerifyReport {
     let m = &entry.manifest;
+    progress.start(m.shards.iter().map(|s| s.bytes).sum::<u64>() + m.raw.bytes);
     let mut r = VerifyReport {
         key: m.key.clone(),
         frames: m.frames,
         current: entry.check_current(store).is_ok(),
         ..Default::default()
     };
-    let check = |path: &str, bytes: u64, blake3: &str, r: &mut VerifyReport| match hash_file(
-        &entry.dir.join(path),
-    ) {
-        Ok((h, n)) => {
-            r.files_checked += 1;
-            if n != bytes {
-                r.problems
-                    .push(format!("{path}: size is {n} bytes, manifest says {bytes}"));
-            } else if h != blake3 {
-                r.problems
-                    .push(format!("{path}: blake3 is {h}, manifest says {blake3}"));
+    let check = |path: &str, bytes: u64, blake3: &str, r: &mut VerifyReport| {
+        let hashed = hash_file(&entry.dir.join(path));
+        progress.advance(bytes);
+        match hashed {
+            Ok((h, n)) => {
+                r.files_checked += 1;
+                if n != bytes {
+                    r.problems
+                        .push(format!("{path}: size is {n} bytes, manifest says {bytes}"));
+                } else if h != blake3 {
+                    r.problems
+                        .push(format!("{path}: blake3 is {h}, manifest says {blake3}"));
+                }
             }
+            Err(e) => r.problems.push(format!("{path}: cannot read: {e}")),
         }
-        Err(e) => r.problems.push(format!("{path}: cannot read: {e}")),
     };
     for s in &m.shards {
         check(&s.path, s.bytes, &s.blake3, &mut r);

@@ -54,7 +54,8 @@ pub use builder::{build, for_each_batch, BuildOptions, BuildOutcome, BuildReport
 pub use encoder::{open_encoder, EncoderLoader, TorchScriptEncoder, TorchScriptLoader};
 pub use encoder::{Encoder, EncoderInfo, IdentityEncoder, PreparedBatch};
 pub use entry::{
-    gc, list, verify, CacheEntry, CacheManifest, EntryListing, GcReport, VerifyReport,
+    gc, list, verify, verify_with_progress, CacheEntry, CacheManifest, EntryListing, GcReport,
+    VerifyReport,
 };
 pub use frames::{cached_sampler, cached_streaming_sampler, Access, CacheEpisodes, CachedFrames};
 #[cfg(feature = "torch")]

@@ -94,6 +94,12 @@ impl EmbeddingDtype {
     }
 }
 
+impl EmbeddingDtype {
+    /// The names [`FromStr`](std::str::FromStr) accepts, for help texts and shell
+    /// completions.
+    pub const NAMES: &'static [&'static str] = &["f32", "f16"];
+}
+
 impl std::str::FromStr for EmbeddingDtype {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {

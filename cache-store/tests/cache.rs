@@ -172,6 +172,22 @@ fn build_hit_values_and_sampler_backends() {
 
     let entry = CacheEntry::open(&store, &r.key[..8]).unwrap();
     assert!(entry.manifest.shards.len() >= 3, "row groups → shards");
+    {
+        // The bytes a verify bar advances by add up to the total it announced.
+        struct Counted(std::sync::Mutex<(u64, u64)>);
+        impl ByteProgress for Counted {
+            fn start(&self, total: u64) {
+                self.0.lock().unwrap().0 = total;
+            }
+            fn advance(&self, n: u64) {
+                self.0.lock().unwrap().1 += n;
+            }
+        }
+        let c = Counted(Default::default());
+        assert!(ptpdata_cache_store::verify_with_progress(&store, &entry, &c).ok());
+        let (total, done) = *c.0.lock().unwrap();
+        assert!(total > 0 && done == total, "{done} of {total}");
+    }
     assert!(
         verify(&store, &entry).ok(),
         "{:?}",

@@ -4,6 +4,7 @@
 //! 0 success, 1 a check that ran and found problems (`validate`), 2 an error (bad input, I/O).
 //! Data goes to stdout (tables, or JSON with `--json`); progress and messages go to stderr.
 
+mod choices;
 mod commands;
 mod plot;
 mod util;
@@ -11,6 +12,13 @@ mod util;
 use clap::Parser;
 
 fn main() {
+    // Output piped into `head` or a pager that quits early: end quietly, as `cat` and `ls` do,
+    // instead of panicking in `println!` (Rust ignores SIGPIPE, so a write to a closed pipe is an
+    // error, which `println!` turns into a panic).
+    // SAFETY: restoring a signal's default disposition before any thread exists.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     // MKL inside libtorch chooses GEMM kernels by buffer alignment unless asked for conditional
     // numerical reproducibility; exact training resume needs bit-identical results, which STRICT
     // gives at a small cost. It must be set before libtorch first runs.
@@ -28,6 +36,7 @@ fn main() {
         std::env::set_var("LP_NUM_THREADS", "0");
     }
     let cli = commands::Cli::parse();
+    init_logging(cli.verbosity());
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     if cli.ingests() {
         // Ingest allocates and frees episode-sized buffers (megabytes) in a loop. glibc would map
@@ -57,4 +66,35 @@ fn main() {
         }
     };
     std::process::exit(code);
+}
+
+/// Logs through `tracing` to standard error: `RUST_LOG` when set, else the ptpdata crates at the
+/// level `-v` asks for (warnings only without it), everything else at warnings.
+fn init_logging(verbose: u8) {
+    use std::io::IsTerminal;
+    use tracing_subscriber::EnvFilter;
+    let filter = match std::env::var("RUST_LOG") {
+        Ok(spec) if !spec.trim().is_empty() => EnvFilter::new(spec),
+        _ => {
+            let level = ["warn", "info", "debug", "trace"][verbose.min(3) as usize];
+            let crates = [
+                "ptpdata",
+                "ptpdata_schemas",
+                "ptpdata_ingest",
+                "ptpdata_sampler",
+                "ptpdata_cache_store",
+                "ptpdata_trainer",
+                "ptpdata_sim",
+            ];
+            let spec: Vec<String> = std::iter::once("warn".to_string())
+                .chain(crates.iter().map(|c| format!("{c}={level}")))
+                .collect();
+            EnvFilter::new(spec.join(","))
+        }
+    };
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .try_init();
 }

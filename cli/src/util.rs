@@ -1,5 +1,6 @@
 //! Small helpers shared by the subcommands: progress bars, byte formatting, JSON output.
 
+use std::io::IsTerminal;
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -38,6 +39,48 @@ pub fn print_json<T: Serialize>(v: &T) -> anyhow::Result<()> {
     serde_json::to_writer_pretty(&mut out, v)?;
     writeln!(out)?;
     Ok(())
+}
+
+/// A progress bar on stderr counting bytes (validate, cache verify, mcap info), with the rate.
+/// Drawn only when stderr is a terminal, so scripts and logs see no `\r` lines.
+pub struct ByteBar {
+    bar: ProgressBar,
+}
+
+impl ByteBar {
+    /// A bar with `what` in front (hidden when `quiet` or stderr is not a terminal).
+    pub fn new(quiet: bool, what: &str) -> Self {
+        let bar = if quiet || !std::io::stderr().is_terminal() {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(0)
+        };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{prefix} [{bar:30}] {bytes}/{total_bytes} {binary_bytes_per_sec} ETA {eta}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        bar.set_prefix(what.to_string());
+        ByteBar { bar }
+    }
+}
+
+impl ptpdata_schemas::ByteProgress for ByteBar {
+    fn start(&self, total: u64) {
+        self.bar.set_length(total);
+        self.bar.enable_steady_tick(Duration::from_millis(200));
+    }
+    fn advance(&self, n: u64) {
+        self.bar.inc(n);
+    }
+}
+
+impl Drop for ByteBar {
+    fn drop(&mut self) {
+        self.bar.finish_and_clear();
+    }
 }
 
 /// A progress bar on stderr counting episodes, with frames/s in the message.
@@ -146,6 +189,9 @@ mod tests {
         );
         // Both see the 64 MiB; they count the rest of the process (the test harness's threads,
         // what the kernel charged before exec) a little differently.
-        assert!(a >= 64.0 && b >= 64.0 && (a - b).abs() < 0.25 * a, "{a} vs {b}");
+        assert!(
+            a >= 64.0 && b >= 64.0 && (a - b).abs() < 0.25 * a,
+            "{a} vs {b}"
+        );
     }
 }

@@ -73,6 +73,7 @@ fn put(root: &Path, rel: &str, bytes: &[u8]) {
 pub fn mcap(data: &[u8]) {
     let file = Path::new("fuzz.mcap");
     let _ = crate::mcap_read::record_stream(file, data);
+    let _ = crate::mcap_read::info_from_summary(file, data);
     for r in crate::mcap_read::FlatRecords::new(file, data) {
         if r.is_err() {
             break;

@@ -41,6 +41,7 @@ pub mod video;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
+use std::time::{Duration, Instant};
 
 use ptpdata_schemas::{
     DatasetMeta, EpisodeInfo, Manifest, PartOutput, StatsBuilder, StoreWriter, WriteMode,
@@ -296,10 +297,12 @@ fn write_part(
     std::thread::scope(|s| {
         let reader = s.spawn(move || {
             let mut stats = StatsBuilder::new(&plan.features);
+            let mut blocked = Duration::ZERO;
             for &i in episodes {
                 if abort.load(Ordering::SeqCst) {
                     break;
                 }
+                let t0 = Instant::now();
                 // A decoder that panics on damaged data (a third-party one) is an error of
                 // this input, not a crash (see ptpdata_schemas::pq::guard).
                 let read = ptpdata_schemas::pq::guard(|| match pool {
@@ -314,10 +317,21 @@ fn write_part(
                 });
                 match read {
                     Ok(data) => {
+                        let t1 = Instant::now();
                         stats.add_episode(first_episode + i as u64, &data);
+                        let t2 = Instant::now();
+                        tracing::debug!(
+                            part,
+                            episode = i,
+                            frames = plan.episodes[i].len,
+                            read_ms = ms(t1 - t0),
+                            stats_ms = ms(t2 - t1),
+                            "episode read"
+                        );
                         if tx.send(Ok((i, data))).is_err() {
                             break;
                         }
+                        blocked += t2.elapsed();
                     }
                     Err(e) => {
                         let _ = tx.send(Err(e));
@@ -325,10 +339,13 @@ fn write_part(
                     }
                 }
             }
-            stats
+            (stats, blocked)
         });
         let mut written = 0usize;
+        let (mut waited, mut writing) = (Duration::ZERO, Duration::ZERO);
+        let mut t_wait = Instant::now();
         for msg in rx.iter() {
+            waited += t_wait.elapsed();
             let (i, data) = msg?;
             let ep = &plan.episodes[i];
             let info = EpisodeInfo {
@@ -337,11 +354,33 @@ fn write_part(
                 splits: ep.splits.clone(),
                 metadata: ep.metadata.to_string(),
             };
+            let t0 = Instant::now();
             pw.write_episode(info, data)?;
+            let dt = t0.elapsed();
+            writing += dt;
+            tracing::debug!(
+                part,
+                episode = i,
+                frames = ep.len,
+                encode_ms = ms(dt),
+                "episode written"
+            );
             progress.episode_done(ep.len as u64);
             written += 1;
+            t_wait = Instant::now();
         }
-        let stats = reader.join().expect("reader thread does not panic");
+        let (stats, blocked) = reader.join().expect("reader thread does not panic");
+        // Which side of the pipeline held the other up: the encoder waiting on the reader means
+        // the source (disk, decompression, video decoding) is the limit; the reader blocked on a
+        // full channel means Parquet/zstd encoding is.
+        tracing::info!(
+            part,
+            episodes = written,
+            encode_ms = ms(writing),
+            encoder_waited_for_reader_ms = ms(waited),
+            reader_waited_for_encoder_ms = ms(blocked),
+            "part encoded"
+        );
         if written != episodes.len() {
             // aborted by another worker's error
             return Err(Error::Io {
@@ -360,6 +399,7 @@ pub fn ingest(
     opts: &IngestOptions,
     progress: &dyn Progress,
 ) -> Result<IngestReport> {
+    let t_open = Instant::now();
     let source = find_source(opts.format.as_deref(), src)?;
     let opened =
         ptpdata_schemas::pq::guard(|| source.open(src, &opts.settings)).unwrap_or_else(|why| {
@@ -369,6 +409,14 @@ pub fn ingest(
             })
         })?;
     let plan = opened.plan().clone();
+    tracing::info!(
+        source = source.name(),
+        file = %src.display(),
+        episodes = plan.episodes.len(),
+        features = plan.features.len(),
+        open_ms = ms(t_open.elapsed()),
+        "source opened"
+    );
     let writer = StoreWriter::create(out, plan.features.clone(), opts.mode, opts.writer.clone())?;
     let frames: u64 = plan.episodes.iter().map(|e| e.len as u64).sum();
     progress.start(plan.episodes.len() as u64, frames);
@@ -399,6 +447,13 @@ pub fn ingest(
     let threads = opts.threads.max(1);
     let workers = threads.min(parts.len()).max(1);
     let inner = threads / workers;
+    tracing::info!(
+        parts = parts.len(),
+        workers,
+        threads_per_episode = inner,
+        frames,
+        "ingest plan"
+    );
     let pool = if inner > 1 {
         Some(
             rayon::ThreadPoolBuilder::new()
@@ -490,7 +545,9 @@ pub fn ingest(
     if let Some(first) = outputs.first_mut() {
         first.stats = merged.into_inner().expect("not poisoned").2;
     }
+    let t_commit = Instant::now();
     let manifest = writer.commit(outputs, meta)?;
+    tracing::info!(commit_ms = ms(t_commit.elapsed()), "store committed");
     Ok(IngestReport {
         manifest,
         source: source.name(),
@@ -498,4 +555,9 @@ pub fn ingest(
         frames_added: frames,
         warnings: plan.warnings,
     })
+}
+
+/// Milliseconds, for log fields.
+fn ms(d: Duration) -> u64 {
+    d.as_millis() as u64
 }

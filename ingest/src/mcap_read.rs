@@ -2,12 +2,22 @@
 //! conformance suite defines it, and `ptpdata mcap info` — channels, schemas, counts and rates.
 //!
 //! This is the foundation the MCAP source builds on (message decoding and topic alignment come
-//! on top). Everything here works from a linear scan with chunks unpacked, so files without a
-//! summary section (streamed recordings, crashed writers) are read the same way; damage is an
-//! error naming the file, never a panic.
+//! on top). Messages are read by a linear scan with chunks unpacked, so files without a summary
+//! section (streamed recordings, crashed writers) are read the same way; damage is an error
+//! naming the file, never a panic.
+//!
+//! Recordings are often larger than RAM, so a file is never read into memory whole: it is
+//! memory-mapped ([`McapFile`]), the scan copies one record (at most one chunk) at a time out of
+//! the map, and the pages it has passed are handed back to the kernel every
+//! [`RELEASE_EVERY`] bytes (`madvise(DONTNEED)`), so resident memory stays at about one chunk
+//! plus that window however long the file is. `mcap info` reads the summary section (statistics,
+//! chunk and message indexes: a few pages at the end and beside each chunk) when the file has
+//! one, and scans only when it does not.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+
+use ptpdata_schemas::ByteProgress;
 
 use mcap::records::Record;
 use serde::Serialize;
@@ -21,6 +31,74 @@ pub struct McapError {
     pub file: PathBuf,
     /// What went wrong.
     pub why: String,
+}
+
+/// Bytes a scan passes before it hands the pages behind it back to the kernel.
+pub const RELEASE_EVERY: usize = 64 << 20;
+
+/// An MCAP file opened for reading: memory-mapped, so only the pages a reader touches are read,
+/// and those a scan has passed can be dropped again.
+///
+/// The map assumes the file is not truncated while it is read (a recording still being written
+/// should be copied or finished first): a page that vanished would fault (`SIGBUS`).
+pub struct McapFile {
+    path: PathBuf,
+    map: Option<memmap2::Mmap>,
+}
+
+impl McapFile {
+    /// Opens and maps `path`.
+    pub fn open(path: &Path) -> Result<Self, McapError> {
+        let err = |e: std::io::Error| McapError {
+            file: path.to_path_buf(),
+            why: e.to_string(),
+        };
+        let f = std::fs::File::open(path).map_err(err)?;
+        let len = f.metadata().map_err(err)?.len();
+        // A zero-length map is an error on some systems; an empty file is simply no bytes.
+        let map = if len == 0 {
+            None
+        } else {
+            // SAFETY: the map is read-only and private; see the type's note on truncation.
+            Some(unsafe { memmap2::Mmap::map(&f) }.map_err(err)?)
+        };
+        Ok(McapFile {
+            path: path.to_path_buf(),
+            map,
+        })
+    }
+
+    /// The file's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        self.map.as_deref().unwrap_or(&[])
+    }
+
+    /// The file's path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// A scan over the file that hands the pages it passed back to the kernel.
+    pub fn records(&self) -> FlatRecords<'_> {
+        let mut r = FlatRecords::new(&self.path, self.bytes());
+        r.release = Some(self);
+        r
+    }
+
+    /// Drops the resident pages of `from..to` (whole pages inside it); a later read faults them
+    /// in again from the file. Best effort.
+    fn release(&self, from: usize, to: usize) {
+        let Some(map) = &self.map else { return };
+        let page = 4096;
+        let (a, b) = (from.div_ceil(page) * page, to / page * page);
+        if b > a {
+            // SAFETY: the map is a private read-only file mapping: dropped pages are read back
+            // from the file on the next access, and nothing here holds a reference into them
+            // (the scan copied every record out of the map).
+            let _ =
+                unsafe { map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, a, b - a) };
+        }
+    }
 }
 
 /// The most a chunk may declare as its uncompressed size: 250× the file (zstd and lz4 on robot
@@ -48,6 +126,12 @@ pub struct FlatRecords<'a> {
     pub chunks: u64,
     /// Their compressions, in order of first appearance (empty string: none).
     pub compressions: Vec<String>,
+    /// The mapped file whose passed pages are released, if any.
+    release: Option<&'a McapFile>,
+    /// Bytes consumed, and released, so far.
+    consumed: usize,
+    released: usize,
+    progress: Option<&'a dyn ByteProgress>,
 }
 
 impl<'a> FlatRecords<'a> {
@@ -66,7 +150,18 @@ impl<'a> FlatRecords<'a> {
             done: false,
             chunks: 0,
             compressions: Vec::new(),
+            release: None,
+            consumed: 0,
+            released: 0,
+            progress: None,
         }
+    }
+
+    /// Reports the bytes scanned to `progress` (the file's length in all).
+    pub fn with_progress(mut self, progress: &'a dyn ByteProgress) -> Self {
+        progress.start(self.len as u64);
+        self.progress = Some(progress);
+        self
     }
 
     fn fail(&mut self, why: String) -> Option<Result<Record<'static>, McapError>> {
@@ -101,6 +196,16 @@ impl Iterator for FlatRecords<'_> {
                     self.reader.insert(len).copy_from_slice(&self.buf[..len]);
                     self.reader.notify_read(len);
                     self.buf = &self.buf[len..];
+                    self.consumed += len;
+                    if let Some(p) = self.progress {
+                        p.advance(len as u64);
+                    }
+                    if let Some(f) = self.release {
+                        if self.consumed - self.released >= RELEASE_EVERY {
+                            f.release(self.released, self.consumed);
+                            self.released = self.consumed;
+                        }
+                    }
                     continue;
                 }
                 Ok(LinearReadEvent::Record { data, opcode }) => {
@@ -529,17 +634,196 @@ pub struct McapInfo {
     pub attachments: u64,
     /// Metadata records.
     pub metadata: u64,
+    /// How the numbers were read: `summary` (the file's statistics and indexes) or `scan`
+    /// (every record, chunks unpacked: a file without a usable summary).
+    pub read_from: &'static str,
 }
 
-/// Scans a file (linear read, chunks unpacked) and summarises it.
+/// Summarises a file: from its summary section when it has a usable one, else by a scan.
 pub fn info(file: &Path) -> Result<McapInfo, McapError> {
-    let buf = std::fs::read(file).map_err(|e| McapError {
+    info_with_progress(file, &ptpdata_schemas::NoProgress)
+}
+
+/// [`info`], reporting a scan's progress (a summary is read at once).
+pub fn info_with_progress(file: &Path, progress: &dyn ByteProgress) -> Result<McapInfo, McapError> {
+    let m = McapFile::open(file)?;
+    if let Some(i) = info_from_summary(file, m.bytes())? {
+        return Ok(i);
+    }
+    let mut records = m.records().with_progress(progress);
+    info_scan(file, &mut records)
+}
+
+/// The Footer's place: the last record before the closing magic (opcode, length, 20 bytes).
+const FOOTER_LEN: usize = 1 + 8 + 20;
+const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+
+/// The record at `at` of `buf`, bounded and checked like every other record here.
+fn record_at(buf: &[u8], at: u64) -> Result<(Record<'static>, u64), String> {
+    let at = usize::try_from(at).map_err(|_| "an offset beyond the file".to_string())?;
+    let head = buf
+        .get(at..at.saturating_add(9))
+        .ok_or_else(|| format!("an index points at offset {at}, past the end of the file"))?;
+    let op = head[0];
+    let len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
+    let body = at + 9;
+    if len > (buf.len() - body) as u64 {
+        return Err(format!(
+            "a record at offset {at} declares {len} bytes, but only {} remain",
+            buf.len() - body
+        ));
+    }
+    let end = body + len as usize;
+    check_record(op, &buf[body..end])?;
+    let r = mcap::parse_record(op, &buf[body..end])
+        .map_err(|e| format!("not a readable MCAP file: {e}"))?;
+    Ok((r.into_owned(), end as u64))
+}
+
+/// [`info`] from the summary section alone: `None` when the file has none, or one that cannot
+/// give every number a scan would (no statistics, messages outside chunks, chunks without
+/// message indexes) — the caller scans then. A summary that is there but damaged is an error.
+pub fn info_from_summary(file: &Path, buf: &[u8]) -> Result<Option<McapInfo>, McapError> {
+    let bad = |why: String| McapError {
         file: file.to_path_buf(),
-        why: e.to_string(),
-    })?;
+        why: format!("summary section: {why}"),
+    };
+    if buf.len() < 2 * MAGIC.len() + FOOTER_LEN || !buf.starts_with(MAGIC) || !buf.ends_with(MAGIC)
+    {
+        return Ok(None);
+    }
+    let footer_at = buf.len() - MAGIC.len() - FOOTER_LEN;
+    let Ok((Record::Footer(footer), _)) = record_at(buf, footer_at as u64) else {
+        return Ok(None);
+    };
+    if footer.summary_start == 0 {
+        return Ok(None);
+    }
+    let (mut stats, mut chunk_indexes) = (None, Vec::new());
+    let (mut schemas, mut channels) = (BTreeMap::new(), BTreeMap::new());
+    let end = if footer.summary_offset_start != 0 {
+        footer.summary_offset_start
+    } else {
+        footer_at as u64
+    };
+    let mut at = footer.summary_start;
+    while at < end {
+        let (r, next) = record_at(buf, at).map_err(bad)?;
+        match r {
+            Record::Statistics(st) => stats = Some(st),
+            Record::ChunkIndex(c) => chunk_indexes.push(c),
+            Record::Schema { header, .. } => {
+                schemas.insert(header.id, (header.name, header.encoding));
+            }
+            Record::Channel(c) => {
+                channels.entry(c.id).or_insert(c);
+            }
+            _ => {}
+        }
+        at = next;
+    }
+    let Some(stats) = stats else { return Ok(None) };
+    if (stats.message_count > 0 && chunk_indexes.is_empty())
+        || stats.chunk_count as usize != chunk_indexes.len()
+        || stats.channel_count as usize > channels.len()
+        || stats.schema_count as usize > schemas.len()
+    {
+        // Messages outside chunks (no index: only a scan finds their times), or a summary that
+        // leaves out chunk indexes, channels or schemas the statistics count.
+        return Ok(None);
+    }
+    let (attachments, metadata) = (stats.attachment_count as u64, stats.metadata_count as u64);
+    let (header, _) = record_at(buf, MAGIC.len() as u64).map_err(bad)?;
+    let Record::Header(header) = header else {
+        return Err(bad("the file does not start with a Header record".into()));
+    };
     let mut out = McapInfo {
         file: file.to_path_buf(),
         bytes: buf.len() as u64,
+        profile: header.profile,
+        library: header.library,
+        messages: 0,
+        log_time: None,
+        chunks: chunk_indexes.len() as u64,
+        compressions: Vec::new(),
+        channels: Vec::new(),
+        attachments,
+        metadata,
+        read_from: "summary",
+    };
+    let mut per: BTreeMap<u16, ChannelInfo> = channels
+        .into_values()
+        .map(|c| {
+            let sch = schemas.get(&c.schema_id).cloned();
+            (
+                c.id,
+                ChannelInfo {
+                    id: c.id,
+                    topic: c.topic,
+                    message_encoding: c.message_encoding,
+                    schema: sch.as_ref().map(|s| s.0.clone()),
+                    schema_encoding: sch.map(|s| s.1),
+                    messages: 0,
+                    log_time: None,
+                    rate_hz: None,
+                },
+            )
+        })
+        .collect();
+    for c in &chunk_indexes {
+        if !out.compressions.contains(&c.compression) {
+            out.compressions.push(c.compression.clone());
+        }
+        for (&ch, &offset) in &c.message_index_offsets {
+            let (r, _) = record_at(buf, offset).map_err(bad)?;
+            let Record::MessageIndex(mi) = r else {
+                return Err(bad(format!(
+                    "the chunk index of the chunk at {} points at a record that is not a \
+                     message index for channel {ch}",
+                    c.chunk_start_offset
+                )));
+            };
+            let Some(info) = per.get_mut(&mi.channel_id) else {
+                return Err(bad(format!(
+                    "a message index names channel {}, which the summary does not list",
+                    mi.channel_id
+                )));
+            };
+            for e in &mi.records {
+                info.messages += 1;
+                out.messages += 1;
+                widen(&mut info.log_time, e.log_time);
+                widen(&mut out.log_time, e.log_time);
+            }
+        }
+    }
+    if out.messages != stats.message_count {
+        // Indexes that do not add up to the statistics (chunks without message indexes,
+        // messages outside chunks): the records decide instead.
+        return Ok(None);
+    }
+    set_rates(&mut per);
+    out.channels = per.into_values().collect();
+    Ok(Some(out))
+}
+
+fn widen(span: &mut Option<(u64, u64)>, t: u64) {
+    *span = Some(span.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
+}
+
+fn set_rates(channels: &mut BTreeMap<u16, ChannelInfo>) {
+    for c in channels.values_mut() {
+        c.rate_hz = c.log_time.and_then(|(a, b)| {
+            (b > a && c.messages > 1).then(|| (c.messages - 1) as f64 / ((b - a) as f64 * 1e-9))
+        });
+    }
+}
+
+/// [`info`] by a scan of every record, chunks unpacked.
+pub fn info_scan(file: &Path, records: &mut FlatRecords<'_>) -> Result<McapInfo, McapError> {
+    let mut out = McapInfo {
+        file: file.to_path_buf(),
+        bytes: records.len as u64,
         profile: String::new(),
         library: String::new(),
         messages: 0,
@@ -549,12 +833,10 @@ pub fn info(file: &Path) -> Result<McapInfo, McapError> {
         channels: Vec::new(),
         attachments: 0,
         metadata: 0,
+        read_from: "scan",
     };
     let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
     let mut channels: BTreeMap<u16, ChannelInfo> = BTreeMap::new();
-    let widen = |span: &mut Option<(u64, u64)>, t: u64| {
-        *span = Some(span.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
-    };
     // one linear pass; each chunk's records are read where the chunk is met
     let mut visit = |r: Record, out: &mut McapInfo| match r {
         Record::Header(h) => {
@@ -589,17 +871,12 @@ pub fn info(file: &Path) -> Result<McapInfo, McapError> {
         Record::Metadata(_) => out.metadata += 1,
         _ => {}
     };
-    let mut records = FlatRecords::new(file, &buf);
     for r in records.by_ref() {
         visit(r?, &mut out);
     }
     out.chunks = records.chunks;
-    out.compressions = records.compressions;
-    for c in channels.values_mut() {
-        c.rate_hz = c.log_time.and_then(|(a, b)| {
-            (b > a && c.messages > 1).then(|| (c.messages - 1) as f64 / ((b - a) as f64 * 1e-9))
-        });
-    }
+    out.compressions = records.compressions.clone();
+    set_rates(&mut channels);
     out.channels = channels.into_values().collect();
     Ok(out)
 }
@@ -706,6 +983,24 @@ pub fn for_each_message(
     topics: &[String],
     f: &mut dyn FnMut(Decoded) -> bool,
 ) -> Result<(), McapError> {
+    messages_of(file, FlatRecords::new(file, buf), topics, f)
+}
+
+/// [`for_each_message`] over a mapped file, its passed pages released as the scan goes.
+pub fn for_each_message_in(
+    m: &McapFile,
+    topics: &[String],
+    f: &mut dyn FnMut(Decoded) -> bool,
+) -> Result<(), McapError> {
+    messages_of(m.path(), m.records(), topics, f)
+}
+
+fn messages_of(
+    file: &Path,
+    records: FlatRecords<'_>,
+    topics: &[String],
+    f: &mut dyn FnMut(Decoded) -> bool,
+) -> Result<(), McapError> {
     use crate::ros2msg::Schema;
     let mut schemas: BTreeMap<u16, (String, String, Vec<u8>)> = BTreeMap::new();
     let mut channels: BTreeMap<u16, Option<(String, Codec)>> = BTreeMap::new();
@@ -713,7 +1008,7 @@ pub fn for_each_message(
         file: file.to_path_buf(),
         why,
     };
-    for r in FlatRecords::new(file, buf) {
+    for r in records {
         match r? {
             Record::Schema { header, data } => {
                 schemas.insert(header.id, (header.name, header.encoding, data.into_owned()));

@@ -43,7 +43,7 @@ use ptpdata_schemas::{DType, EpisodeData, Feature, FeatureKind, SourceInfo, Valu
 use serde::{Deserialize, Serialize};
 use serde_json::Value as Json;
 
-use crate::mcap_read::{for_each_message, Decoded};
+use crate::mcap_read::{for_each_message_in, Decoded};
 use crate::ros2msg::RosValue;
 use crate::source::{DatasetPlan, EpisodePlan, OpenedSource, Source, SourceSettings};
 use crate::{layout, Error, Result};
@@ -516,10 +516,7 @@ impl Mcap {
         let mut image_hw: Vec<Option<(usize, usize)>> = vec![None; nf];
         let mut files = Vec::new();
         for file in &inputs {
-            let buf = std::fs::read(file).map_err(|e| Error::Io {
-                path: file.clone(),
-                source: e,
-            })?;
+            let mapped = crate::mcap_read::McapFile::open(file).map_err(Error::from)?;
             let mut times: Vec<Vec<(i64, usize)>> = vec![Vec::new(); nf];
             let mut values: Vec<Vec<Vec<f64>>> = vec![Vec::new(); nf];
             let mut markers = Vec::new();
@@ -529,7 +526,7 @@ impl Mcap {
                 EpisodeSplit::Topic { topic } => Some(topic.clone()),
                 _ => None,
             };
-            for_each_message(file, &buf, &topics, &mut |d: Decoded| {
+            for_each_message_in(&mapped, &topics, &mut |d: Decoded| {
                 let ord = {
                     let o = ordinals.entry(d.topic.clone()).or_insert(0);
                     *o += 1;
@@ -621,7 +618,7 @@ impl Mcap {
                 times,
                 values,
                 markers,
-                bytes: buf.len() as u64,
+                bytes: mapped.bytes().len() as u64,
             });
         }
 
@@ -918,14 +915,11 @@ impl OpenedSource for Mcap {
                 }
             }
             let topics: Vec<String> = images.keys().cloned().collect();
-            let buf = std::fs::read(&fd.path).map_err(|e| Error::Io {
-                path: fd.path.clone(),
-                source: e,
-            })?;
+            let mapped = crate::mcap_read::McapFile::open(&fd.path).map_err(Error::from)?;
             let mut ordinals: HashMap<String, usize> = HashMap::new();
             let mut left = wanted.len();
             let mut failure: Option<Error> = None;
-            for_each_message(&fd.path, &buf, &topics, &mut |d: Decoded| {
+            for_each_message_in(&mapped, &topics, &mut |d: Decoded| {
                 let ord = {
                     let o = ordinals.entry(d.topic.clone()).or_insert(0);
                     *o += 1;

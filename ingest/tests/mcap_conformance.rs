@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use ptpdata_ingest::mcap_read::{info, record_stream};
+use ptpdata_ingest::mcap_read::{info, info_from_summary, info_scan, record_stream, McapFile};
 
 fn testdata(rel: &str) -> PathBuf {
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -116,4 +116,52 @@ fn crate_files_and_real_bags_summarise_and_damage_is_an_error() {
     assert!(e.to_string().contains("chunk_not_closed.mcap"), "{e}");
     let e = record_stream(&bad, &std::fs::read(&bad).unwrap()).unwrap_err();
     assert!(e.to_string().contains("not a readable MCAP file"), "{e}");
+}
+
+/// `mcap info` from the summary section gives what a scan of every record gives, on every file
+/// of the conformance suite, the crate's files and the real bags that have a usable summary; and
+/// the files without one are scanned.
+#[test]
+fn info_from_the_summary_equals_the_scan() {
+    let mut files = Vec::new();
+    mcaps(&testdata("mcap"), &mut files);
+    files.sort();
+    let (mut from_summary, mut scanned) = (0, 0);
+    for f in &files {
+        let m = McapFile::open(f).unwrap();
+        let Ok(mut scan) = info_scan(f, &mut m.records()) else {
+            // A damaged file: its summary may or may not be readable; nothing to compare.
+            continue;
+        };
+        match info_from_summary(f, m.bytes()) {
+            Ok(Some(mut s)) => {
+                assert_eq!(s.read_from, "summary");
+                s.read_from = "scan";
+                scan.read_from = "scan";
+                let (a, b) = (
+                    serde_json::to_value(&s).unwrap(),
+                    serde_json::to_value(&scan).unwrap(),
+                );
+                assert_eq!(a, b, "{}", f.display());
+                assert_eq!(info(f).unwrap().read_from, "summary");
+                from_summary += 1;
+            }
+            Ok(None) => {
+                assert_eq!(info(f).unwrap().read_from, "scan", "{}", f.display());
+                scanned += 1;
+            }
+            Err(e) => panic!("{}: a readable file's summary fails: {e}", f.display()),
+        }
+    }
+    // The suite varies every option (-sum: a summary, -st: statistics, -chx: chunk indexes,
+    // -mx: message indexes); both paths are exercised many times.
+    assert!(
+        from_summary >= 30 && scanned >= 300,
+        "{from_summary} from summaries, {scanned} scanned"
+    );
+    let bag = info(&testdata("mcap/rosbag2/talker/talker.mcap")).unwrap();
+    eprintln!(
+        "{from_summary} from summaries, {scanned} scanned; talker.mcap: {}",
+        bag.read_from
+    );
 }

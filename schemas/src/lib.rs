@@ -40,7 +40,9 @@ pub use part::PartWriter;
 pub use pq::guard;
 pub use reader::Store;
 pub use stats::{FeatureStats, StatsBuilder, StoreStats};
-pub use validate::{validate, Problem, ValidationReport};
+pub use validate::{
+    validate, validate_with_progress, ByteProgress, NoProgress, Problem, ValidationReport,
+};
 pub use values::{EpisodeData, Values};
 pub use writer::{
     write_store, DatasetMeta, EpisodeInfo, PartOutput, StoreWriter, WriteMode, WriterOptions,

@@ -57,22 +57,59 @@ impl ValidationReport {
     }
 }
 
+/// Progress of a long check, in bytes: `start` once with the total, then `advance` as work is
+/// done. The CLI draws a bar with it; libraries pass [`NoProgress`].
+pub trait ByteProgress: Sync {
+    /// The total amount of work, in bytes.
+    fn start(&self, _total: u64) {}
+    /// `n` more bytes are done.
+    fn advance(&self, _n: u64) {}
+}
+
+/// Reports nothing.
+pub struct NoProgress;
+
+impl ByteProgress for NoProgress {}
+
 /// Validates an opened store.
 pub fn validate(store: &Store) -> ValidationReport {
-    crate::pq::guard(|| validate_unguarded(store)).unwrap_or_else(|what| ValidationReport {
-        problems: vec![Problem {
-            file: "frames".into(),
-            location: None,
-            message: what,
-        }],
-        ..ValidationReport::default()
+    validate_with_progress(store, &NoProgress)
+}
+
+/// [`validate`], reporting progress: every file is hashed once and every frame part decoded
+/// once, so the total is the listed files' bytes plus the frame parts' bytes.
+pub fn validate_with_progress(store: &Store, progress: &dyn ByteProgress) -> ValidationReport {
+    crate::pq::guard(|| validate_unguarded(store, progress)).unwrap_or_else(|what| {
+        ValidationReport {
+            problems: vec![Problem {
+                file: "frames".into(),
+                location: None,
+                message: what,
+            }],
+            ..ValidationReport::default()
+        }
     })
 }
 
-fn validate_unguarded(store: &Store) -> ValidationReport {
+fn validate_unguarded(store: &Store, progress: &dyn ByteProgress) -> ValidationReport {
     let mut r = ValidationReport::default();
     let m = store.manifest();
     let root = store.root();
+    let part_bytes = |rel: &str| {
+        m.files
+            .iter()
+            .find(|f| f.path == rel)
+            .map(|f| f.bytes)
+            .unwrap_or(0)
+    };
+    let listed_bytes: u64 = m.files.iter().map(|f| f.bytes).sum();
+    let frames_bytes: u64 = m
+        .files
+        .iter()
+        .filter(|f| f.path.starts_with(FRAMES_DIR))
+        .map(|f| f.bytes)
+        .sum();
+    progress.start(listed_bytes + frames_bytes);
     let p = |file: &str, loc: Option<String>, msg: String| Problem {
         file: file.to_string(),
         location: loc,
@@ -81,7 +118,9 @@ fn validate_unguarded(store: &Store) -> ValidationReport {
 
     // 1. files, sizes, hashes, content hash
     for f in &m.files {
-        match hash_file(&root.join(&f.path)) {
+        let hashed = hash_file(&root.join(&f.path));
+        progress.advance(f.bytes);
+        match hashed {
             Ok((h, n)) => {
                 r.files_checked += 1;
                 if n != f.bytes {
@@ -171,159 +210,175 @@ fn validate_unguarded(store: &Store) -> ValidationReport {
     parts.dedup();
     for part in parts {
         let rel = part_path(part as usize);
-        let file = match File::open(root.join(&rel)) {
-            Ok(f) => f,
-            Err(e) => {
-                r.problems.push(p(&rel, None, format!("cannot open: {e}")));
-                continue;
-            }
-        };
-        let builder = match crate::pq::open(file) {
-            Ok(b) => b,
-            Err(e) => {
-                r.problems
-                    .push(p(&rel, None, format!("not a readable parquet file: {e}")));
-                continue;
-            }
-        };
-        let got: Vec<_> = builder
-            .schema()
-            .fields()
+        // Decoding advances the bar by the part's share of bytes per batch of rows; whatever
+        // is left (a part that stopped early) is added when the part is done.
+        let (bytes, mut done) = (part_bytes(&rel), 0u64);
+        let rows: u64 = eps
             .iter()
-            .map(|f| (f.name().clone(), f.data_type().clone()))
-            .collect();
-        let want: Vec<_> = expected_schema
-            .fields()
-            .iter()
-            .map(|f| (f.name().clone(), f.data_type().clone()))
-            .collect();
-        if got != want {
-            r.problems.push(p(
-                &rel,
-                None,
-                format!("schema {got:?} differs from the manifest's features {want:?}"),
-            ));
-            continue;
-        }
-        let groups = builder.metadata().num_row_groups();
-        let row_group_rows: Vec<i64> = (0..groups)
-            .map(|g| builder.metadata().row_group(g).num_rows())
-            .collect();
-        let reader = match builder.with_batch_size(8192).build() {
-            Ok(rd) => rd,
-            Err(e) => {
-                r.problems.push(p(&rel, None, format!("cannot read: {e}")));
-                continue;
-            }
-        };
-        // Expected sequence of (episode, length, row_group) in this part.
-        let mine: Vec<(usize, &crate::episodes::EpisodeRecord)> = eps
-            .iter()
-            .enumerate()
-            .filter(|(_, e)| e.part == part)
-            .collect();
-        let mut group_rows = vec![0i64; groups];
-        for (_, e) in &mine {
-            if let Some(g) = group_rows.get_mut(e.row_group as usize) {
-                *g += e.length as i64;
-            } else {
-                r.problems.push(p(
-                    &rel,
-                    Some(format!("episode {}", e.episode_index)),
-                    format!(
-                        "row group {} does not exist ({groups} in file)",
-                        e.row_group
-                    ),
-                ));
-            }
-        }
-        if group_rows != row_group_rows {
-            r.problems.push(p(&rel, None, format!("row groups hold {row_group_rows:?} rows, the episode table says {group_rows:?}")));
-        }
-        let (mut k, mut frame) = (0usize, 0u64);
-        let mut reported_order = false;
-        for batch in reader {
-            let batch = match batch {
+            .filter(|e| e.part == part)
+            .map(|e| e.length)
+            .sum::<u64>()
+            .max(1);
+        'part: {
+            let file = match File::open(root.join(&rel)) {
+                Ok(f) => f,
+                Err(e) => {
+                    r.problems.push(p(&rel, None, format!("cannot open: {e}")));
+                    break 'part;
+                }
+            };
+            let builder = match crate::pq::open(file) {
                 Ok(b) => b,
                 Err(e) => {
-                    r.problems.push(p(&rel, None, format!("decode error: {e}")));
-                    break;
+                    r.problems
+                        .push(p(&rel, None, format!("not a readable parquet file: {e}")));
+                    break 'part;
                 }
             };
-            let epi = batch
-                .column(0)
-                .as_any()
-                .downcast_ref::<Int64Array>()
-                .cloned();
-            let fri = batch
-                .column(1)
-                .as_any()
-                .downcast_ref::<Int64Array>()
-                .cloned();
-            let (Some(epi), Some(fri)) = (epi, fri) else {
-                break;
-            };
-            let mut first_row_ep = Vec::with_capacity(batch.num_rows());
-            for row in 0..batch.num_rows() {
-                while k < mine.len() && frame >= mine[k].1.length {
-                    k += 1;
-                    frame = 0;
+            let got: Vec<_> = builder
+                .schema()
+                .fields()
+                .iter()
+                .map(|f| (f.name().clone(), f.data_type().clone()))
+                .collect();
+            let want: Vec<_> = expected_schema
+                .fields()
+                .iter()
+                .map(|f| (f.name().clone(), f.data_type().clone()))
+                .collect();
+            if got != want {
+                r.problems.push(p(
+                    &rel,
+                    None,
+                    format!("schema {got:?} differs from the manifest's features {want:?}"),
+                ));
+                break 'part;
+            }
+            let groups = builder.metadata().num_row_groups();
+            let row_group_rows: Vec<i64> = (0..groups)
+                .map(|g| builder.metadata().row_group(g).num_rows())
+                .collect();
+            let reader = match builder.with_batch_size(8192).build() {
+                Ok(rd) => rd,
+                Err(e) => {
+                    r.problems.push(p(&rel, None, format!("cannot read: {e}")));
+                    break 'part;
                 }
-                let Some((_, e)) = mine.get(k) else {
-                    if !reported_order {
-                        r.problems.push(p(
-                            &rel,
-                            None,
-                            "more rows than the episode table lists".into(),
-                        ));
-                        reported_order = true;
+            };
+            // Expected sequence of (episode, length, row_group) in this part.
+            let mine: Vec<(usize, &crate::episodes::EpisodeRecord)> = eps
+                .iter()
+                .enumerate()
+                .filter(|(_, e)| e.part == part)
+                .collect();
+            let mut group_rows = vec![0i64; groups];
+            for (_, e) in &mine {
+                if let Some(g) = group_rows.get_mut(e.row_group as usize) {
+                    *g += e.length as i64;
+                } else {
+                    r.problems.push(p(
+                        &rel,
+                        Some(format!("episode {}", e.episode_index)),
+                        format!(
+                            "row group {} does not exist ({groups} in file)",
+                            e.row_group
+                        ),
+                    ));
+                }
+            }
+            if group_rows != row_group_rows {
+                r.problems.push(p(&rel, None, format!("row groups hold {row_group_rows:?} rows, the episode table says {group_rows:?}")));
+            }
+            let (mut k, mut frame) = (0usize, 0u64);
+            let mut reported_order = false;
+            for batch in reader {
+                let batch = match batch {
+                    Ok(b) => b,
+                    Err(e) => {
+                        r.problems.push(p(&rel, None, format!("decode error: {e}")));
+                        break;
                     }
+                };
+                let share = bytes * batch.num_rows() as u64 / rows;
+                progress.advance(share.min(bytes - done));
+                done = (done + share).min(bytes);
+                let epi = batch
+                    .column(0)
+                    .as_any()
+                    .downcast_ref::<Int64Array>()
+                    .cloned();
+                let fri = batch
+                    .column(1)
+                    .as_any()
+                    .downcast_ref::<Int64Array>()
+                    .cloned();
+                let (Some(epi), Some(fri)) = (epi, fri) else {
                     break;
                 };
-                first_row_ep.push((e.episode_index, frame));
-                if !reported_order
-                    && (epi.value(row) as u64 != e.episode_index || fri.value(row) as u64 != frame)
-                {
-                    r.problems.push(p(
+                let mut first_row_ep = Vec::with_capacity(batch.num_rows());
+                for row in 0..batch.num_rows() {
+                    while k < mine.len() && frame >= mine[k].1.length {
+                        k += 1;
+                        frame = 0;
+                    }
+                    let Some((_, e)) = mine.get(k) else {
+                        if !reported_order {
+                            r.problems.push(p(
+                                &rel,
+                                None,
+                                "more rows than the episode table lists".into(),
+                            ));
+                            reported_order = true;
+                        }
+                        break;
+                    };
+                    first_row_ep.push((e.episode_index, frame));
+                    if !reported_order
+                        && (epi.value(row) as u64 != e.episode_index
+                            || fri.value(row) as u64 != frame)
+                    {
+                        r.problems.push(p(
                         &rel,
                         Some(format!("episode {} frame {frame}", e.episode_index)),
                         format!("row has episode_index {} frame_index {}: frame indices must run 0..length-1 in episode order", epi.value(row), fri.value(row)),
                     ));
-                    reported_order = true;
+                        reported_order = true;
+                    }
+                    frame += 1;
+                    r.frames += 1;
                 }
-                frame += 1;
-                r.frames += 1;
-            }
-            for (fi, feat) in m.features.iter().enumerate() {
-                if !feat.dtype.is_float() {
-                    continue;
-                }
-                let Ok(v) = values_from_arrow(feat, batch.column(3 + fi)) else {
-                    continue;
-                };
-                if let Some(at) = v.first_nonfinite() {
-                    let row = at / feat.elements().max(1);
-                    let (ep, fr) = first_row_ep.get(row).copied().unwrap_or((u64::MAX, 0));
-                    let prob = p(
-                        &rel,
-                        Some(format!("episode {ep} frame {fr} column {}", feat.name)),
-                        "NaN or Inf value".into(),
-                    );
-                    if m.allow_nonfinite {
-                        r.warnings.push(prob);
-                    } else {
-                        r.problems.push(prob);
+                for (fi, feat) in m.features.iter().enumerate() {
+                    if !feat.dtype.is_float() {
+                        continue;
+                    }
+                    let Ok(v) = values_from_arrow(feat, batch.column(3 + fi)) else {
+                        continue;
+                    };
+                    if let Some(at) = v.first_nonfinite() {
+                        let row = at / feat.elements().max(1);
+                        let (ep, fr) = first_row_ep.get(row).copied().unwrap_or((u64::MAX, 0));
+                        let prob = p(
+                            &rel,
+                            Some(format!("episode {ep} frame {fr} column {}", feat.name)),
+                            "NaN or Inf value".into(),
+                        );
+                        if m.allow_nonfinite {
+                            r.warnings.push(prob);
+                        } else {
+                            r.problems.push(prob);
+                        }
                     }
                 }
             }
+            if k + 1 < mine.len() || (k < mine.len() && frame < mine[k].1.length) {
+                r.problems.push(p(
+                    &rel,
+                    None,
+                    "fewer rows than the episode table lists".into(),
+                ));
+            }
         }
-        if k + 1 < mine.len() || (k < mine.len() && frame < mine[k].1.length) {
-            r.problems.push(p(
-                &rel,
-                None,
-                "fewer rows than the episode table lists".into(),
-            ));
-        }
+        progress.advance(bytes - done);
     }
     r.episodes = eps.len() as u64;
 

@@ -111,6 +111,12 @@ fn episodes_read_back_exactly_from_their_row_group() {
         }
     }
     assert!(validate(&store).ok(), "{:?}", validate(&store).problems);
+    // The progress a bar draws adds up to the total it was given (files hashed + parts decoded).
+    let counted = Counted::default();
+    assert!(validate_with_progress(&store, &counted).ok());
+    let (total, done) = counted.get();
+    let listed: u64 = store.manifest().files.iter().map(|f| f.bytes).sum();
+    assert!(total > listed && done == total, "{done} of {total}");
     let st = store.stats().unwrap();
     assert_eq!(st.features["actions"].count, 15);
     assert_eq!(st.episodes.len(), 5);
@@ -456,4 +462,23 @@ fn feature_names_must_be_usable() {
         }
     }
     assert!(!d.path().join("s").exists());
+}
+
+/// A [`ByteProgress`] that counts.
+#[derive(Default)]
+struct Counted(std::sync::Mutex<(u64, u64)>);
+
+impl Counted {
+    fn get(&self) -> (u64, u64) {
+        *self.0.lock().unwrap()
+    }
+}
+
+impl ByteProgress for Counted {
+    fn start(&self, total: u64) {
+        self.0.lock().unwrap().0 = total;
+    }
+    fn advance(&self, n: u64) {
+        self.0.lock().unwrap().1 += n;
+    }
 }

@@ -137,6 +137,11 @@ pub enum NoiseMode {
     PerWaypoint,
 }
 
+impl NutYaw {
+    /// The names [`FromStr`](std::str::FromStr) accepts, for help texts and shell completions.
+    pub const NAMES: &'static [&'static str] = &["fixed", "random"];
+}
+
 impl std::str::FromStr for NutYaw {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -148,6 +153,11 @@ impl std::str::FromStr for NutYaw {
             )),
         }
     }
+}
+
+impl NoiseMode {
+    /// The names [`FromStr`](std::str::FromStr) accepts, for help texts and shell completions.
+    pub const NAMES: &'static [&'static str] = &["per-waypoint", "per-step"];
 }
 
 impl std::str::FromStr for NoiseMode {

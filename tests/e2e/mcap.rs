@@ -272,7 +272,15 @@ fn hostile_sizes_and_byte_mutations_never_crash_the_mcap_readers() {
     let mut b = good.clone();
     b[chunk + 16..chunk + 24].copy_from_slice(&(1u64 << 60).to_le_bytes());
     std::fs::write(&bad, &b).unwrap();
-    let o = ptpdata(&["mcap".as_ref(), "info".as_ref(), bad.as_os_str()]);
+    // `mcap info` reads the summary section, which the damage does not touch; the readers that
+    // unpack chunks refuse it.
+    let o = ptpdata(&["mcap".as_ref(), "info".as_ref(), bad.as_os_str()]).ok();
+    assert!(
+        o.stdout.contains("read from the summary section"),
+        "{}",
+        o.stdout
+    );
+    let o = ptpdata(&["mcap".as_ref(), "records".as_ref(), bad.as_os_str()]);
     assert_eq!(o.code, 2, "{}", o.stderr);
     assert!(
         o.stderr.contains("1152921504606846976 bytes uncompressed"),
@@ -304,5 +312,43 @@ fn hostile_sizes_and_byte_mutations_never_crash_the_mcap_readers() {
         }
         std::fs::write(&bad, &b).unwrap();
         run_all(&bad, &format!("mutation {i}"), i % 4 == 0);
+    }
+}
+
+/// Output piped into a reader that has stopped (`| head -1`) ends the command quietly: no panic
+/// message, death by SIGPIPE as `cat` has. Before, `println!` panicked on the closed pipe.
+#[test]
+fn a_closed_stdout_pipe_is_not_a_panic() {
+    use std::io::Read;
+    use std::os::unix::process::ExitStatusExt;
+    let bag = testdata("mcap/rosbag2/talker/talker.mcap");
+    for args in [
+        vec!["mcap".as_ref(), "info".as_ref(), bag.as_os_str()],
+        vec!["mcap".as_ref(), "cat".as_ref(), bag.as_os_str()],
+        vec!["--help".as_ref()],
+    ] {
+        // The reading end is closed before the command writes anything.
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
+            .args(&args)
+            .stdout(writer)
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut err = String::new();
+        child
+            .stderr
+            .take()
+            .unwrap()
+            .read_to_string(&mut err)
+            .unwrap();
+        let status = child.wait().unwrap();
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        assert_eq!(
+            status.signal(),
+            Some(libc::SIGPIPE),
+            "{args:?}: {status:?} {err}"
+        );
     }
 }

@@ -15,6 +15,12 @@ pub enum SamplerKind {
     Ddim,
 }
 
+impl SamplerKind {
+    /// The names [`FromStr`](std::str::FromStr) accepts, for help texts and shell
+    /// completions.
+    pub const NAMES: &'static [&'static str] = &["ddpm", "ddim"];
+}
+
 impl std::str::FromStr for SamplerKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {

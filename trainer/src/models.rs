@@ -26,6 +26,12 @@ pub enum Backbone {
     SmallCnn,
 }
 
+impl Backbone {
+    /// The names [`FromStr`](std::str::FromStr) accepts, for help texts and shell
+    /// completions.
+    pub const NAMES: &'static [&'static str] = &["resnet18", "small-cnn"];
+}
+
 impl std::str::FromStr for Backbone {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {

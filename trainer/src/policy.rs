@@ -25,6 +25,12 @@ pub enum ActionNorm {
     Minmax,
 }
 
+impl ActionNorm {
+    /// The names [`FromStr`](std::str::FromStr) accepts, for help texts and shell
+    /// completions.
+    pub const NAMES: &'static [&'static str] = &["dp", "minmax"];
+}
+
 impl std::str::FromStr for ActionNorm {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {

@@ -20,6 +20,12 @@ pub enum Ptp {
     Past(usize),
 }
 
+impl Ptp {
+    /// The names [`FromStr`](std::str::FromStr) accepts (besides a number K of past tokens), for help texts and shell
+    /// completions.
+    pub const NAMES: &'static [&'static str] = &["none", "full"];
+}
+
 impl std::str::FromStr for Ptp {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {

@@ -1,6 +1,7 @@
 //! `ptpdata bench cache`: the full cache build against the bare encoder forward on the same
 //! batches, bytes on disk, and how the sampler reads the result (mmap vs decoded shards).
 
+use crate::choices::choices;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -25,7 +26,7 @@ pub struct CacheBench {
     #[arg(long, default_value_t = 2000)]
     pub frames: usize,
     /// Encoder trunk: resnet18 (the paper's) or small-cnn.
-    #[arg(long, default_value = "resnet18")]
+    #[arg(long, default_value = "resnet18", value_parser = choices::<Backbone>(Backbone::NAMES))]
     pub backbone: Backbone,
     /// Frames per forward pass.
     #[arg(long, default_value_t = 64)]

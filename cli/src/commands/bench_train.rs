@@ -5,6 +5,7 @@
 //! eager on the same decoder and batch (`bench/train_reference.py`, embedded, run with the project
 //! venv's Python and the ptpdata package's `TransformerForDiffusion`).
 
+use crate::choices::choices;
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
@@ -35,7 +36,7 @@ pub struct TrainBench {
     #[arg(long, default_value_t = 3)]
     pub steps: usize,
     /// Encoder trunk of the end-to-end run.
-    #[arg(long, default_value = "resnet18")]
+    #[arg(long, default_value = "resnet18", value_parser = choices::<Backbone>(Backbone::NAMES))]
     pub backbone: Backbone,
     /// libtorch threads (default: all cores).
     #[arg(long)]

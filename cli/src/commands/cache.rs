@@ -1,5 +1,6 @@
 //! `ptpdata cache`: build, list, verify and garbage-collect embedding caches of a store.
 
+use crate::choices::choices;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -10,7 +11,7 @@ use ptpdata_cache_store::{
 };
 use ptpdata_schemas::Store;
 
-use crate::util::{human_bytes, print_json};
+use crate::util::{human_bytes, print_json, ByteBar};
 
 /// Arguments of `ptpdata cache`.
 #[derive(clap::Args, Debug)]
@@ -119,7 +120,7 @@ struct BuildArgs {
     #[arg(long, default_value_t = 64)]
     batch: usize,
     /// Storage dtype of the embeddings: f32 or f16.
-    #[arg(long, default_value = "f32")]
+    #[arg(long, default_value = "f32", value_parser = choices::<EmbeddingDtype>(EmbeddingDtype::NAMES))]
     dtype: EmbeddingDtype,
     /// cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
@@ -292,7 +293,10 @@ impl Args {
                 };
                 let reports: Vec<_> = entries
                     .iter()
-                    .map(|e| ptpdata_cache_store::verify(&store, e))
+                    .map(|e| {
+                        let bar = ByteBar::new(false, &format!("verify {}", e.manifest.key));
+                        ptpdata_cache_store::verify_with_progress(&store, e, &bar)
+                    })
                     .collect();
                 let ok = reports.iter().all(|r| r.ok());
                 if *json {

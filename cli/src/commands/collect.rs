@@ -1,6 +1,8 @@
 //! `ptpdata collect aloha-return|square-long --episodes N --out STORE`: scripted demonstrations
 //! in MuJoCo.
 
+use crate::choices::choices;
+use ptpdata_sim::{NoiseMode, NutYaw};
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -75,13 +77,13 @@ pub struct Args {
     pub noise: f64,
     /// square-long: the nut's orientation at reset — fixed (ldp's runner: quaternion wxyz
     /// (-0.984, 0, 0, 0.177)) or random (uniform yaw).
-    #[arg(long, default_value = "fixed")]
-    pub nut_yaw: ptpdata_sim::NutYaw,
+    #[arg(long, default_value = "fixed", value_parser = choices::<NutYaw>(NutYaw::NAMES))]
+    pub nut_yaw: NutYaw,
     /// aloha-return: per-waypoint (one offset per waypoint) or per-step (ldp's rule: fresh noise
     /// on the end-effector target at every step; with this scene's joint-position arm it breaks
     /// the scripted policy, 1 success in 20 — see docs/sim.md).
-    #[arg(long, default_value = "per-waypoint")]
-    pub noise_mode: ptpdata_sim::NoiseMode,
+    #[arg(long, default_value = "per-waypoint", value_parser = choices::<NoiseMode>(NoiseMode::NAMES))]
+    pub noise_mode: NoiseMode,
     /// Parallel workers (default: all cores).
     #[arg(long)]
     pub workers: Option<usize>,

@@ -2,6 +2,8 @@
 //! closed-loop evaluation in MuJoCo; a trained stage-2 policy (`RUN`, with `--store`) acts through
 //! the trainer's [`Agent`] (its cache entry's encoder, self-verified sampling).
 
+use crate::choices::choices;
+use ptpdata_sim::{NoiseMode, NutYaw};
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
@@ -44,12 +46,12 @@ pub struct Args {
     pub noise: f64,
     /// square-long's nut orientation at reset, fixed (ldp's) or random (default: what the
     /// store given with --store or replay: was collected with, else fixed).
-    #[arg(long)]
-    pub nut_yaw: Option<ptpdata_sim::NutYaw>,
+    #[arg(long, value_parser = choices::<NutYaw>(NutYaw::NAMES))]
+    pub nut_yaw: Option<NutYaw>,
     /// aloha-return's scripted noise, per-waypoint or per-step (default: as the store was
     /// collected, else per-waypoint).
-    #[arg(long)]
-    pub noise_mode: Option<ptpdata_sim::NoiseMode>,
+    #[arg(long, value_parser = choices::<NoiseMode>(NoiseMode::NAMES))]
+    pub noise_mode: Option<NoiseMode>,
     /// libtorch threads of a trained policy (default: all cores; 1 when evaluations run side by
     /// side).
     #[arg(long)]
@@ -62,7 +64,7 @@ pub struct Args {
     #[arg(long, default_value_t = 100)]
     pub denoise_steps: usize,
     /// ddpm or ddim (a trained policy's sampler).
-    #[arg(long, default_value = "ddpm")]
+    #[arg(long, default_value = "ddpm", value_parser = choices::<SamplerKind>(SamplerKind::NAMES))]
     pub sampler: SamplerKind,
     /// Actions a trained policy executes per plan (ldp: 1, re-planning every step).
     #[arg(long, default_value_t = 1)]

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use ptpdata_ingest::mcap_read;
 
-use crate::util::{human_bytes, print_json};
+use crate::util::{human_bytes, print_json, ByteBar};
 
 /// `ptpdata mcap …`.
 #[derive(clap::Subcommand, Debug)]
@@ -47,18 +47,26 @@ impl McapCommand {
     pub fn run(&self) -> anyhow::Result<i32> {
         match self {
             McapCommand::Info { file, json } => {
-                let i = mcap_read::info(file)?;
+                let i = {
+                    let bar = ByteBar::new(false, "scan");
+                    mcap_read::info_with_progress(file, &bar)?
+                };
                 if *json {
                     print_json(&i)?;
                     return Ok(0);
                 }
                 let span = i.log_time.map(|(a, b)| (b - a) as f64 * 1e-9);
                 println!(
-                    "{}: {}, profile {:?}, library {:?}",
+                    "{}: {}, profile {:?}, library {:?}; read from the {}",
                     i.file.display(),
                     human_bytes(i.bytes),
                     i.profile,
-                    i.library
+                    i.library,
+                    if i.read_from == "summary" {
+                        "summary section"
+                    } else {
+                        "records (no usable summary section)"
+                    }
                 );
                 println!(
                     "{} messages over {}; {} chunks ({}); {} attachments, {} metadata",
@@ -102,11 +110,10 @@ impl McapCommand {
             }
             McapCommand::Cat { file, topic, limit } => {
                 use std::io::Write;
-                let bytes =
-                    std::fs::read(file).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+                let mapped = mcap_read::McapFile::open(file)?;
                 let mut out = std::io::BufWriter::new(std::io::stdout().lock());
                 let (mut n, mut werr) = (0usize, None);
-                mcap_read::for_each_message(file, &bytes, topic, &mut |m| {
+                mcap_read::for_each_message_in(&mapped, topic, &mut |m| {
                     let line = serde_json::json!({
                         "topic": m.topic,
                         "log_time": m.log_time,
@@ -127,9 +134,8 @@ impl McapCommand {
                 Ok(0)
             }
             McapCommand::Records { file } => {
-                let bytes =
-                    std::fs::read(file).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
-                let r = mcap_read::record_stream(file, &bytes)?;
+                let mapped = mcap_read::McapFile::open(file)?;
+                let r = mcap_read::record_stream(file, mapped.bytes())?;
                 print_json(&serde_json::json!({ "records": r }))?;
                 Ok(0)
             }

@@ -30,6 +30,13 @@ use clap::{CommandFactory, Parser, Subcommand};
 /// policy training.
 #[derive(Parser, Debug)]
 #[command(name = "ptpdata", version, about, long_about = None, after_help = "\
+Input formats (ingest --format, detected by default): robomimic / robosuite HDF5, LeRobot v2.1 and
+v3.0 directories, MCAP recordings (ROS 2 CDR, JSON, protobuf; with --mapping), Diffusion Policy
+zarr replay buffers. Output: the episode store (parquet + manifest), LeRobot v3.0 or robomimic
+HDF5 (export).
+
+Logging: -v (info), -vv (debug: per-episode timings of ingest), -vvv (trace), or RUST_LOG.
+
 Exit codes: 0 success; 1 a check ran and found problems (validate); 2 an error (bad input, I/O).
 
 Examples:
@@ -42,11 +49,16 @@ Examples:
 pub struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Log what the libraries do to standard error: -v info (ingest's plan, per-part read vs
+    /// encode balance, commit time), -vv debug (per-episode timings), -vvv trace. RUST_LOG,
+    /// when set, takes precedence (e.g. RUST_LOG=ptpdata_ingest=debug).
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
 }
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Convert a dataset (robomimic / robosuite HDF5, LeRobot v2.1 / v3.0) into an episode store.
+    /// Convert a dataset (robomimic / robosuite HDF5, LeRobot v2.1 / v3.0, MCAP, DP zarr) into an episode store.
     ///
     /// Example: ptpdata ingest image.hdf5 --out stores/square --filter-key train
     Ingest(ingest::Args),
@@ -139,6 +151,11 @@ impl Cli {
     }
 
     /// Runs the chosen subcommand and returns the exit code.
+    /// How many `-v` were given.
+    pub fn verbosity(&self) -> u8 {
+        self.verbose
+    }
+
     pub fn run(self) -> anyhow::Result<i32> {
         match self.command {
             Command::Ingest(a) => a.run(),

@@ -2,6 +2,7 @@
 //! recorded episode — the observation history from the policy's cache, the executed past from
 //! the store's actions — next to the action that was really taken.
 
+use crate::choices::choices;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -38,7 +39,7 @@ pub struct Args {
     #[arg(long, default_value_t = 100)]
     pub steps: usize,
     /// ddpm or ddim.
-    #[arg(long, default_value = "ddpm")]
+    #[arg(long, default_value = "ddpm", value_parser = choices::<SamplerKind>(SamplerKind::NAMES))]
     pub sampler: SamplerKind,
     /// Seed of the noise.
     #[arg(long, default_value_t = 0)]

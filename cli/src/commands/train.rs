@@ -1,5 +1,6 @@
 //! `ptpdata train encoder|decoder|policy`: the paper's two stages and the end-to-end baseline.
 
+use crate::choices::choices;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -57,7 +58,7 @@ pub struct Common {
     #[arg(long, default_value_t = 1)]
     pub subsample: usize,
     /// Loss tokens: none (a_t and the future), full (all), or K past tokens.
-    #[arg(long)]
+    #[arg(long, value_parser = choices::<Ptp>(Ptp::NAMES))]
     pub ptp: Option<Ptp>,
     /// Optimisation steps.
     #[arg(long, default_value_t = 1000)]
@@ -108,7 +109,7 @@ pub struct Common {
     /// Action normalisation: dp (Diffusion Policy's: absolute pose actions — position 3, rotation
     /// 6D 6, gripper 1 per arm — scale only the positions to [-1, 1]; other layouts min-max; a
     /// constant dimension maps to 0) or minmax (every dimension to [-1, 1]).
-    #[arg(long, default_value = "dp")]
+    #[arg(long, default_value = "dp", value_parser = choices::<ActionNorm>(ActionNorm::NAMES))]
     pub action_norm: ActionNorm,
     /// Clip the global gradient norm at this value (default: no clipping, as ldp).
     #[arg(long)]
@@ -140,7 +141,7 @@ pub struct ImageArgs {
     #[arg(long, value_delimiter = ',')]
     lowdim_keys: Option<Vec<String>>,
     /// Encoder trunk: resnet18 (the paper's) or small-cnn (minutes on a CPU).
-    #[arg(long, default_value = "resnet18")]
+    #[arg(long, default_value = "resnet18", value_parser = choices::<Backbone>(Backbone::NAMES))]
     backbone: Backbone,
     /// Random crop at training, centre crop at eval (default: 90 % of the image, 84 → 76).
     #[arg(long, value_parser = parse_hw)]

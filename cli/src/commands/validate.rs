@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use ptpdata_schemas::{Problem, Store, ValidationReport};
 
-use crate::util::print_json;
+use crate::util::{print_json, ByteBar};
 
 /// Arguments of `ptpdata validate`.
 #[derive(clap::Args, Debug)]
@@ -23,7 +23,10 @@ impl Args {
         // A store whose manifest or episode table cannot even be read is a finding of the check
         // (exit 1), not an error of the command; a path that is not a store is an error (exit 2).
         let report = match Store::open_unverified(&self.store) {
-            Ok(store) => ptpdata_schemas::validate(&store),
+            Ok(store) => {
+                let bar = ByteBar::new(false, "validate");
+                ptpdata_schemas::validate_with_progress(&store, &bar)
+            }
             Err(ptpdata_schemas::Error::Corrupt { file, what }) => ValidationReport {
                 problems: vec![Problem {
                     file,
