@@ -118,6 +118,17 @@ impl EpisodeBar {
     pub fn finish(&self) {
         self.bar.finish_and_clear();
     }
+
+    /// Sets the number of episodes.
+    pub fn set_length(&self, n: u64) {
+        self.bar.set_length(n);
+    }
+
+    /// Sets the episodes done and the message beside them.
+    pub fn set(&self, done: u64, msg: String) {
+        self.bar.set_position(done);
+        self.bar.set_message(msg);
+    }
 }
 
 impl ptpdata_ingest::Progress for EpisodeBar {

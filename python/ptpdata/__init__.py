@@ -107,7 +107,8 @@ class Windows:
     """Training windows exactly as ``ptpdata sample`` / ``ptpdata train`` make them.
 
     Keyword arguments (the CLI's names and defaults): ``n_obs=16``, ``horizon=32``,
-    ``subsample=1``, ``pad_before=1``, ``pad_after=16``; ``obs=[features]`` (default: every
+    ``subsample=1``, ``pad_before`` (default: ``ptpdata train``'s, ``n_obs * subsample - 1``),
+    ``pad_after`` (default: train's, ``horizon - n_obs``); ``obs=[features]`` (default: every
     low-dim state feature) or ``cache="KEY"`` (an embedding-cache entry, key or prefix);
     ``action`` (default: the first action feature); ``images=[features]`` (uint8 images, returned
     as ``[B, n_obs, H, W, C]``); ``split="train"`` or ``val_ratio=0.1, split_seed=42, val=False``.

@@ -51,7 +51,7 @@ struct Filled {
 #[pymethods]
 impl Windows {
     #[new]
-    #[pyo3(signature = (store, n_obs=16, horizon=32, subsample=1, pad_before=1, pad_after=16,
+    #[pyo3(signature = (store, n_obs=16, horizon=32, subsample=1, pad_before=None, pad_after=None,
                         obs=None, cache=None, action=None, images=None, split=None,
                         val_ratio=None, split_seed=42, val=false))]
     #[allow(clippy::too_many_arguments)]
@@ -61,8 +61,8 @@ impl Windows {
         n_obs: usize,
         horizon: usize,
         subsample: usize,
-        pad_before: usize,
-        pad_after: usize,
+        pad_before: Option<usize>,
+        pad_after: Option<usize>,
         obs: Option<Vec<String>>,
         cache: Option<String>,
         action: Option<String>,
@@ -118,12 +118,11 @@ impl Windows {
                     ))
                 })?,
         };
+        let train = WindowSpec::training(n_obs, horizon, subsample);
         let spec = WindowSpec {
-            n_obs,
-            horizon,
-            subsample,
-            pad_before,
-            pad_after,
+            pad_before: pad_before.unwrap_or(train.pad_before),
+            pad_after: pad_after.unwrap_or(train.pad_after),
+            ..train
         };
         let selection = match (&split, val_ratio) {
             (Some(s), _) => Selection::Split(s.clone()),

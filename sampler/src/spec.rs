@@ -41,6 +41,20 @@ impl WindowSpec {
         pad_after: 16,
     };
 
+    /// The windows `ptpdata train` samples (and `ptpdata sample` and the Python `Windows` show
+    /// by default): anchored at every step from the episode's first on (`pad_before = n_obs ·
+    /// subsample − 1`, the missing history padded with the first frame) and up to `horizon −
+    /// n_obs` steps past its end (the future padded with the last action).
+    pub fn training(n_obs: usize, horizon: usize, subsample: usize) -> WindowSpec {
+        WindowSpec {
+            n_obs,
+            horizon,
+            subsample,
+            pad_before: (n_obs * subsample).saturating_sub(1),
+            pad_after: horizon.saturating_sub(n_obs),
+        }
+    }
+
     /// Checks the spec.
     pub fn validate(&self) -> Result<()> {
         if self.n_obs == 0 || self.subsample == 0 {

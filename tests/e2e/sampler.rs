@@ -162,3 +162,57 @@ fn bad_specs_and_features_are_clear_errors() {
         o.stderr
     );
 }
+
+/// Without pads given, `sample` shows the windows `train` samples (`WindowSpec::training`): one
+/// anchored at every step from the episode's first, the history padded before it.
+#[test]
+fn sample_defaults_to_the_windows_train_uses() {
+    let d = tmp();
+    let src = fixture(d.path(), "good");
+    let store = d.path().join("s");
+    ingest(&src, &store, &[]).ok();
+    let s = store.to_str().unwrap();
+    let o = ptpdata(&[
+        "sample",
+        s,
+        "--json",
+        "--n-obs",
+        "3",
+        "--horizon",
+        "6",
+        "--subsample",
+        "2",
+    ])
+    .ok();
+    let j: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    assert_eq!(j["spec"]["pad_before"], 5, "n_obs * subsample - 1");
+    assert_eq!(j["spec"]["pad_after"], 3, "horizon - n_obs");
+    let first = &j["shown"][0];
+    assert_eq!(
+        (first["episode_index"].as_u64(), first["t"].as_i64()),
+        (Some(0), Some(0))
+    );
+    // Explicit pads still win.
+    let o = ptpdata(&[
+        "sample",
+        s,
+        "--json",
+        "--n-obs",
+        "2",
+        "--horizon",
+        "4",
+        "--pad-before",
+        "0",
+        "--pad-after",
+        "0",
+    ])
+    .ok();
+    let j: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    assert_eq!(
+        (
+            j["spec"]["pad_before"].as_u64(),
+            j["spec"]["pad_after"].as_u64()
+        ),
+        (Some(0), Some(0))
+    );
+}

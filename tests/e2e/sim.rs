@@ -118,6 +118,8 @@ fn collect_validate_and_evaluate_aloha_return() {
         "{}",
         o.stdout
     );
+    // stderr is a pipe here, not a terminal: no progress bar, no `\r` lines in logs.
+    assert!(!o.stderr.contains('\r'), "{:?}", o.stderr);
     let o = ptpdata(&[
         "eval".as_ref(),
         "--policy".as_ref(),

@@ -192,21 +192,18 @@ impl Args {
             out: self.out.clone(),
             strip_every: if E::FPS > 20.0 { 50 } else { 15 },
         };
+        // The bar ingest and collect draw (only on a terminal: logs and scripts see no `\r`).
+        let bar = crate::util::EpisodeBar::new(quiet, "eval");
+        bar.set_length(self.episodes as u64);
         let rep = evaluate(
             &mut env,
             policy.as_mut(),
             &self.policy,
             &opts,
-            &|done, ok| {
-                if !quiet {
-                    eprint!("\reval: {done}/{} episodes, {ok} successful", self.episodes);
-                }
-            },
-        )?;
-        if !quiet {
-            eprintln!();
-        }
-        Ok(rep)
+            &|done, ok| bar.set(done as u64, format!("{ok} successful")),
+        );
+        bar.finish();
+        Ok(rep?)
     }
 
     pub fn run(&self) -> anyhow::Result<i32> {

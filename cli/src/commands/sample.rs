@@ -23,12 +23,14 @@ pub struct Args {
     /// History stride (ldp's subsample); the future stays dense.
     #[arg(long, default_value_t = 1)]
     pub subsample: usize,
-    /// Steps a window may start before its episode (clamped to sequence_length - 1).
-    #[arg(long, default_value_t = 1)]
-    pub pad_before: usize,
-    /// Steps a window may run past its episode (clamped to sequence_length - 1).
-    #[arg(long, default_value_t = 16)]
-    pub pad_after: usize,
+    /// Steps a window may start before its episode (clamped to sequence_length - 1). Default:
+    /// train's, n_obs * subsample - 1 (a window anchored at every step from the first on).
+    #[arg(long)]
+    pub pad_before: Option<usize>,
+    /// Steps a window may run past its episode (clamped to sequence_length - 1). Default:
+    /// train's, horizon - n_obs.
+    #[arg(long)]
+    pub pad_after: Option<usize>,
     /// Observation features (default: every low-dim state feature).
     #[arg(long, num_args = 1.., value_delimiter = ',')]
     pub obs: Option<Vec<String>>,
@@ -140,12 +142,11 @@ impl Args {
                 .map(|f| f.name.clone())
                 .context("the store has no action feature; name one with --action")?,
         };
+        let train = WindowSpec::training(self.n_obs, self.horizon, self.subsample);
         let spec = WindowSpec {
-            n_obs: self.n_obs,
-            horizon: self.horizon,
-            subsample: self.subsample,
-            pad_before: self.pad_before,
-            pad_after: self.pad_after,
+            pad_before: self.pad_before.unwrap_or(train.pad_before),
+            pad_after: self.pad_after.unwrap_or(train.pad_after),
+            ..train
         };
         let selection = match (&self.split, self.val_ratio) {
             (Some(s), _) => Selection::Split(s.clone()),

@@ -218,14 +218,7 @@ pub fn action_key(store: &Store, given: &Option<String>) -> anyhow::Result<Strin
 impl Common {
     fn spec(&self, n_obs: usize, horizon: usize) -> WindowSpec {
         let (n_obs, horizon) = (self.n_obs.unwrap_or(n_obs), self.horizon.unwrap_or(horizon));
-        WindowSpec {
-            n_obs,
-            horizon,
-            subsample: self.subsample,
-            // windows anchored at every step from the episode's first on
-            pad_before: (n_obs * self.subsample).saturating_sub(1),
-            pad_after: horizon.saturating_sub(n_obs),
-        }
+        WindowSpec::training(n_obs, horizon, self.subsample)
     }
 
     fn options(&self, ptp: Ptp) -> TrainOptions {
