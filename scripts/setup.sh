@@ -10,6 +10,7 @@
 #   - .venv/: the project-local Python with h5py, numpy, pyarrow and the mcap writers (test oracles,
 #     fixtures, bench reference), PyTorch 2.11.0, pytest and maturin; and the `ptpdata` Python
 #     package itself (python/), built by maturin into .venv
+#   - .cache/venv-lerobot/: Python 3.12 with the real lerobot 0.6.1 (the LeRobot-names export test)
 #   - .cache/libtorch/: the CPU part of libtorch 2.11.0 (what tch 0.24 links against), unzipped from
 #     the PyPI torch wheel (headers + CPU libraries only, ~0.5 GB; no 4.7 GB Python install)
 set -euo pipefail
@@ -206,6 +207,24 @@ PY
   touch "$tmp/version-1.5.1"
   rm -rf "$RS_DIR"; mv "$tmp" "$RS_DIR"
   rm -rf "$dl"
+fi
+# .cache/venv-lerobot/: the real `lerobot` package (0.6.1 needs Python >= 3.12, so a venv of its
+# own) for the test that loads `export --names lerobot` with LeRobotDataset, and for
+# bench/python_loader.py's LeRobot column. ~5.4 GB with its PyTorch; ~2 min here.
+LEROBOT_PKG="lerobot[dataset]==0.6.1"
+lr_stamp=".cache/venv-lerobot/.ptpdata-$(printf '%s' "$LEROBOT_PKG" | sha256sum | cut -c1-16)"
+if [ ! -f "$lr_stamp" ]; then
+  py312=$(command -v python3.12 || ls -d "$HOME"/.pyenv/versions/3.12*/bin/python 2>/dev/null | tail -1 || true)
+  if [ -z "$py312" ]; then
+    echo "setup: Python 3.12 is needed for the LeRobot test venv (lerobot 0.6.1 requires >= 3.12); install python3.12 or a pyenv 3.12" >&2
+    exit 1
+  fi
+  echo "setup: creating .cache/venv-lerobot with $LEROBOT_PKG ($py312)" >&2
+  need_space 6500 "the LeRobot venv (lerobot with its PyTorch is ~5.4 GB)"
+  rm -rf .cache/venv-lerobot
+  "$py312" -m venv .cache/venv-lerobot
+  .cache/venv-lerobot/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "$LEROBOT_PKG" >&2
+  touch "$lr_stamp"
 fi
 # The Python package (python/: PyO3, abi3), built in release mode and installed into .venv as an
 # editable package; cargo makes the rebuild a no-op when nothing changed. It links no libtorch.

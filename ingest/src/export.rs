@@ -26,7 +26,7 @@ use arrow_array::{ArrayRef, Float32Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{Field, Schema};
 use parquet::arrow::ArrowWriter;
 use ptpdata_schemas::fsutil::{fsync_dir, swap_into_place, TempDir};
-use ptpdata_schemas::{Feature, Store, Values};
+use ptpdata_schemas::{DType, Feature, FeatureKind, Store, Values};
 
 use crate::video::{Codec, VideoWriter};
 use crate::{Error, Result};
@@ -40,6 +40,175 @@ pub struct LerobotExportOptions {
     pub fps: Option<f64>,
     /// Replace an existing target.
     pub overwrite: bool,
+    /// The feature names written.
+    pub names: ExportNames,
+}
+
+/// The feature names of a LeRobot export.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ExportNames {
+    /// The store's own (a robomimic store keeps `obs.agentview_image`, `actions`, …).
+    #[default]
+    Keep,
+    /// The names LeRobot's policies look for: images → `observation.images.<camera>`, the
+    /// numeric low-dim observations (`obs.*`, `observation.*`) concatenated (float32) into
+    /// `observation.state` with their element names in `info.json`, the actions into `action`,
+    /// `rewards`/`dones` → `next.reward` / `next.done`; anything else (robomimic's simulator
+    /// `states`, `next_obs.*`, boolean flags) keeps its name.
+    Lerobot,
+}
+
+/// One column of the export: its feature and the store features it is made of (several,
+/// concatenated per frame, for `observation.state` and `action` under [`ExportNames::Lerobot`]).
+struct OutColumn {
+    feature: Feature,
+    sources: Vec<usize>,
+    /// Element names, for `info.json`.
+    names: Option<Vec<String>>,
+}
+
+/// A feature's name without its observation prefix and image suffix (`obs.agentview_image` →
+/// `agentview`, `observation.images.top` → `top`).
+fn short_name(name: &str) -> &str {
+    let n = ["observation.images.", "observation.", "obs."]
+        .iter()
+        .find_map(|p| name.strip_prefix(p))
+        .unwrap_or(name);
+    n.strip_suffix("_image").unwrap_or(n)
+}
+
+/// The export's columns for `features` under `names`.
+fn out_columns(features: &[Feature], names: ExportNames) -> Vec<OutColumn> {
+    let one = |i: usize, name: String| OutColumn {
+        feature: Feature {
+            name,
+            ..features[i].clone()
+        },
+        sources: vec![i],
+        names: None,
+    };
+    if names == ExportNames::Keep {
+        return (0..features.len())
+            .map(|i| one(i, features[i].name.clone()))
+            .collect();
+    }
+    let group = |name: &str, kind: FeatureKind, sources: Vec<usize>| {
+        let names: Vec<String> = sources
+            .iter()
+            .flat_map(|&i| {
+                let (f, short) = (&features[i], short_name(&features[i].name));
+                let n = f.elements();
+                (0..n).map(move |j| {
+                    if n == 1 {
+                        short.to_string()
+                    } else {
+                        format!("{short}_{j}")
+                    }
+                })
+            })
+            .collect();
+        OutColumn {
+            feature: Feature {
+                name: name.into(),
+                dtype: DType::Float32,
+                shape: vec![names.len()],
+                kind,
+            },
+            sources,
+            names: Some(names),
+        }
+    };
+    let numeric = |f: &Feature| f.dtype != DType::Bool && !f.is_image();
+    let state: Vec<usize> = (0..features.len())
+        .filter(|&i| {
+            let f = &features[i];
+            // Observations only: robomimic's `states` (the simulator's state vector) is not one.
+            f.kind == FeatureKind::State
+                && numeric(f)
+                && (f.name.starts_with("obs.") || f.name.starts_with("observation."))
+        })
+        .collect();
+    let action: Vec<usize> = (0..features.len())
+        .filter(|&i| features[i].kind == FeatureKind::Action && numeric(&features[i]))
+        .collect();
+    let mut out = Vec::new();
+    for (i, f) in features.iter().enumerate() {
+        if f.is_image() {
+            out.push(one(
+                i,
+                format!("observation.images.{}", short_name(&f.name)),
+            ));
+        } else if state.first() == Some(&i) {
+            out.push(group(
+                "observation.state",
+                FeatureKind::State,
+                state.clone(),
+            ));
+        } else if action.first() == Some(&i) {
+            out.push(group("action", FeatureKind::Action, action.clone()));
+        } else if !state.contains(&i) && !action.contains(&i) {
+            let name = match f.name.as_str() {
+                "rewards" => "next.reward".to_string(),
+                "dones" => "next.done".to_string(),
+                n => n.to_string(),
+            };
+            out.push(one(i, name));
+        }
+    }
+    out
+}
+
+/// The values of column `c` for an episode of `n` frames, from the store features' values.
+fn out_values(
+    c: &OutColumn,
+    features: &[Feature],
+    vals: &mut [Option<Values>],
+    n: usize,
+) -> Values {
+    if c.names.is_none() {
+        return vals[c.sources[0]].take().expect("read once");
+    }
+    let width = c.feature.elements();
+    let mut out = vec![0f32; n * width];
+    let mut at = 0;
+    for &i in &c.sources {
+        let w = features[i].elements();
+        let mut v = Vec::with_capacity(n * w);
+        vals[i].as_ref().expect("read").extend_f32(&mut v);
+        for t in 0..n {
+            out[t * width + at..t * width + at + w].copy_from_slice(&v[t * w..(t + 1) * w]);
+        }
+        at += w;
+    }
+    Values::Float32(out)
+}
+
+/// The statistics of column `c`: its sources' per-element statistics, concatenated.
+fn out_stats(
+    c: &OutColumn,
+    features: &[Feature],
+    st: &ptpdata_schemas::StoreStats,
+) -> Option<ptpdata_schemas::FeatureStats> {
+    let parts: Vec<&ptpdata_schemas::FeatureStats> = c
+        .sources
+        .iter()
+        .map(|&i| st.features.get(&features[i].name))
+        .collect::<Option<_>>()?;
+    let cat = |get: fn(&ptpdata_schemas::FeatureStats) -> &Vec<f64>| -> Vec<f64> {
+        parts.iter().flat_map(|p| get(p).iter().copied()).collect()
+    };
+    Some(ptpdata_schemas::FeatureStats {
+        count: parts[0].count,
+        min: cat(|p| &p.min),
+        max: cat(|p| &p.max),
+        mean: cat(|p| &p.mean),
+        std: cat(|p| &p.std),
+        q01: cat(|p| &p.q01),
+        q10: cat(|p| &p.q10),
+        q50: cat(|p| &p.q50),
+        q90: cat(|p| &p.q90),
+        q99: cat(|p| &p.q99),
+    })
 }
 
 /// What an export wrote.
@@ -145,9 +314,11 @@ pub fn export_lerobot(
     let m = s.manifest().clone();
     let eps = s.episodes().to_vec();
     let fps = m.fps.or(opts.fps).unwrap_or(30.0);
-    let images: Vec<usize> = (0..m.features.len())
-        .filter(|&i| m.features[i].is_image())
-        .collect();
+    // From here on `feats` are the export's columns (renamed and grouped under `--names
+    // lerobot`); `m.features` are what the store holds.
+    let cols_out = out_columns(&m.features, opts.names);
+    let feats: Vec<Feature> = cols_out.iter().map(|c| c.feature.clone()).collect();
+    let images: Vec<usize> = (0..feats.len()).filter(|&i| feats[i].is_image()).collect();
     if !images.is_empty() && (fps.fract() != 0.0 || fps < 1.0) {
         return Err(Error::Layout {
             file: store.to_path_buf(),
@@ -182,7 +353,7 @@ pub fn export_lerobot(
     let mut writers: Vec<VideoWriter> = Vec::new();
     let mut video_paths = Vec::new();
     for &i in &images {
-        let f = &m.features[i];
+        let f = &feats[i];
         let rel = format!("videos/{}/chunk-000/file-000.mp4", f.name);
         let p = root.join(&rel);
         std::fs::create_dir_all(p.parent().expect("parent")).map_err(io(&p))?;
@@ -201,9 +372,7 @@ pub fn export_lerobot(
         );
         video_paths.push(rel);
     }
-    let lowdim: Vec<usize> = (0..m.features.len())
-        .filter(|&i| !m.features[i].is_image())
-        .collect();
+    let lowdim: Vec<usize> = (0..feats.len()).filter(|&i| !feats[i].is_image()).collect();
     let mut cols: Vec<Option<Values>> = vec![None; lowdim.len()];
     let (mut ts, mut fi, mut ei, mut gi, mut ti) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -213,6 +382,10 @@ pub fn export_lerobot(
         let n = e.length as usize;
         let vals = s.read_episode_values(k, &all)?;
         let mut vals: Vec<Option<Values>> = vals.into_iter().map(Some).collect();
+        let mut vals: Vec<Option<Values>> = cols_out
+            .iter()
+            .map(|c| Some(out_values(c, &m.features, &mut vals, n)))
+            .collect();
         for (slot, &i) in lowdim.iter().enumerate() {
             let v = vals[i].take().expect("read");
             match &mut cols[slot] {
@@ -224,7 +397,7 @@ pub fn export_lerobot(
             let Some(Values::Uint8(px)) = vals[i].take() else {
                 unreachable!("images are uint8")
             };
-            let frame = m.features[i].frame_bytes();
+            let frame = feats[i].frame_bytes();
             for t in 0..n {
                 w.push(&px[t * frame..(t + 1) * frame])
                     .map_err(|err| Error::Video {
@@ -258,7 +431,7 @@ pub fn export_lerobot(
     let mut fields = Vec::new();
     let mut arrays: Vec<ArrayRef> = Vec::new();
     for (slot, &i) in lowdim.iter().enumerate() {
-        let f = &m.features[i];
+        let f = &feats[i];
         let a = match cols[slot].take() {
             Some(v) => column(f, v)?,
             None => continue,
@@ -345,7 +518,7 @@ pub fn export_lerobot(
             )),
         );
         for &i in &images {
-            let k = &m.features[i].name;
+            let k = &feats[i].name;
             push(
                 format!("videos/{k}/chunk_index"),
                 Arc::new(Int64Array::from(vec![0i64; eps.len()])),
@@ -414,7 +587,7 @@ pub fn export_lerobot(
 
     // meta/info.json and meta/stats.json
     let mut features = serde_json::Map::new();
-    for f in &m.features {
+    for (f, c) in feats.iter().zip(&cols_out) {
         let v = if f.is_image() {
             serde_json::json!({
                 "dtype": "video",
@@ -430,7 +603,7 @@ pub fn export_lerobot(
             serde_json::json!({
                 "dtype": f.dtype.name(),
                 "shape": if f.shape.is_empty() { vec![1] } else { f.shape.clone() },
-                "names": null,
+                "names": c.names,
             })
         };
         features.insert(f.name.clone(), v);
@@ -481,10 +654,11 @@ pub fn export_lerobot(
     std::fs::create_dir_all(&meta).map_err(io(&meta))?;
     let st = s.stats()?;
     let mut stats = serde_json::Map::new();
-    for f in &m.features {
-        let Some(fs) = st.features.get(&f.name) else {
+    for (f, c) in feats.iter().zip(&cols_out) {
+        let Some(fs) = out_stats(c, &m.features, &st) else {
             continue;
         };
+        let fs = &fs;
         let conv = |v: &Vec<f64>| -> serde_json::Value {
             if f.is_image() {
                 // LeRobot: per channel, [0, 1], shape (C, 1, 1).

@@ -892,6 +892,8 @@ pub struct Decoded {
     pub publish_time: u64,
     /// The message.
     pub value: crate::ros2msg::RosValue,
+    /// Its place among its topic's messages in file order (0, 1, …).
+    pub ordinal: usize,
 }
 
 /// How a channel's messages are decoded.
@@ -983,24 +985,36 @@ pub fn for_each_message(
     topics: &[String],
     f: &mut dyn FnMut(Decoded) -> bool,
 ) -> Result<(), McapError> {
-    messages_of(file, FlatRecords::new(file, buf), topics, f)
+    messages_of(
+        file,
+        FlatRecords::new(file, buf),
+        topics,
+        &mut |_, _| true,
+        f,
+    )
 }
 
-/// [`for_each_message`] over a mapped file, its passed pages released as the scan goes.
+/// [`for_each_message`] over a mapped file, its passed pages released as the scan goes. `keep`
+/// sees each message's topic and ordinal before it is decoded: a message it refuses is skipped
+/// undecoded (the image pass of an episode wants a few frames of a long recording).
 pub fn for_each_message_in(
     m: &McapFile,
     topics: &[String],
+    keep: &mut dyn FnMut(&str, usize) -> bool,
     f: &mut dyn FnMut(Decoded) -> bool,
 ) -> Result<(), McapError> {
-    messages_of(m.path(), m.records(), topics, f)
+    messages_of(m.path(), m.records(), topics, keep, f)
 }
 
 fn messages_of(
     file: &Path,
     records: FlatRecords<'_>,
     topics: &[String],
+    keep: &mut dyn FnMut(&str, usize) -> bool,
     f: &mut dyn FnMut(Decoded) -> bool,
 ) -> Result<(), McapError> {
+    // Ordinals per topic name (two channels of one topic, a recorder restarted, count as one).
+    let mut ordinals: std::collections::HashMap<String, usize> = Default::default();
     use crate::ros2msg::Schema;
     let mut schemas: BTreeMap<u16, (String, String, Vec<u8>)> = BTreeMap::new();
     let mut channels: BTreeMap<u16, Option<(String, Codec)>> = BTreeMap::new();
@@ -1056,6 +1070,17 @@ fn messages_of(
                 let Some(Some((topic, codec))) = channels.get(&header.channel_id) else {
                     continue;
                 };
+                let ordinal = {
+                    let o = match ordinals.get_mut(topic.as_str()) {
+                        Some(o) => o,
+                        None => ordinals.entry(topic.clone()).or_insert(0),
+                    };
+                    *o += 1;
+                    *o - 1
+                };
+                if !keep(topic, ordinal) {
+                    continue;
+                }
                 let value = match codec {
                     Codec::Cdr(schema) => schema.decode(&data),
                     Codec::Json => serde_json::from_slice::<Value>(&data)
@@ -1074,6 +1099,7 @@ fn messages_of(
                     log_time: header.log_time,
                     publish_time: header.publish_time,
                     value,
+                    ordinal,
                 });
                 if !go {
                     return Ok(());

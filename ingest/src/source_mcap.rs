@@ -520,18 +520,13 @@ impl Mcap {
             let mut times: Vec<Vec<(i64, usize)>> = vec![Vec::new(); nf];
             let mut values: Vec<Vec<Vec<f64>>> = vec![Vec::new(); nf];
             let mut markers = Vec::new();
-            let mut ordinals: HashMap<String, usize> = HashMap::new();
             let mut failure: Option<Error> = None;
             let marker_topic = match &mapping.episodes {
                 EpisodeSplit::Topic { topic } => Some(topic.clone()),
                 _ => None,
             };
-            for_each_message_in(&mapped, &topics, &mut |d: Decoded| {
-                let ord = {
-                    let o = ordinals.entry(d.topic.clone()).or_insert(0);
-                    *o += 1;
-                    *o - 1
-                };
+            for_each_message_in(&mapped, &topics, &mut |_, _| true, &mut |d: Decoded| {
+                let ord = d.ordinal;
                 let log = d.log_time as i64;
                 let hdr = header_time(&d.value);
                 if marker_topic.as_deref() == Some(d.topic.as_str()) {
@@ -916,15 +911,14 @@ impl OpenedSource for Mcap {
             }
             let topics: Vec<String> = images.keys().cloned().collect();
             let mapped = crate::mcap_read::McapFile::open(&fd.path).map_err(Error::from)?;
-            let mut ordinals: HashMap<String, usize> = HashMap::new();
             let mut left = wanted.len();
             let mut failure: Option<Error> = None;
-            for_each_message_in(&mapped, &topics, &mut |d: Decoded| {
-                let ord = {
-                    let o = ordinals.entry(d.topic.clone()).or_insert(0);
-                    *o += 1;
-                    *o - 1
-                };
+            // Only the frames this episode uses are decoded; the scan stops after the last.
+            let keep_set: std::collections::HashSet<(String, usize)> =
+                wanted.keys().cloned().collect();
+            let mut keep = |topic: &str, ord: usize| keep_set.contains(&(topic.to_string(), ord));
+            for_each_message_in(&mapped, &topics, &mut keep, &mut |d: Decoded| {
+                let ord = d.ordinal;
                 if let Some(slots) = wanted.get(&(d.topic.clone(), ord)) {
                     match decode_image(&d.value) {
                         Ok((h, w, px)) => {

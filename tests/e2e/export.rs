@@ -134,3 +134,88 @@ fn export_of_a_missing_store_fails_and_writes_nothing() {
     let leftovers: Vec<_> = std::fs::read_dir(d.path()).unwrap().flatten().collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
+
+/// `export --names lerobot` writes what LeRobot's policies look for, and the real `lerobot`
+/// package (0.6.1, its own Python 3.12 venv made by scripts/setup.sh) loads it: policy features
+/// STATE / ACTION / VISUAL, `observation.state` the store's low-dim observations concatenated,
+/// `action` the actions, frames decoded, `delta_timestamps` windows padded at the episode end.
+#[test]
+fn lerobot_names_export_loads_in_the_real_lerobot() {
+    let d = tmp();
+    let src = fixture(d.path(), "good");
+    let a = d.path().join("a");
+    ingest(&src, &a, &[]).ok();
+    let out = d.path().join("lr");
+    export(
+        &a,
+        "lerobot-v3",
+        &out,
+        &["--names", "lerobot", "--codec", "h264"],
+    )
+    .ok();
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("meta/info.json")).unwrap()).unwrap();
+    let f = &info["features"];
+    for k in [
+        "observation.state",
+        "action",
+        "observation.images.agentview",
+        "observation.images.robot0_eye_in_hand",
+        "next.reward",
+        "next.done",
+        "states",
+    ] {
+        assert!(f.get(k).is_some(), "info.json lacks {k}: {f}");
+    }
+    assert!(f.get("obs.agentview_image").is_none() && f.get("actions").is_none());
+    let names: Vec<&str> = f["observation.state"]["names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    // The int and float observations in store order (the bool flag and the simulator state
+    // stay out), each element named.
+    assert_eq!(names.first(), Some(&"ints_int16_0"), "{names:?}");
+    assert!(
+        names.contains(&"robot0_eef_pos_2") && names.contains(&"object_9"),
+        "{names:?}"
+    );
+    assert_eq!(
+        f["observation.state"]["shape"],
+        serde_json::json!([names.len()])
+    );
+    assert_eq!(f["observation.state"]["dtype"], "float32");
+    let stats: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("meta/stats.json")).unwrap()).unwrap();
+    assert_eq!(
+        stats["observation.state"]["mean"].as_array().unwrap().len(),
+        names.len()
+    );
+    // The real LeRobot.
+    let lerobot = repo().join(".cache/venv-lerobot/bin/python");
+    assert!(
+        lerobot.exists(),
+        "{} not found: scripts/setup.sh makes the LeRobot venv",
+        lerobot.display()
+    );
+    let o = run(std::process::Command::new(&lerobot)
+        .arg(repo().join("tests/e2e/py/check_lerobot_names.py"))
+        .arg(&out)
+        .arg(&a));
+    assert_eq!(
+        o.code, 0,
+        "LeRobot rejected the export:\n{}\n{}",
+        o.stdout, o.stderr
+    );
+    eprintln!("{}", o.stdout);
+    // --names is a LeRobot-export option.
+    let o = export(
+        &a,
+        "robomimic",
+        &d.path().join("x.hdf5"),
+        &["--names", "lerobot"],
+    );
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(o.stderr.contains("--names"), "{}", o.stderr);
+}

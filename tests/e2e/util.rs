@@ -22,7 +22,7 @@ impl Out {
     }
 }
 
-fn run(cmd: &mut Command) -> Out {
+pub fn run(cmd: &mut Command) -> Out {
     let o = cmd
         .output()
         .unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));

@@ -39,6 +39,10 @@ pub enum BenchCommand {
     /// 0..255, stored as uint8) vs the same data as robomimic HDF5, same run: seconds, peak RSS
     /// and the ratio (target: within 2x of the HDF5 path).
     Zarr(super::bench_zarr::ZarrBench),
+    /// MCAP recordings larger than memory: `mcap info` and `ingest --mapping` on a generated
+    /// ROS 2-shaped recording (raw 640x480 camera) at two sizes, several GiB; wall time and peak
+    /// RSS, which should not grow with the file.
+    Mcap(super::bench_mcap::McapBench),
     /// Scripted MuJoCo collection (aloha-return, square-long; one 84x84 camera): seconds per episode on one
     /// worker (target <= 5 s per 400 steps) and the speed-up on all cores.
     Collect(super::bench_collect::CollectBench),
@@ -58,6 +62,7 @@ impl BenchCommand {
             BenchCommand::Lerobot(b) => b.run(),
             BenchCommand::Collect(b) => b.run(),
             BenchCommand::Zarr(b) => b.run(),
+            BenchCommand::Mcap(b) => b.run(),
             BenchCommand::Threads(b) => b.run(),
         }
     }

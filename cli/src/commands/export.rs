@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::ValueEnum;
-use ptpdata_ingest::export::{export_lerobot, export_robomimic, LerobotExportOptions};
+use ptpdata_ingest::export::{export_lerobot, export_robomimic, ExportNames, LerobotExportOptions};
 use ptpdata_ingest::video::Codec;
 
 use crate::util::{human_bytes, print_json, EpisodeBar};
@@ -28,6 +28,17 @@ pub enum VideoCodec {
     H264,
 }
 
+/// Feature names of a LeRobot export.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Names {
+    /// The store's own names (a robomimic store keeps `obs.agentview_image`, `actions`).
+    Keep,
+    /// What LeRobot's policies look for: `observation.images.<camera>`, the low-dim
+    /// observations concatenated (float32) into `observation.state` (element names in
+    /// info.json), the actions into `action`, `next.reward` / `next.done`.
+    Lerobot,
+}
+
 /// Arguments of `ptpdata export`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -41,6 +52,9 @@ pub struct Args {
     /// Video codec of image features (lerobot-v3).
     #[arg(long, value_enum, default_value = "av1")]
     pub codec: VideoCodec,
+    /// Feature names (lerobot-v3).
+    #[arg(long, value_enum, default_value = "keep")]
+    pub names: Names,
     /// Frame rate to record when the store has none (lerobot-v3).
     #[arg(long)]
     pub fps: Option<f64>,
@@ -57,6 +71,11 @@ pub struct Args {
 
 impl Args {
     pub fn run(&self) -> anyhow::Result<i32> {
+        if matches!(self.to, To::Robomimic) && matches!(self.names, Names::Lerobot) {
+            anyhow::bail!(
+                "--names lerobot applies to --to lerobot-v3; a robomimic export uses robomimic's names"
+            );
+        }
         let bar = EpisodeBar::new(self.quiet || self.json, "export");
         let t0 = std::time::Instant::now();
         let res = match self.to {
@@ -70,6 +89,10 @@ impl Args {
                     },
                     fps: self.fps,
                     overwrite: self.overwrite,
+                    names: match self.names {
+                        Names::Keep => ExportNames::Keep,
+                        Names::Lerobot => ExportNames::Lerobot,
+                    },
                 },
                 &bar,
             ),

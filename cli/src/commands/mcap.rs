@@ -113,7 +113,7 @@ impl McapCommand {
                 let mapped = mcap_read::McapFile::open(file)?;
                 let mut out = std::io::BufWriter::new(std::io::stdout().lock());
                 let (mut n, mut werr) = (0usize, None);
-                mcap_read::for_each_message_in(&mapped, topic, &mut |m| {
+                mcap_read::for_each_message_in(&mapped, topic, &mut |_, _| true, &mut |m| {
                     let line = serde_json::json!({
                         "topic": m.topic,
                         "log_time": m.log_time,

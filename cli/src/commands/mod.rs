@@ -4,6 +4,7 @@ mod bench;
 mod bench_cache;
 mod bench_collect;
 mod bench_lerobot;
+mod bench_mcap;
 mod bench_sampler;
 mod bench_threads;
 mod bench_train;
