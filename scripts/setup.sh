@@ -11,6 +11,7 @@
 #     fixtures, bench reference), PyTorch 2.11.0, pytest and maturin; and the `ptpdata` Python
 #     package itself (python/), built by maturin into .venv
 #   - .cache/venv-lerobot/: Python 3.12 with the real lerobot 0.6.1 (the LeRobot-names export test)
+#   - .cache/venv-zarr3/: zarr-python 3 (zarr v3 and v3 zip stores for the zarr tests)
 #   - .cache/libtorch/: the CPU part of libtorch 2.11.0 (what tch 0.24 links against), unzipped from
 #     the PyPI torch wheel (headers + CPU libraries only, ~0.5 GB; no 4.7 GB Python install)
 set -euo pipefail
@@ -225,6 +226,17 @@ if [ ! -f "$lr_stamp" ]; then
   "$py312" -m venv .cache/venv-lerobot
   .cache/venv-lerobot/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "$LEROBOT_PKG" >&2
   touch "$lr_stamp"
+fi
+# .cache/venv-zarr3/: zarr-python 3 (zarr v3 stores, its default format) for the zarr tests; it
+# cannot share .venv with the zarr 2 that Diffusion Policy writes with. ~140 MB, seconds.
+ZARR3_PACKAGES=("zarr==3.1.6" "numcodecs==0.16.6" "numpy==2.3.5")
+z3_stamp=".cache/venv-zarr3/.ptpdata-$(printf '%s ' "${ZARR3_PACKAGES[@]}" | sha256sum | cut -c1-16)"
+if [ ! -f "$z3_stamp" ]; then
+  echo "setup: creating .cache/venv-zarr3 with ${ZARR3_PACKAGES[*]}" >&2
+  rm -rf .cache/venv-zarr3
+  python3 -m venv .cache/venv-zarr3
+  .cache/venv-zarr3/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "${ZARR3_PACKAGES[@]}" >&2
+  touch "$z3_stamp"
 fi
 # The Python package (python/: PyO3, abi3), built in release mode and installed into .venv as an
 # editable package; cargo makes the rebuild a no-op when nothing changed. It links no libtorch.

@@ -1,15 +1,22 @@
 //! Diffusion Policy zarr replay buffers → store episodes.
 //!
-//! Layout read (REFERENCE §5): a zarr v2 directory store with `data/<key>` arrays that
-//! concatenate every step of every episode along axis 0 and `meta/episode_ends` (cumulative
-//! int64 ends). Each array is `.zarray` metadata (shape, chunks, `<f4`-style dtype, compressor,
+//! Layout read (REFERENCE §5): `data/<key>` arrays that concatenate every step of every episode
+//! along axis 0 and `meta/episode_ends` (cumulative int64 ends), in a directory store or a zip
+//! store (`.zarr.zip`, Diffusion Policy's real-robot datasets; zarr writes their entries stored).
+//! An array is zarr **v2** — `.zarray` metadata (shape, chunks, `<f4`-style dtype, compressor,
 //! fill value, C order) plus one file per chunk, named by chunk coordinates joined by the
-//! array's `dimension_separator`.
+//! array's `dimension_separator` — or zarr **v3**, what zarr-python 3 writes by default:
+//! `zarr.json` (shape, `data_type`, a regular `chunk_grid`, `chunk_key_encoding` default
+//! `c/0/0` or v2 `0.0`, `fill_value`, and a codec chain of `bytes` (either endian) and at most one
+//! of blosc, zstd, gzip). Sharded v3 arrays, `transpose` and checksum codecs, and Diffusion
+//! Policy's JPEG 2000 image codec (`imagecodecs_jpeg2k`) are refused with an error that names
+//! them.
 //!
 //! Decisions:
-//! - a small reader of our own rather than a general zarr library: the replay buffer uses a
-//!   narrow slice of zarr v2 (directory store, no filters, C order), and reading only the chunks
-//!   an episode overlaps keeps memory at one episode; chunks may be split along any axis;
+//! - a small reader of our own rather than a general zarr library (the `zarrs` crate): the
+//!   replay buffer uses a narrow slice of zarr (no filters, C order, one compressor), the v3
+//!   metadata and the zip store are each a page on top of the v2 reader, and reading only the
+//!   chunks an episode overlaps keeps memory at one episode; chunks may be split along any axis;
 //! - compressors: Blosc (through the system c-blosc, any inner codec and shuffle — what
 //!   zarr-python and Diffusion Policy write by default), zstd, zlib and gzip; a missing chunk
 //!   file is the array's fill value, as zarr defines;
@@ -35,11 +42,19 @@ impl Source for ZarrSource {
     }
 
     fn expects(&self) -> &'static str {
-        "a Diffusion Policy zarr replay buffer directory (data/<key>, meta/episode_ends)"
+        "a Diffusion Policy zarr replay buffer (data/<key>, meta/episode_ends; zarr v2 or v3, a directory or a .zip store)"
     }
 
     fn can_read(&self, path: &Path) -> bool {
-        path.is_dir() && path.join("meta/episode_ends/.zarray").is_file()
+        if path.is_dir() {
+            return ["meta/episode_ends/.zarray", "meta/episode_ends/zarr.json"]
+                .iter()
+                .any(|m| path.join(m).is_file());
+        }
+        path.extension().is_some_and(|e| e == "zip")
+            && Backing::zip(path).is_ok_and(|b| {
+                b.exists("meta/episode_ends/.zarray") || b.exists("meta/episode_ends/zarr.json")
+            })
     }
 
     fn open(&self, path: &Path, settings: &SourceSettings) -> Result<Box<dyn OpenedSource>> {
@@ -56,9 +71,135 @@ enum Compressor {
     Gzip,
 }
 
-/// One zarr v2 array.
+/// Where a buffer's files are: a directory, or the entries of a zip file.
+enum Backing {
+    Dir(PathBuf),
+    Zip {
+        path: PathBuf,
+        archive: std::sync::Mutex<zip::ZipArchive<std::fs::File>>,
+        names: std::collections::BTreeSet<String>,
+    },
+}
+
+impl std::fmt::Debug for Backing {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.root().display())
+    }
+}
+
+impl Backing {
+    fn zip(path: &Path) -> Result<Backing> {
+        let io = |e: std::io::Error| Error::Io {
+            path: path.to_path_buf(),
+            source: e,
+        };
+        let f = std::fs::File::open(path).map_err(io)?;
+        let archive = zip::ZipArchive::new(f)
+            .map_err(|e| layout(path, "file", format!("a zip archive ({e})")))?;
+        let names = archive.file_names().map(|n| n.to_string()).collect();
+        Ok(Backing::Zip {
+            path: path.to_path_buf(),
+            archive: std::sync::Mutex::new(archive),
+            names,
+        })
+    }
+
+    fn root(&self) -> &Path {
+        match self {
+            Backing::Dir(p) | Backing::Zip { path: p, .. } => p,
+        }
+    }
+
+    /// The path errors name for `key` (`buffer.zarr.zip/data/img/.zarray` inside a zip).
+    fn display(&self, key: &str) -> PathBuf {
+        self.root().join(key)
+    }
+
+    fn exists(&self, key: &str) -> bool {
+        match self {
+            Backing::Dir(d) => d.join(key).is_file(),
+            Backing::Zip { names, .. } => names.contains(key),
+        }
+    }
+
+    /// The bytes of `key`; `None` when there is no such file (a missing chunk).
+    fn read(&self, key: &str) -> Result<Option<Vec<u8>>> {
+        match self {
+            Backing::Dir(d) => match std::fs::read(d.join(key)) {
+                Ok(b) => Ok(Some(b)),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+                Err(e) => Err(Error::Io {
+                    path: d.join(key),
+                    source: e,
+                }),
+            },
+            Backing::Zip { archive, names, .. } => {
+                if !names.contains(key) {
+                    return Ok(None);
+                }
+                let mut a = archive.lock().unwrap_or_else(|p| p.into_inner());
+                let mut entry = a
+                    .by_name(key)
+                    .map_err(|e| layout(&self.display(key), "zip entry", format!("a readable entry ({e}); ptpdata reads stored (uncompressed) entries, as zarr's ZipStore writes them")))?;
+                // Bounded by the entry's declared size, itself bounded by the file.
+                let mut out = Vec::with_capacity((entry.size() as usize).min(MAX_CHUNK_BYTES));
+                std::io::Read::read_to_end(&mut entry, &mut out).map_err(|e| Error::Io {
+                    path: self.display(key),
+                    source: e,
+                })?;
+                Ok(Some(out))
+            }
+        }
+    }
+
+    /// The names directly below `prefix` (`data` → the array keys).
+    fn children(&self, prefix: &str) -> Result<Vec<String>> {
+        match self {
+            Backing::Dir(d) => {
+                let dir = d.join(prefix);
+                Ok(std::fs::read_dir(&dir)
+                    .map_err(|e| Error::Io {
+                        path: dir.clone(),
+                        source: e,
+                    })?
+                    .flatten()
+                    .filter(|e| e.path().is_dir())
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .collect())
+            }
+            Backing::Zip { names, .. } => {
+                let head = format!("{prefix}/");
+                let mut out: Vec<String> = names
+                    .iter()
+                    .filter_map(|n| {
+                        n.strip_prefix(&head)?
+                            .split_once('/')
+                            .map(|x| x.0.to_string())
+                    })
+                    .collect();
+                out.dedup();
+                Ok(out)
+            }
+        }
+    }
+}
+
+/// How chunk coordinates become file names.
+#[derive(Clone, Debug)]
+enum ChunkKeys {
+    /// v2 (and v3's `v2` encoding): `0.0.0` with the separator.
+    V2(String),
+    /// v3's `default` encoding: `c/0/0/0` (or `c.0.0.0`).
+    Default(String),
+}
+
+/// One zarr array (v2 or v3).
 #[derive(Clone, Debug)]
 struct Array {
+    store: Arc<Backing>,
+    /// The array's key (`data/img`).
+    key: String,
+    /// Its metadata file, for errors.
     dir: PathBuf,
     shape: Vec<usize>,
     chunks: Vec<usize>,
@@ -66,7 +207,7 @@ struct Array {
     big_endian: bool,
     compressor: Compressor,
     fill: Vec<u8>,
-    sep: String,
+    chunk_keys: ChunkKeys,
     /// The last few decoded chunks: episodes are usually shorter than a chunk, so consecutive
     /// episodes (read by one worker, in order) would otherwise decode the same chunk again.
     recent: Arc<std::sync::Mutex<RecentChunks>>,
@@ -90,14 +231,100 @@ const RECENT_CHUNKS: usize = 8;
 /// Bytes of decoded chunks an array keeps at most (beyond its newest chunk).
 const RECENT_BYTES: usize = 48 << 20;
 
+/// Checks that sizes read from metadata are within what the reader allocates.
+fn check_sizes(
+    shape: &[usize],
+    chunks: &[usize],
+    bad: &dyn Fn(&str, String) -> Error,
+) -> Result<()> {
+    if shape.is_empty() || chunks.len() != shape.len() || chunks.contains(&0) {
+        return Err(bad(
+            "chunks",
+            format!("one positive chunk size per dimension of {shape:?}, found {chunks:?}"),
+        ));
+    }
+    let elems = |dims: &[usize]| dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    if elems(chunks).is_none_or(|n| n.saturating_mul(8) > MAX_CHUNK_BYTES) {
+        return Err(bad(
+            "chunks",
+            format!("chunks of at most {MAX_CHUNK_BYTES} bytes, found {chunks:?}"),
+        ));
+    }
+    if elems(&shape[1..]).is_none_or(|n| n.saturating_mul(8) > MAX_FRAME_BYTES)
+        || elems(shape).is_none()
+    {
+        return Err(bad(
+            "shape",
+            format!("frames of at most {MAX_FRAME_BYTES} bytes, found shape {shape:?}"),
+        ));
+    }
+    Ok(())
+}
+
+/// The fill value's bytes for `dtype` (little-endian); `NaN`/`Infinity` strings for floats (v3).
+fn fill_bytes(v: Option<&Json>, dtype: DType) -> Vec<u8> {
+    let size = dtype.size();
+    let float = |f: f64| match dtype {
+        DType::Float32 => (f as f32).to_le_bytes().to_vec(),
+        _ => f.to_le_bytes().to_vec(),
+    };
+    let mut b = match v {
+        Some(Json::Number(n)) => match dtype {
+            DType::Float32 | DType::Float64 => float(n.as_f64().unwrap_or(0.0)),
+            _ => (n.as_i64().unwrap_or(n.as_f64().unwrap_or(0.0) as i64)).to_le_bytes()[..size]
+                .to_vec(),
+        },
+        Some(Json::String(s)) if matches!(dtype, DType::Float32 | DType::Float64) => {
+            float(match s.as_str() {
+                "Infinity" => f64::INFINITY,
+                "-Infinity" => f64::NEG_INFINITY,
+                _ => f64::NAN,
+            })
+        }
+        Some(Json::Bool(x)) => vec![*x as u8],
+        _ => vec![0u8; size],
+    };
+    b.resize(size, 0);
+    b
+}
+
+/// A compressor's id as a [`Compressor`]; DP's JPEG 2000 and anything else are refused by name.
+fn compressor_of(id: Option<&str>, bad: &dyn Fn(&str, String) -> Error) -> Result<Compressor> {
+    match id {
+        Some("blosc") => Ok(Compressor::Blosc),
+        Some("zstd") => Ok(Compressor::Zstd),
+        Some("zlib") => Ok(Compressor::Zlib),
+        Some("gzip") => Ok(Compressor::Gzip),
+        Some(j2k) if j2k.contains("jpeg2k") || j2k.contains("jpeg2000") => Err(bad(
+            "compressor",
+            format!(
+                "blosc, zstd, zlib or gzip, found {j2k:?}: Diffusion Policy's JPEG 2000 image \
+                 codec (imagecodecs) is not decoded by ptpdata; read the array with imagecodecs \
+                 registered (`from imagecodecs.numcodecs import register_codecs`) and write it \
+                 back with zarr's default Blosc compressor"
+            ),
+        )),
+        other => Err(bad(
+            "compressor",
+            format!("blosc, zstd, zlib or gzip, found {other:?}"),
+        )),
+    }
+}
+
 impl Array {
-    fn open(dir: &Path) -> Result<Array> {
-        let meta = dir.join(".zarray");
-        let text = std::fs::read_to_string(&meta).map_err(|e| Error::Io {
-            path: meta.clone(),
-            source: e,
+    fn open(store: &Arc<Backing>, key: &str) -> Result<Array> {
+        if !store.exists(&format!("{key}/.zarray")) && store.exists(&format!("{key}/zarr.json")) {
+            return Array::open_v3(store, key);
+        }
+        let meta = store.display(&format!("{key}/.zarray"));
+        let text = store.read(&format!("{key}/.zarray"))?.ok_or_else(|| {
+            layout(
+                &store.display(key),
+                key,
+                "a zarr array (.zarray for v2, zarr.json for v3)",
+            )
         })?;
-        let j: Json = serde_json::from_str(&text)
+        let j: Json = serde_json::from_slice(&text)
             .map_err(|e| layout(&meta, "file", format!("zarr v2 array metadata ({e})")))?;
         let bad = |what: &str, exp: String| layout(&meta, what, exp);
         if j.get("zarr_format").and_then(|v| v.as_u64()) != Some(2) {
@@ -110,28 +337,8 @@ impl Array {
         };
         let shape = ints("shape")?;
         let chunks = ints("chunks")?;
-        if shape.is_empty() || chunks.len() != shape.len() || chunks.contains(&0) {
-            return Err(bad(
-                "chunks",
-                format!("one positive chunk size per dimension of {shape:?}, found {chunks:?}"),
-            ));
-        }
         // Sizes come from the file: bound them before anything is allocated from them.
-        let elems = |dims: &[usize]| dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
-        if elems(&chunks).is_none_or(|n| n.saturating_mul(8) > MAX_CHUNK_BYTES) {
-            return Err(bad(
-                "chunks",
-                format!("chunks of at most {MAX_CHUNK_BYTES} bytes, found {chunks:?}"),
-            ));
-        }
-        if elems(&shape[1..]).is_none_or(|n| n.saturating_mul(8) > MAX_FRAME_BYTES)
-            || elems(&shape).is_none()
-        {
-            return Err(bad(
-                "shape",
-                format!("frames of at most {MAX_FRAME_BYTES} bytes, found shape {shape:?}"),
-            ));
-        }
+        check_sizes(&shape, &chunks, &bad)?;
         let dt = j
             .get("dtype")
             .and_then(|v| v.as_str())
@@ -174,50 +381,156 @@ impl Array {
         }
         let compressor = match j.get("compressor") {
             None | Some(Json::Null) => Compressor::None,
-            Some(c) => match c.get("id").and_then(|v| v.as_str()) {
-                Some("blosc") => Compressor::Blosc,
-                Some("zstd") => Compressor::Zstd,
-                Some("zlib") => Compressor::Zlib,
-                Some("gzip") => Compressor::Gzip,
-                other => {
-                    return Err(bad(
-                        "compressor",
-                        format!("blosc, zstd, zlib or gzip, found {other:?}"),
-                    ))
-                }
-            },
+            Some(c) => compressor_of(c.get("id").and_then(|v| v.as_str()), &bad)?,
         };
-        let size = dtype.size();
-        let fill = match j.get("fill_value") {
-            Some(Json::Number(n)) => {
-                let f = n.as_f64().unwrap_or(0.0);
-                let mut b = match dtype {
-                    DType::Float32 => (f as f32).to_le_bytes().to_vec(),
-                    DType::Float64 => f.to_le_bytes().to_vec(),
-                    _ => (n.as_i64().unwrap_or(f as i64)).to_le_bytes()[..size].to_vec(),
-                };
-                b.truncate(size);
-                b
-            }
-            Some(Json::Bool(x)) => vec![*x as u8],
-            _ => vec![0u8; size],
-        };
+        let fill = fill_bytes(j.get("fill_value"), dtype);
         Ok(Array {
-            dir: dir.to_path_buf(),
+            store: store.clone(),
+            key: key.to_string(),
+            dir: store.display(key),
             shape,
             chunks,
             dtype,
             big_endian,
             compressor,
             fill,
-            sep: j
-                .get("dimension_separator")
-                .and_then(|v| v.as_str())
-                .unwrap_or(".")
-                .to_string(),
+            chunk_keys: ChunkKeys::V2(
+                j.get("dimension_separator")
+                    .and_then(|v| v.as_str())
+                    .unwrap_or(".")
+                    .to_string(),
+            ),
             recent: Default::default(),
             as_u8: false,
         })
+    }
+
+    /// A zarr v3 array (`zarr.json`).
+    fn open_v3(store: &Arc<Backing>, key: &str) -> Result<Array> {
+        let meta = store.display(&format!("{key}/zarr.json"));
+        let text = store
+            .read(&format!("{key}/zarr.json"))?
+            .ok_or_else(|| layout(&meta, "file", "zarr v3 array metadata"))?;
+        let j: Json = serde_json::from_slice(&text)
+            .map_err(|e| layout(&meta, "file", format!("zarr v3 array metadata ({e})")))?;
+        let bad = |what: &str, exp: String| layout(&meta, what, exp);
+        if j.get("zarr_format").and_then(|v| v.as_u64()) != Some(3) {
+            return Err(bad("zarr_format", "3".into()));
+        }
+        if j.get("node_type").and_then(|v| v.as_str()) != Some("array") {
+            return Err(bad("node_type", "\"array\"".into()));
+        }
+        let list = |v: Option<&Json>, what: &str| -> Result<Vec<usize>> {
+            v.and_then(|v| serde_json::from_value::<Vec<usize>>(v.clone()).ok())
+                .ok_or_else(|| bad(what, "a list of integers".into()))
+        };
+        let shape = list(j.get("shape"), "shape")?;
+        let grid = j.get("chunk_grid");
+        if grid.and_then(|g| g.get("name")).and_then(|n| n.as_str()) != Some("regular") {
+            return Err(bad("chunk_grid", "a regular chunk grid".into()));
+        }
+        let chunks = list(
+            grid.and_then(|g| g.pointer("/configuration/chunk_shape")),
+            "chunk_grid.configuration.chunk_shape",
+        )?;
+        check_sizes(&shape, &chunks, &bad)?;
+        let dtype = match j.get("data_type").and_then(|v| v.as_str()) {
+            Some("bool") => DType::Bool,
+            Some("int8") => DType::Int8,
+            Some("int16") => DType::Int16,
+            Some("int32") => DType::Int32,
+            Some("int64") => DType::Int64,
+            Some("uint8") => DType::Uint8,
+            Some("uint16") => DType::Uint16,
+            Some("uint32") => DType::Uint32,
+            Some("uint64") => DType::Uint64,
+            Some("float32") => DType::Float32,
+            Some("float64") => DType::Float64,
+            other => {
+                return Err(bad(
+                    "data_type",
+                    format!(
+                        "a numeric data type (float32, int64, uint8, bool, …), found {other:?}"
+                    ),
+                ))
+            }
+        };
+        let enc = j.get("chunk_key_encoding");
+        let sep = enc
+            .and_then(|e| e.pointer("/configuration/separator"))
+            .and_then(|v| v.as_str());
+        let chunk_keys = match enc.and_then(|e| e.get("name")).and_then(|n| n.as_str()) {
+            None | Some("default") => ChunkKeys::Default(sep.unwrap_or("/").to_string()),
+            Some("v2") => ChunkKeys::V2(sep.unwrap_or(".").to_string()),
+            Some(other) => {
+                return Err(bad(
+                    "chunk_key_encoding",
+                    format!("default or v2, found {other:?}"),
+                ))
+            }
+        };
+        let codecs = j
+            .get("codecs")
+            .and_then(|c| c.as_array())
+            .ok_or_else(|| bad("codecs", "a list of codecs".into()))?;
+        let (mut big_endian, mut compressor, mut seen_bytes) = (false, Compressor::None, false);
+        for c in codecs {
+            let name = c.get("name").and_then(|n| n.as_str()).unwrap_or("?");
+            match name {
+                "bytes" if !seen_bytes => {
+                    seen_bytes = true;
+                    big_endian =
+                        c.pointer("/configuration/endian").and_then(|e| e.as_str()) == Some("big");
+                }
+                "blosc" | "zstd" | "gzip" if seen_bytes && compressor == Compressor::None => {
+                    compressor = compressor_of(Some(name), &bad)?;
+                }
+                "sharding_indexed" => {
+                    return Err(bad(
+                        "codecs",
+                        "an unsharded array: sharding_indexed (zarr v3 shards) is not read; \
+                         rewrite the array without shards (zarr.create_array(..., shards=None))"
+                            .into(),
+                    ))
+                }
+                other => {
+                    return Err(bad(
+                        "codecs",
+                        format!(
+                            "the codec chain [bytes] + one of blosc, zstd, gzip, found {other:?} \
+                             in {}",
+                            serde_json::Value::Array(codecs.clone())
+                        ),
+                    ))
+                }
+            }
+        }
+        if !seen_bytes {
+            return Err(bad("codecs", "a bytes codec".into()));
+        }
+        Ok(Array {
+            store: store.clone(),
+            key: key.to_string(),
+            dir: store.display(key),
+            shape,
+            chunks,
+            dtype,
+            big_endian,
+            compressor,
+            fill: fill_bytes(j.get("fill_value"), dtype),
+            chunk_keys,
+            recent: Default::default(),
+            as_u8: false,
+        })
+    }
+
+    /// The store key of chunk `coords`.
+    fn chunk_key(&self, coords: &[usize]) -> String {
+        let c: Vec<String> = coords.iter().map(|c| c.to_string()).collect();
+        match &self.chunk_keys {
+            ChunkKeys::V2(sep) => format!("{}/{}", self.key, c.join(sep)),
+            ChunkKeys::Default(sep) => format!("{}/c{sep}{}", self.key, c.join(sep)),
+        }
     }
 
     /// Bytes of one element.
@@ -241,15 +554,11 @@ impl Array {
 
     /// The decoded bytes of chunk `coords` (full chunk shape, fill value when absent).
     fn chunk(&self, coords: &[usize]) -> Result<Vec<u8>> {
-        let name: Vec<String> = coords.iter().map(|c| c.to_string()).collect();
-        let path = self.dir.join(name.join(&self.sep));
+        let key = self.chunk_key(coords);
+        let path = self.store.display(&key);
         let n: usize = self.chunks.iter().product::<usize>() * self.item();
-        let raw = match std::fs::read(&path) {
-            Ok(b) => b,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                return Ok(self.fill.iter().copied().cycle().take(n).collect());
-            }
-            Err(e) => return Err(Error::Io { path, source: e }),
+        let Some(raw) = self.store.read(&key)? else {
+            return Ok(self.fill.iter().copied().cycle().take(n).collect());
         };
         let bad = |why: String| layout(&path, "chunk", why);
         let mut out = match self.compressor {
@@ -486,6 +795,7 @@ fn blosc_decompress(src: &[u8], n: usize) -> std::result::Result<Vec<u8>, String
 /// An opened replay buffer.
 pub struct Zarr {
     root: PathBuf,
+    store: Arc<Backing>,
     arrays: Vec<Array>,
     ends: Vec<usize>,
     plan: DatasetPlan,
@@ -597,8 +907,13 @@ fn bytes_to_values(dtype: DType, b: Vec<u8>) -> Values {
 impl Zarr {
     /// Opens the replay buffer at `root`.
     pub fn open(root: &Path, settings: &SourceSettings) -> Result<Zarr> {
-        let ends_arr = Array::open(&root.join("meta/episode_ends"))?;
-        let meta = root.join("meta/episode_ends/.zarray");
+        let store = Arc::new(if root.is_file() {
+            Backing::zip(root)?
+        } else {
+            Backing::Dir(root.to_path_buf())
+        });
+        let ends_arr = Array::open(&store, "meta/episode_ends")?;
+        let meta = ends_arr.dir.clone();
         if ends_arr.shape.len() != 1
             || !matches!(
                 ends_arr.dtype,
@@ -633,15 +948,14 @@ impl Zarr {
             prev = e;
         }
         let total = *ends.last().expect("non-empty");
-        let data = root.join("data");
-        let mut keys: Vec<String> = std::fs::read_dir(&data)
-            .map_err(|e| Error::Io {
-                path: data.clone(),
-                source: e,
-            })?
-            .flatten()
-            .filter(|e| e.path().join(".zarray").is_file())
-            .map(|e| e.file_name().to_string_lossy().into_owned())
+        let data = store.display("data");
+        let mut keys: Vec<String> = store
+            .children("data")?
+            .into_iter()
+            .filter(|k| {
+                store.exists(&format!("data/{k}/.zarray"))
+                    || store.exists(&format!("data/{k}/zarr.json"))
+            })
             .collect();
         keys.sort();
         if let Some(want) = &settings.obs_keys {
@@ -661,17 +975,17 @@ impl Zarr {
             return Err(layout(
                 &data,
                 "data",
-                "at least one array (data/<key>/.zarray)",
+                "at least one array (data/<key>/.zarray or data/<key>/zarr.json)",
             ));
         }
         let mut arrays = Vec::new();
         let mut features = Vec::new();
         let mut warnings = Vec::new();
         for k in &keys {
-            let a = Array::open(&data.join(k))?;
+            let a = Array::open(&store, &format!("data/{k}"))?;
             if a.shape[0] != total {
                 return Err(layout(
-                    &data.join(k).join(".zarray"),
+                    &a.dir,
                     format!("data/{k}"),
                     format!("{total} rows (meta/episode_ends[-1]), found {}", a.shape[0]),
                 ));
@@ -762,6 +1076,7 @@ impl Zarr {
         };
         Ok(Zarr {
             root: root.to_path_buf(),
+            store,
             arrays,
             ends,
             plan,
@@ -790,6 +1105,17 @@ impl OpenedSource for Zarr {
             }
         }
         let mut files = Vec::new();
+        if let Backing::Zip { path, .. } = &*self.store {
+            // A zip store is one file: its own hash.
+            let (hash, n) = ptpdata_schemas::fsutil::hash_file(path).map_err(|e| Error::Io {
+                path: path.clone(),
+                source: e,
+            })?;
+            let mut s = self.plan.sources.clone();
+            s[0].blake3 = hash;
+            s[0].bytes = n;
+            return Ok(s);
+        }
         walk(&self.root, &mut files);
         files.sort();
         let mut h = blake3::Hasher::new();

@@ -201,3 +201,114 @@ fn a_100k_wide_feature_ingests_in_bounded_memory() {
     assert!(st["episodes"][0]["features"].get("action").is_some());
     ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
 }
+
+/// The zarr-python 3 venv (zarr v3 writers), made by scripts/setup.sh.
+fn zarr3(args: &[&std::ffi::OsStr]) -> Out {
+    let p = repo().join(".cache/venv-zarr3/bin/python");
+    assert!(
+        p.exists(),
+        "{} not found: scripts/setup.sh makes the zarr 3 venv",
+        p.display()
+    );
+    run(std::process::Command::new(p)
+        .arg(repo().join("tests/e2e/py/zarr3_buffer.py"))
+        .args(args))
+}
+
+/// Diffusion Policy's real-robot layout: the replay buffer in a zarr 2 `ZipStore`
+/// (`.zarr.zip`), read without unzipping; its JPEG 2000 image codec is named in the error.
+#[test]
+fn zip_stores_read_in_place_and_jpeg2000_is_named() {
+    let d = tmp();
+    let src = d.path().join("real.zarr.zip");
+    py(
+        "zarr_buffer.py",
+        &["make".as_ref(), src.as_os_str(), "zip".as_ref()],
+    )
+    .ok();
+    let store = d.path().join("store");
+    ingest(&src, &store, &[]).ok();
+    let o = py(
+        "zarr_buffer.py",
+        &["check".as_ref(), src.as_os_str(), store.as_os_str()],
+    );
+    assert!(
+        o.code == 0 && o.stdout.starts_with("OK 4 episodes, 83 frames, 6 arrays"),
+        "{}\n{}",
+        o.stdout,
+        o.stderr
+    );
+    let m = manifest(&store);
+    assert_eq!(m["sources"][0]["format"], "zarr");
+    assert_eq!(m["dataset_name"], "real");
+    let j2k = d.path().join("j2k.zarr.zip");
+    py(
+        "zarr_buffer.py",
+        &["make".as_ref(), j2k.as_os_str(), "jpeg2k".as_ref()],
+    )
+    .ok();
+    let out = d.path().join("j2k-store");
+    let o = ingest(&j2k, &out, &[]);
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(
+        o.stderr.contains("data/img/.zarray")
+            && o.stderr.contains("imagecodecs_jpeg2k")
+            && o.stderr.contains("JPEG 2000"),
+        "{}",
+        o.stderr
+    );
+    assert!(!out.exists());
+}
+
+/// zarr-python 3 writing its default format (v3: zarr.json, `c/` chunk keys, bytes + zstd /
+/// blosc / gzip codecs, big endian, chunks split on two axes), as a directory and as a zip
+/// store: every value equals zarr 3's own reading. Shards and checksum codecs are refused by
+/// name.
+#[test]
+fn zarr_v3_stores_written_by_zarr_python_3_match_it() {
+    let d = tmp();
+    for (variant, name) in [("v3", "buf.zarr"), ("v3_zip", "buf.zarr.zip")] {
+        let src = d.path().join(format!("{variant}-{name}"));
+        let refs = d.path().join(format!("ref-{variant}"));
+        let o = zarr3(&[
+            "make".as_ref(),
+            src.as_os_str(),
+            refs.as_os_str(),
+            variant.as_ref(),
+        ]);
+        assert_eq!(o.code, 0, "{}", o.stderr);
+        let store = d.path().join(format!("store-{variant}"));
+        ingest(&src, &store, &[]).ok();
+        let o = py(
+            "zarr_buffer.py",
+            &["check_npy".as_ref(), refs.as_os_str(), store.as_os_str()],
+        );
+        assert!(
+            o.code == 0 && o.stdout.starts_with("OK 3 episodes, 29 frames, 6 arrays"),
+            "{variant}: {}\n{}",
+            o.stdout,
+            o.stderr
+        );
+        ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
+    }
+    for (variant, want) in [("v3_sharded", "sharding_indexed"), ("v3_crc", "\"crc32c\"")] {
+        let src = d.path().join(format!("{variant}.zarr"));
+        let refs = d.path().join(format!("ref-{variant}"));
+        let o = zarr3(&[
+            "make".as_ref(),
+            src.as_os_str(),
+            refs.as_os_str(),
+            variant.as_ref(),
+        ]);
+        assert_eq!(o.code, 0, "{}", o.stderr);
+        let out = d.path().join(format!("store-{variant}"));
+        let o = ingest(&src, &out, &[]);
+        assert_eq!(o.code, 2, "{}", o.stderr);
+        assert!(
+            o.stderr.contains(want) && o.stderr.contains("zarr.json"),
+            "{}",
+            o.stderr
+        );
+        assert!(!out.exists());
+    }
+}

@@ -41,6 +41,24 @@ def make_wide(out):
 def make(out, variant):
     if variant == "wide":
         return make_wide(out)
+    if variant in ("zip", "jpeg2k"):
+        # DP's real-robot layout: the replay buffer copied into a zarr ZipStore (entries stored).
+        tmp = out + ".dir"
+        make(tmp, "good")
+        if variant == "jpeg2k":
+            # DP's real datasets compress camera images with imagecodecs' JPEG 2000 codec.
+            meta = os.path.join(tmp, "data/img/.zarray")
+            z = json.load(open(meta))
+            z["compressor"] = {"id": "imagecodecs_jpeg2k", "level": 50}
+            json.dump(z, open(meta, "w"))
+        if os.path.exists(out):
+            os.remove(out)
+        zs = zarr.ZipStore(out, mode="w")
+        zarr.copy_store(zarr.DirectoryStore(tmp), zs)
+        zs.close()
+        if variant == "zip":
+            shutil.rmtree(tmp)
+        return
     rng = np.random.default_rng(5)
     lens = [23, 17, 31, 12]
     n = sum(lens)
@@ -77,10 +95,51 @@ def make(out, variant):
     meta.array("episode_ends", ends)
 
 
+def read_store(store):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    m = json.load(open(os.path.join(store, "manifest.json")))
+    frames = pa.concat_tables([pq.read_table(p) for p in sorted(glob.glob(os.path.join(store, "frames/part-*.parquet")))])
+    eps = pq.read_table(os.path.join(store, "episodes.parquet")).to_pylist()
+    return m, frames, eps
+
+
+def column(frames, name, shape):
+    import pyarrow as pa
+    col = frames.column(name).combine_chunks()
+    n = len(col)
+    if pa.types.is_fixed_size_binary(col.type):
+        w = col.type.byte_width
+        return np.frombuffer(col.buffers()[1], np.uint8)[col.offset * w:(col.offset + n) * w].reshape(shape)
+    if pa.types.is_fixed_size_list(col.type):
+        return col.flatten().to_numpy(zero_copy_only=False).reshape(shape)
+    return col.to_numpy(zero_copy_only=False).reshape(shape)
+
+
+def check_npy(ref, store):
+    """The store against arrays saved as .npy by zarr3_buffer.py (zarr-python 3's reading)."""
+    m, frames, eps = read_store(store)
+    ends = np.load(os.path.join(ref, "episode_ends.npy"))
+    assert [e["length"] for e in eps] == list(np.diff(np.concatenate([[0], ends]))), eps
+    names = sorted(f[:-4] for f in os.listdir(ref) if f != "episode_ends.npy")
+    assert sorted(f["name"] for f in m["features"]) == names, (m["features"], names)
+    for f in m["features"]:
+        want = np.load(os.path.join(ref, f["name"] + ".npy"))
+        got = column(frames, f["name"], want.shape)
+        assert got.dtype == want.dtype and np.array_equal(got, want), f["name"]
+    print(f"OK {len(eps)} episodes, {frames.num_rows} frames, {len(m['features'])} arrays")
+
+
+def open_root(src):
+    if src.endswith(".zip"):
+        return zarr.open(zarr.ZipStore(src, mode="r"), mode="r")
+    return zarr.open(zarr.DirectoryStore(src), mode="r")
+
+
 def check(src, store):
     import pyarrow as pa
     import pyarrow.parquet as pq
-    root = zarr.open(zarr.DirectoryStore(src), mode="r")
+    root = open_root(src)
     m = json.load(open(os.path.join(store, "manifest.json")))
     frames = pa.concat_tables([pq.read_table(p) for p in sorted(glob.glob(os.path.join(store, "frames/part-*.parquet")))])
     eps = pq.read_table(os.path.join(store, "episodes.parquet")).to_pylist()
@@ -110,4 +169,4 @@ def check(src, store):
 
 
 if __name__ == "__main__":
-    make(sys.argv[2], sys.argv[3]) if sys.argv[1] == "make" else check(sys.argv[2], sys.argv[3])
+    {"make": make, "check": check, "check_npy": check_npy}[sys.argv[1]](sys.argv[2], sys.argv[3])
