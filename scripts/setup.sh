@@ -28,7 +28,10 @@ PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap
   # ~5 GB installed, ~90 s here).
   "maturin==1.16.0" "pytest==9.2.0" "torch==2.11.0"
   # The readers the README says open a store unchanged, tested (python/tests/test_readers.py).
-  "polars==2.2.0" "duckdb==2.0.1")
+  "polars==2.2.0" "duckdb==2.0.1"
+  # `ptpdata view` writes rerun recordings through it (python/ptpdata/view.py); the tests read
+  # them back with it. The viewer itself comes with it (`rerun FILE.rrd`).
+  "rerun-sdk==0.46.1")
 
 missing=()
 for p in "${APT_PACKAGES[@]}"; do

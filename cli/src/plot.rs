@@ -62,6 +62,8 @@ fn glyph(c: char) -> [u8; 5] {
         '=' => [0, 7, 0, 7, 0],
         '+' => [0, 2, 7, 2, 0],
         '_' => [0, 0, 0, 0, 7],
+        '[' => [3, 2, 2, 2, 3],
+        ']' => [6, 2, 2, 2, 6],
         _ => [0; 5],
     }
 }
@@ -383,6 +385,143 @@ pub fn results_plot(r: &serde_json::Value, out: &Path) -> anyhow::Result<()> {
             c.line(xy(p[0].0, p[0].1), xy(p[1].0, p[1].1), col);
         }
         c.text(px0 as i64 + 90 + i as i64 * 90, 12, name, col);
+    }
+    write_png(out, &c)
+}
+
+/// One series of [`episode_plot`]: a name and a value per frame.
+pub struct Series {
+    pub name: String,
+    pub values: Vec<f64>,
+}
+
+/// A camera row of [`episode_plot`]: its name, frame shape and every frame's HWC bytes.
+pub struct CameraFrames<'a> {
+    pub name: String,
+    pub h: usize,
+    pub w: usize,
+    pub c: usize,
+    pub px: &'a [u8],
+}
+
+/// The static summary of `ptpdata view --png`: for each camera a row of frames every `k` steps
+/// (the frame index under each), then one panel per group of curves (actions, state) against the
+/// frame index, with the group's value range and each series' name in its colour.
+pub fn episode_plot(
+    title: &str,
+    frames: usize,
+    cameras: &[CameraFrames<'_>],
+    panels: &[(&str, Vec<Series>)],
+    out: &Path,
+) -> anyhow::Result<()> {
+    const PW: usize = 1000;
+    const THUMB: usize = 96;
+    const PANEL: usize = 220;
+    const SHOWN: usize = 14; // series drawn per panel (the rest named as "+N more")
+    let per_row = 8usize.min(frames.max(1));
+    let k = frames.div_ceil(per_row).max(1);
+    let cam_h = cameras.len() * (THUMB + 34);
+    let legend_rows: usize = panels
+        .iter()
+        .map(|(_, s)| s.len().min(SHOWN).div_ceil(4) + usize::from(s.len() > SHOWN))
+        .sum();
+    let height = 40 + cam_h + panels.len() * (PANEL + 50) + legend_rows * 16 + 20;
+    let mut c = Canvas::new(PW, height);
+    let ink = [40, 40, 40];
+    let grey = [225, 225, 225];
+    c.text(10, 10, title, ink);
+    let mut y0 = 40usize;
+    for cam in cameras {
+        c.text(10, y0 as i64, &cam.name, ink);
+        let scale = THUMB as f64 / cam.h.max(1) as f64;
+        let tw = ((cam.w as f64 * scale) as usize).max(1);
+        let frame_bytes = cam.h * cam.w * cam.c;
+        for (slot, t) in (0..frames).step_by(k).enumerate() {
+            let x0 = 10 + slot * (tw + 8);
+            if x0 + tw > PW {
+                break;
+            }
+            let img = &cam.px[t * frame_bytes..(t + 1) * frame_bytes];
+            for yy in 0..THUMB {
+                let sy = ((yy as f64 / scale) as usize).min(cam.h - 1);
+                for xx in 0..tw {
+                    let sx = ((xx as f64 / scale) as usize).min(cam.w - 1);
+                    let p = (sy * cam.w + sx) * cam.c;
+                    let rgb = if cam.c >= 3 {
+                        [img[p], img[p + 1], img[p + 2]]
+                    } else {
+                        [img[p]; 3]
+                    };
+                    c.set((x0 + xx) as i64, (y0 + 14 + yy) as i64, rgb);
+                }
+            }
+            c.text(x0 as i64, (y0 + 16 + THUMB) as i64, &format!("t={t}"), ink);
+        }
+        y0 += THUMB + 34;
+    }
+    for (title, series) in panels {
+        let (top, bottom) = (y0 + 20, y0 + 20 + PANEL);
+        let (left, right) = (L, PW - R);
+        let all = series.iter().flat_map(|s| s.values.iter().copied());
+        let (lo, hi) = all
+            .filter(|v| v.is_finite())
+            .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v), b.max(v)));
+        let (lo, hi) = if lo > hi {
+            (0.0, 1.0)
+        } else if hi - lo < 1e-12 {
+            (lo - 0.5, hi + 0.5)
+        } else {
+            (lo, hi)
+        };
+        c.text(10, y0 as i64, title, ink);
+        for k in 0..=4 {
+            let y = top as f64 + k as f64 / 4.0 * PANEL as f64;
+            c.line((left as f64, y), (right as f64, y), grey);
+            let v = hi - (hi - lo) * k as f64 / 4.0;
+            c.text(4, y as i64 - 5, &format!("{v:.3}"), ink);
+        }
+        c.line((left as f64, top as f64), (left as f64, bottom as f64), ink);
+        c.line(
+            (left as f64, bottom as f64),
+            (right as f64, bottom as f64),
+            ink,
+        );
+        let span = (frames.max(2) - 1) as f64;
+        let x_of = |t: usize| left as f64 + t as f64 / span * (right - left) as f64;
+        for k in 0..=5 {
+            let t = (span * k as f64 / 5.0).round() as usize;
+            c.text(x_of(t) as i64 - 6, bottom as i64 + 6, &format!("{t}"), ink);
+        }
+        c.text((PW / 2) as i64 - 20, bottom as i64 + 20, "frame", ink);
+        let y_of = |v: f64| top as f64 + (hi - v) / (hi - lo) * PANEL as f64;
+        for (i, s) in series.iter().take(SHOWN).enumerate() {
+            let col = PALETTE[i % PALETTE.len()];
+            for t in 1..s.values.len() {
+                let (a, b) = (s.values[t - 1], s.values[t]);
+                if a.is_finite() && b.is_finite() {
+                    c.line((x_of(t - 1), y_of(a)), (x_of(t), y_of(b)), col);
+                }
+            }
+        }
+        let mut ly = bottom + 36;
+        for (i, s) in series.iter().take(SHOWN).enumerate() {
+            let col = PALETTE[i % PALETTE.len()];
+            c.text((10 + (i % 4) * 245) as i64, ly as i64, &s.name, col);
+            if i % 4 == 3 {
+                ly += 16;
+            }
+        }
+        if series.len() > SHOWN {
+            ly += 16;
+            c.text(
+                10,
+                ly as i64,
+                &format!("+{} more", series.len() - SHOWN),
+                ink,
+            );
+        }
+        let rows = series.len().min(SHOWN).div_ceil(4) + usize::from(series.len() > SHOWN);
+        y0 = bottom + 30 + rows * 16 + 20;
     }
     write_png(out, &c)
 }

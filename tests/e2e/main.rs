@@ -17,4 +17,5 @@ mod sim;
 mod store_ops;
 mod train;
 mod util;
+mod view;
 mod zarr;

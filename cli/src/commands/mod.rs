@@ -24,6 +24,7 @@ mod sample;
 mod stats;
 mod train;
 mod validate;
+mod view;
 
 use clap::{CommandFactory, Parser, Subcommand};
 
@@ -124,6 +125,12 @@ enum Command {
     /// Example: ptpdata mcap info robot.mcap
     #[command(subcommand)]
     Mcap(mcap::McapCommand),
+    /// Look at an episode (cameras, state, actions on one timeline), a cache entry (embedding
+    /// norm, 2-D projection) or an eval run (outcomes per episode) in the rerun viewer (.rrd),
+    /// or as a PNG summary (--png).
+    ///
+    /// Example: ptpdata view stores/square --episode 3 --spawn
+    View(view::Args),
     /// Benchmarks that print ptpdata's numbers next to a reference, with the ratio.
     ///
     /// Example: ptpdata bench ingest
@@ -173,6 +180,7 @@ impl Cli {
             Command::Train(t) => t.run(),
             Command::Predict(a) => a.run(),
             Command::Mcap(m) => m.run(),
+            Command::View(a) => a.run(),
             Command::Bench(b) => b.run(),
             Command::Completions(a) => a.run(Self::command()),
             Command::Man(a) => a.run(Self::command()),

@@ -1,0 +1,224 @@
+//! `ptpdata view`: look at an episode, a cache entry or an eval run — as a rerun recording for
+//! the rerun viewer, or as a static PNG summary for people without it.
+//!
+//! The `.rrd` is written by the Python package's `ptpdata.view` module through the `rerun-sdk`
+//! package (the viewer users install anyway), not by the `rerun` crate: measured here, the
+//! crate's SDK alone (`rerun = { default-features = false, features = ["sdk", "rrd"] }`, 0.36.3)
+//! is 523 crates against this whole workspace's 277 and brings arrow 58 beside the workspace's
+//! arrow 60 — a second arrow build in every cold build (see docs/formats.md for the build time).
+//! The PNG is drawn here, in Rust.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use anyhow::{bail, Context};
+use ptpdata_schemas::{FeatureKind, Store, Values};
+
+use crate::plot::{episode_plot, CameraFrames, Series};
+use crate::util::print_json;
+
+/// Arguments of `ptpdata view`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// A store (with --episode, and --cache for a cache entry) or a `ptpdata eval --out`
+    /// directory (episodes.jsonl).
+    pub target: PathBuf,
+    /// The episode to show.
+    #[arg(long, short)]
+    pub episode: Option<usize>,
+    /// Show this embedding-cache entry (key or prefix) of the episode instead: the embedding's
+    /// norm and its first two principal components over time.
+    #[arg(long)]
+    pub cache: Option<String>,
+    /// The rerun recording to write (default: <store name>-<episode>.rrd, eval.rrd for a run).
+    #[arg(long, short)]
+    pub out: Option<PathBuf>,
+    /// Also open the rerun viewer on it (needs the viewer from the rerun-sdk package).
+    #[arg(long)]
+    pub spawn: bool,
+    /// Write a static PNG summary here instead of a recording: camera frames every few steps
+    /// above the action and state curves, with their names (episodes only).
+    #[arg(long)]
+    pub png: Option<PathBuf>,
+    /// Python with the ptpdata package and rerun-sdk (the recording is written by
+    /// `python -m ptpdata.view`; in this repository: .venv/bin/python, or activate .venv).
+    #[arg(long, env = "PTPDATA_PYTHON", default_value = "python3")]
+    pub python: PathBuf,
+    /// Print what was written as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl Args {
+    pub fn run(&self) -> anyhow::Result<i32> {
+        let is_run = self.target.join("episodes.jsonl").is_file();
+        if let Some(png) = &self.png {
+            if is_run || self.cache.is_some() {
+                bail!("--png draws a store's episode; for a cache entry or an eval run write a recording (leave out --png)");
+            }
+            let episode = self.episode.context("--episode N: which episode to draw")?;
+            let r = self.episode_png(episode, png)?;
+            return self.report(r);
+        }
+        let mut args: Vec<std::ffi::OsString> = vec!["-m".into(), "ptpdata.view".into()];
+        let out = if is_run {
+            let out = self.out.clone().unwrap_or_else(|| "eval.rrd".into());
+            args.extend([
+                "eval".into(),
+                self.target.clone().into(),
+                out.clone().into(),
+            ]);
+            out
+        } else {
+            let episode = self
+                .episode
+                .context("--episode N: which episode of the store to show")?;
+            let stem = self
+                .target
+                .file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "store".into());
+            match &self.cache {
+                Some(key) => {
+                    let out = self
+                        .out
+                        .clone()
+                        .unwrap_or_else(|| format!("{stem}-{episode}-cache-{key}.rrd").into());
+                    args.extend([
+                        "cache".into(),
+                        self.target.clone().into(),
+                        key.into(),
+                        episode.to_string().into(),
+                        out.clone().into(),
+                    ]);
+                    out
+                }
+                None => {
+                    let out = self
+                        .out
+                        .clone()
+                        .unwrap_or_else(|| format!("{stem}-{episode}.rrd").into());
+                    args.extend([
+                        "episode".into(),
+                        self.target.clone().into(),
+                        episode.to_string().into(),
+                        out.clone().into(),
+                    ]);
+                    out
+                }
+            }
+        };
+        if self.spawn {
+            args.push("--spawn".into());
+        }
+        let hint = "the recording is written by the ptpdata Python package with rerun-sdk \
+                    (scripts/setup.sh makes .venv with both: pass --python .venv/bin/python, \
+                    set PTPDATA_PYTHON or activate .venv); --png draws a summary without Python";
+        let o = Command::new(&self.python)
+            .args(&args)
+            .output()
+            .with_context(|| format!("cannot run {}: {hint}", self.python.display()))?;
+        let err = String::from_utf8_lossy(&o.stderr);
+        if err.contains("No module named ptpdata") || err.contains("needs the rerun-sdk") {
+            bail!(
+                "{} cannot write the recording: {hint}",
+                self.python.display()
+            );
+        }
+        if !o.status.success() {
+            bail!(
+                "writing {} failed: {}",
+                out.display(),
+                String::from_utf8_lossy(&o.stderr).trim()
+            );
+        }
+        let r: serde_json::Value = serde_json::from_slice(&o.stdout).with_context(|| {
+            format!(
+                "{} -m ptpdata.view printed no report",
+                self.python.display()
+            )
+        })?;
+        self.report(r)
+    }
+
+    fn report(&self, r: serde_json::Value) -> anyhow::Result<i32> {
+        if self.json {
+            print_json(&r)?;
+        } else {
+            let path = r
+                .get("recording")
+                .or_else(|| r.get("png"))
+                .and_then(|v| v.as_str())
+                .unwrap_or("?");
+            eprintln!("wrote {path}");
+            if r.get("recording").is_some() && !self.spawn {
+                eprintln!("open it with: rerun {path}");
+            }
+        }
+        Ok(0)
+    }
+
+    fn episode_png(&self, episode: usize, png: &Path) -> anyhow::Result<serde_json::Value> {
+        let store = Store::open(&self.target)
+            .with_context(|| format!("cannot open store {}", self.target.display()))?;
+        let n_eps = store.episodes().len();
+        if episode >= n_eps {
+            bail!(
+                "{}: episode {episode} does not exist (the store has {n_eps})",
+                self.target.display()
+            );
+        }
+        let feats = store.manifest().features.clone();
+        let all: Vec<usize> = (0..feats.len()).collect();
+        let vals = store.read_episode_values(episode, &all)?;
+        let n = store.episodes()[episode].length as usize;
+        let mut cameras = Vec::new();
+        let (mut actions, mut state) = (Vec::new(), Vec::new());
+        for (f, v) in feats.iter().zip(&vals) {
+            if f.is_image() {
+                if let Values::Uint8(px) = v {
+                    cameras.push(CameraFrames {
+                        name: f.name.clone(),
+                        h: f.shape[0],
+                        w: f.shape[1],
+                        c: f.shape[2],
+                        px,
+                    });
+                }
+                continue;
+            }
+            let d = f.elements().max(1);
+            let target = match f.kind {
+                FeatureKind::Action => &mut actions,
+                FeatureKind::State => &mut state,
+                _ => continue,
+            };
+            for j in 0..d {
+                target.push(Series {
+                    name: if d == 1 {
+                        f.name.clone()
+                    } else {
+                        format!("{}[{j}]", f.name)
+                    },
+                    values: (0..n).map(|t| v.get_f64(t * d + j)).collect(),
+                });
+            }
+        }
+        let title = format!(
+            "{} episode {episode} ({})  {n} frames",
+            store.manifest().dataset_name,
+            store.episodes()[episode].source_name
+        );
+        let panels = [("actions", actions), ("state", state)];
+        let panels: Vec<(&str, Vec<Series>)> =
+            panels.into_iter().filter(|(_, s)| !s.is_empty()).collect();
+        episode_plot(&title, n, &cameras, &panels, png)?;
+        Ok(serde_json::json!({
+            "png": png.display().to_string(),
+            "episode": episode,
+            "frames": n,
+            "cameras": cameras.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
+            "series": panels.iter().map(|(k, s)| (k.to_string(), s.len())).collect::<std::collections::BTreeMap<_, _>>(),
+        }))
+    }
+}
