@@ -64,7 +64,10 @@ def main():
         venv = REPO / ".cache/venv-lerobot"
         import shutil
 
-        py312 = shutil.which("python3.12") or str(Path.home() / ".pyenv/versions/3.12.1/bin/python")
+        # scripts/setup.sh makes this venv too; the pyenv path first (a pyenv shim may not run)
+        py312 = str(Path.home() / ".pyenv/versions/3.12.1/bin/python")
+        if not Path(py312).exists():
+            py312 = shutil.which("python3.12")
         subprocess.run([py312, "-m", "venv", str(venv)], check=True)
         subprocess.run([str(venv / "bin/pip"), "install", "-q", "--no-cache-dir", "lerobot[dataset]==0.6.1"],
                        check=True)

@@ -218,7 +218,14 @@ fi
 LEROBOT_PKG="lerobot[dataset]==0.6.1"
 lr_stamp=".cache/venv-lerobot/.ptpdata-$(printf '%s' "$LEROBOT_PKG" | sha256sum | cut -c1-16)"
 if [ ! -f "$lr_stamp" ]; then
-  py312=$(command -v python3.12 || ls -d "$HOME"/.pyenv/versions/3.12*/bin/python 2>/dev/null | tail -1 || true)
+  # A pyenv shim for python3.12 exists even when 3.12 is not the active version (and then fails
+  # to run), so each candidate is tried, not just found.
+  py312=""
+  for c in "$HOME"/.pyenv/versions/3.12*/bin/python3.12 "$(command -v python3.12 || true)"; do
+    if [ -n "$c" ] && [ -x "$c" ] && "$c" -c 'import sys, venv; assert sys.version_info[:2] == (3, 12)' 2>/dev/null; then
+      py312=$c; break
+    fi
+  done
   if [ -z "$py312" ]; then
     echo "setup: Python 3.12 is needed for the LeRobot test venv (lerobot 0.6.1 requires >= 3.12); install python3.12 or a pyenv 3.12" >&2
     exit 1

@@ -191,6 +191,17 @@ pub fn zarr(data: &[u8]) {
     put(&d, "meta/episode_ends/.zarray", p[2]);
     put(&d, "meta/episode_ends/0", p[3]);
     read_all(&crate::source_zarr::ZarrSource, &d);
+    // The same parts as zarr v3 metadata and chunks (`zarr.json`, `c/` keys) …
+    let d3 = scratch("zarr3");
+    put(&d3, "data/action/zarr.json", p[0]);
+    put(&d3, "data/action/c/0/0", p[1]);
+    put(&d3, "meta/episode_ends/zarr.json", p[2]);
+    put(&d3, "meta/episode_ends/c/0", p[3]);
+    read_all(&crate::source_zarr::ZarrSource, &d3);
+    // … and the whole input as a zip store.
+    let z = scratch("zarrzip");
+    put(&z, "buffer.zarr.zip", data);
+    read_all(&crate::source_zarr::ZarrSource, &z.join("buffer.zarr.zip"));
 }
 
 /// Opens `dir` with `source` and reads its first episodes.

@@ -639,7 +639,8 @@ pub struct McapInfo {
     pub read_from: &'static str,
 }
 
-/// Summarises a file: from its summary section when it has a usable one, else by a scan.
+/// Summarises a file: from its summary section when it has a usable one, else (no summary, one
+/// that leaves numbers out, or a damaged one) by a scan.
 pub fn info(file: &Path) -> Result<McapInfo, McapError> {
     info_with_progress(file, &ptpdata_schemas::NoProgress)
 }
@@ -647,7 +648,9 @@ pub fn info(file: &Path) -> Result<McapInfo, McapError> {
 /// [`info`], reporting a scan's progress (a summary is read at once).
 pub fn info_with_progress(file: &Path, progress: &dyn ByteProgress) -> Result<McapInfo, McapError> {
     let m = McapFile::open(file)?;
-    if let Some(i) = info_from_summary(file, m.bytes())? {
+    // A summary that cannot be read (damaged, or not what its footer says) is no reason to
+    // refuse a file whose records may be fine: the scan decides then, and reports their damage.
+    if let Ok(Some(i)) = info_from_summary(file, m.bytes()) {
         return Ok(i);
     }
     let mut records = m.records().with_progress(progress);

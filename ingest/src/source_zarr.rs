@@ -133,16 +133,23 @@ impl Backing {
                     source: e,
                 }),
             },
-            Backing::Zip { archive, names, .. } => {
+            Backing::Zip {
+                archive,
+                names,
+                path,
+            } => {
                 if !names.contains(key) {
                     return Ok(None);
                 }
+                let file_len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
                 let mut a = archive.lock().unwrap_or_else(|p| p.into_inner());
                 let mut entry = a
                     .by_name(key)
                     .map_err(|e| layout(&self.display(key), "zip entry", format!("a readable entry ({e}); ptpdata reads stored (uncompressed) entries, as zarr's ZipStore writes them")))?;
-                // Bounded by the entry's declared size, itself bounded by the file.
-                let mut out = Vec::with_capacity((entry.size() as usize).min(MAX_CHUNK_BYTES));
+                // The declared size comes from the archive: reserve no more than the file holds
+                // (a stored entry is no bigger than the archive) nor than a chunk may be.
+                let cap = entry.size().min(file_len).min(MAX_CHUNK_BYTES as u64) as usize;
+                let mut out = Vec::with_capacity(cap);
                 std::io::Read::read_to_end(&mut entry, &mut out).map_err(|e| Error::Io {
                     path: self.display(key),
                     source: e,

@@ -5,7 +5,7 @@
 //! package (the viewer users install anyway), not by the `rerun` crate: measured here, the
 //! crate's SDK alone (`rerun = { default-features = false, features = ["sdk", "rrd"] }`, 0.36.3)
 //! is 523 crates against this whole workspace's 277 and brings arrow 58 beside the workspace's
-//! arrow 60 — a second arrow build in every cold build (see docs/formats.md for the build time).
+//! arrow 60 — a second arrow build in every cold build.
 //! The PNG is drawn here, in Rust.
 
 use std::path::{Path, PathBuf};
