@@ -286,6 +286,20 @@ pub fn check_record(op: u8, body: &[u8]) -> Result<(), String> {
         fn bytes32(&mut self, what: &str) -> Result<(), String> {
             self.string(what)
         }
+        /// A u32-length-prefixed array of fixed-size entries: the length must be a whole
+        /// number of entries, or the `mcap` crate's parser reads the last one past the array
+        /// and every field after it from the wrong place (a 1.2 GB string length, found by the
+        /// fuzzer in a ChunkIndex).
+        fn entries32(&mut self, what: &str, size: u64) -> Result<(), String> {
+            let n = self.len32(what)?;
+            if n % size != 0 {
+                return Err(format!(
+                    "a {} record's {what} is {n} bytes, not a whole number of {size}-byte entries",
+                    self.1
+                ));
+            }
+            self.take(n, what).map(|_| ())
+        }
         fn bytes64(&mut self, what: &str) -> Result<(), String> {
             let n = self.len64(what)?;
             self.take(n, what).map(|_| ())
@@ -340,11 +354,11 @@ pub fn check_record(op: u8, body: &[u8]) -> Result<(), String> {
         }
         0x07 => {
             c.fixed(2)?;
-            c.bytes32("records")?;
+            c.entries32("records", 16)?;
         }
         0x08 => {
             c.fixed(32)?;
-            c.bytes32("message index offsets")?;
+            c.entries32("message index offsets", 10)?;
             c.fixed(8)?;
             c.string("compression")?;
         }
@@ -353,6 +367,9 @@ pub fn check_record(op: u8, body: &[u8]) -> Result<(), String> {
             c.string("name")?;
             c.string("media type")?;
             c.bytes64("data")?;
+            // The CRC after the data: the `mcap` crate slices `body[..len - 4]` without checking
+            // (a slice panic, found by the fuzzer).
+            c.take(4, "crc")?;
         }
         0x0A => {
             c.fixed(40)?;
@@ -361,7 +378,7 @@ pub fn check_record(op: u8, body: &[u8]) -> Result<(), String> {
         }
         0x0B => {
             c.fixed(42)?;
-            c.bytes32("channel message counts")?;
+            c.entries32("channel message counts", 10)?;
         }
         0x0C => {
             c.string("name")?;

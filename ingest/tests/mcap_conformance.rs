@@ -165,3 +165,22 @@ fn info_from_the_summary_equals_the_scan() {
         bag.read_from
     );
 }
+
+/// The fuzzer's find: a ChunkIndex whose message-index-offsets map is not a whole number of
+/// 10-byte entries made the `mcap` crate read its later fields from the wrong place and reserve
+/// a 1.2 GB string. `check_record` now refuses it before that parser sees it.
+#[test]
+fn a_misaligned_index_map_is_refused_before_the_parser_allocates() {
+    let f = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../fuzz/regressions/mcap/chunk-index-misaligned-map");
+    let bytes = std::fs::read(&f).unwrap();
+    let e = info_from_summary(&f, &bytes).unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("not a whole number of 10-byte entries"),
+        "{e}"
+    );
+    // The scan stops earlier, at the damaged Header record; an error either way, no allocation.
+    assert!(record_stream(&f, &bytes).is_err());
+    assert!(info(&f).is_err());
+}
