@@ -50,9 +50,12 @@ pub struct Args {
     /// Experiment directory (stores, runs, evaluations, results.{json,md,png}).
     #[arg(long)]
     pub out: PathBuf,
-    /// The same comparison sized to finish in under half an hour on a 2-core machine: a 2 x 64
-    /// decoder at lr 1e-3 for 4000 steps, 20 held-out demonstrations, 10 closed-loop episodes per
-    /// variant with DDIM — the smoke test of the pipeline and the decision signal.
+    /// The same comparison sized to finish in under half an hour on a 2-core machine: 4000 steps
+    /// instead of 40000, 20 held-out demonstrations and 10 closed-loop episodes per variant instead
+    /// of 50 — the smoke test of the pipeline and the decision signal. Both use a 2 x 64 decoder at
+    /// lr 1e-3 (chosen on held-out seeds, docs/results.md) and DDIM 10 with 4 actions per plan,
+    /// so that the full run fits in a 3-hour session here (the machine's state does not outlive
+    /// one); 4 x 128 at the paper's lr 1e-4 is `--layers 4 --width 128 --lr 1e-4`.
     #[arg(long)]
     pub quick: bool,
     /// Use this store instead of collecting one (its task must be TASK).
@@ -71,6 +74,12 @@ pub struct Args {
     /// Closed-loop episodes per evaluation (default: 10 quick, 50 full).
     #[arg(long)]
     pub eval_episodes: Option<usize>,
+    /// DDIM denoising steps per plan in the closed-loop evaluations (default 10).
+    #[arg(long)]
+    pub denoise_steps: Option<usize>,
+    /// Actions executed per plan before the policy plans again (default 4).
+    #[arg(long)]
+    pub action_steps: Option<usize>,
     /// History stride of the h16 variants (default: 8 for square-long; for aloha-return the
     /// smallest stride whose 16-state history finds the target ≥ 90 % of the time in the
     /// collection's memory statistic, else 4).
@@ -82,10 +91,10 @@ pub struct Args {
     /// Held-out demonstrations for the offline measure (default: 20 quick, 50 full).
     #[arg(long)]
     pub test_episodes: Option<usize>,
-    /// Decoder layers (default: 2 quick, 4 full).
+    /// Decoder layers (default 2).
     #[arg(long)]
     pub layers: Option<usize>,
-    /// Decoder width (default: 64 quick, 128 full).
+    /// Decoder width (default 64).
     #[arg(long)]
     pub width: Option<usize>,
     /// Stage-1 steps of `--obs image` (default: 500 quick, 5000 full).
@@ -94,8 +103,8 @@ pub struct Args {
     /// Attention / residual dropout of every variant (default 0.3, the paper's).
     #[arg(long)]
     pub dropout: Option<f64>,
-    /// Peak learning rate of every variant (default: 1e-3 quick — chosen on held-out seeds
-    /// 300000.., see docs/results.md — and the paper's 1e-4 full).
+    /// Peak learning rate of every variant (default 1e-3, chosen on held-out seeds 300000..,
+    /// see docs/results.md; the paper's is 1e-4, for a larger decoder and more epochs).
     #[arg(long)]
     pub lr: Option<f64>,
     /// Seed of the held-out demonstrations (default 100000). Choose settings on another range
@@ -176,19 +185,19 @@ impl Args {
             test_episodes: self.test_episodes.unwrap_or(if q { 20 } else { 50 }),
             steps: self.steps.unwrap_or(if q { 4000 } else { 40_000 }),
             batch: 64,
-            layers: self.layers.unwrap_or(if q { 2 } else { 4 }),
-            width: self.width.unwrap_or(if q { 64 } else { 128 }),
+            layers: self.layers.unwrap_or(2),
+            width: self.width.unwrap_or(64),
             stage1_steps: self.stage1_steps.unwrap_or(if q { 500 } else { 5000 }),
             // the paper's ResNet-18 for the full run; a small CNN keeps --quick in minutes
             backbone: if q { "small-cnn" } else { "resnet18" }.into(),
             eval_episodes: self.eval_episodes.unwrap_or(if q { 10 } else { 50 }),
             eval_sampler: "ddim".into(),
-            denoise_steps: if q { 10 } else { 16 },
-            action_steps: if q { 4 } else { 2 },
+            denoise_steps: self.denoise_steps.unwrap_or(10).max(1),
+            action_steps: self.action_steps.unwrap_or(4).max(1),
             offline_draws: 8,
             jobs: self.jobs.max(1),
             seed: self.seed,
-            lr: self.lr.unwrap_or(if q { 1e-3 } else { 1e-4 }),
+            lr: self.lr.unwrap_or(1e-3),
             dropout: self.dropout.unwrap_or(0.3),
             held_out_seed: self.held_out_seed,
         }
