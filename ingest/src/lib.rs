@@ -48,6 +48,8 @@ use ptpdata_schemas::{
     WriterOptions,
 };
 
+pub use ptpdata_schemas::shard::ShardSpec;
+use ptpdata_schemas::shard::{ShardStart, ShardWriter};
 pub use source::{
     find_source, iter_sources, DatasetPlan, EpisodePlan, OpenedSource, Source, SourceSettings,
 };
@@ -267,7 +269,7 @@ pub struct IngestReport {
 /// store has a single part.
 #[allow(clippy::too_many_arguments)]
 fn write_part(
-    writer: &StoreWriter,
+    make_part: &PartFactory<'_>,
     opened: &dyn OpenedSource,
     plan: &DatasetPlan,
     episodes: &[usize],
@@ -278,7 +280,7 @@ fn write_part(
     progress: &dyn Progress,
     src: &Path,
 ) -> Result<PartOutput> {
-    let mut pw = writer.part_writer(part)?;
+    let mut pw = make_part(part)?;
     // One episode waits between the reader and the encoder; for very large episodes (a wide
     // feature) none does, so a worker holds two episodes at most, not three.
     let frame_bytes: usize = plan.features.iter().map(|f| f.frame_bytes()).sum();
@@ -392,13 +394,20 @@ fn write_part(
     })
 }
 
-/// Converts `src` into the store `out`.
-pub fn ingest(
-    src: &Path,
-    out: &Path,
-    opts: &IngestOptions,
-    progress: &dyn Progress,
-) -> Result<IngestReport> {
+/// Makes the writer of frame part `index` (a store's temporary directory, or a shard's).
+type PartFactory<'a> =
+    dyn Fn(usize) -> ptpdata_schemas::Result<ptpdata_schemas::PartWriter> + Sync + 'a;
+
+/// An opened source and the store's part plan.
+struct Prepared {
+    source: &'static dyn Source,
+    opened: Box<dyn OpenedSource>,
+    plan: DatasetPlan,
+    /// Frame parts of bounded raw size, whole episodes each (plan indices), in episode order.
+    parts: Vec<Vec<usize>>,
+}
+
+fn prepare(src: &Path, opts: &IngestOptions) -> Result<Prepared> {
     let t_open = Instant::now();
     let source = find_source(opts.format.as_deref(), src)?;
     let opened =
@@ -417,11 +426,8 @@ pub fn ingest(
         open_ms = ms(t_open.elapsed()),
         "source opened"
     );
-    let writer = StoreWriter::create(out, plan.features.clone(), opts.mode, opts.writer.clone())?;
-    let frames: u64 = plan.episodes.iter().map(|e| e.len as u64).sum();
-    progress.start(plan.episodes.len() as u64, frames);
-
-    // Parts of bounded raw size, whole episodes each.
+    // Parts of bounded raw size, whole episodes each: a function of the episode lengths alone,
+    // so every shard of a sharded ingest computes the same plan.
     let frame_bytes: usize = plan
         .features
         .iter()
@@ -440,7 +446,213 @@ pub fn ingest(
             acc = b;
         }
     }
+    Ok(Prepared {
+        source,
+        opened,
+        plan,
+        parts,
+    })
+}
 
+/// Converts `src` into the store `out`.
+pub fn ingest(
+    src: &Path,
+    out: &Path,
+    opts: &IngestOptions,
+    progress: &dyn Progress,
+) -> Result<IngestReport> {
+    let p = prepare(src, opts)?;
+    let writer = StoreWriter::create(out, p.plan.features.clone(), opts.mode, opts.writer.clone())?;
+    let all: Vec<usize> = (0..p.parts.len()).collect();
+    let outputs = write_parts(
+        &p,
+        &all,
+        writer.first_episode_index(),
+        writer.first_part_index(),
+        &|i| writer.part_writer(i),
+        opts,
+        progress,
+        src,
+    )?;
+    let meta = DatasetMeta {
+        // An append keeps the store's name unless a new one is asked for.
+        dataset_name: opts
+            .dataset_name
+            .clone()
+            .or_else(|| writer.base_dataset_name().map(String::from))
+            .unwrap_or(p.plan.dataset_name.clone()),
+        fps: p.plan.fps,
+        env: p.plan.env.clone(),
+        sources: p.opened.provenance()?,
+        allow_nonfinite: opts.settings.allow_nonfinite,
+    };
+    let t_commit = Instant::now();
+    let manifest = writer.commit(outputs, meta)?;
+    tracing::info!(commit_ms = ms(t_commit.elapsed()), "store committed");
+    Ok(IngestReport {
+        manifest,
+        source: p.source.name(),
+        episodes_added: p.plan.episodes.len() as u64,
+        frames_added: p.plan.episodes.iter().map(|e| e.len as u64).sum(),
+        warnings: p.plan.warnings,
+    })
+}
+
+/// What [`ingest_shard`] did.
+#[derive(Debug)]
+pub struct ShardReport {
+    /// The shard.
+    pub shard: ShardSpec,
+    /// The plan every shard of this set shares (its staging directory's name).
+    pub plan: String,
+    /// The source used.
+    pub source: &'static str,
+    /// Frame parts of this shard (final numbers).
+    pub parts: std::ops::Range<usize>,
+    /// Episodes written by this run (0 when the shard was already staged or committed).
+    pub episodes_written: u64,
+    /// Frames written by this run.
+    pub frames_written: u64,
+    /// `already staged`, `already committed` or `written`.
+    pub outcome: &'static str,
+    /// The shards still missing after this one.
+    pub missing: Vec<usize>,
+    /// When this was the last shard (and `commit` was asked for): the committed store.
+    pub committed: Option<Manifest>,
+    /// Source warnings.
+    pub warnings: Vec<String>,
+}
+
+/// Ingests shard `shard` of `src` into the staging of `out` (see [`ptpdata_schemas::shard`]): the
+/// shard's contiguous slice of the store's part plan, under the parts' final numbers. With
+/// `commit`, the shard that completes the set merges it into the store.
+pub fn ingest_shard(
+    src: &Path,
+    out: &Path,
+    shard: ShardSpec,
+    commit: bool,
+    opts: &IngestOptions,
+    progress: &dyn Progress,
+) -> Result<ShardReport> {
+    if opts.mode != WriteMode::CreateNew {
+        return Err(Error::Store(ptpdata_schemas::Error::Schema(
+            "a sharded ingest writes a new store: --append and --overwrite cannot be combined \
+             with --shard (ingest the new episodes into a store of their own)"
+                .into(),
+        )));
+    }
+    if out.join(ptpdata_schemas::manifest::MANIFEST_FILE).is_file()
+        && !ptpdata_schemas::shard::staging_dir(out).is_dir()
+    {
+        return Err(Error::Store(ptpdata_schemas::Error::Exists(
+            out.to_path_buf(),
+        )));
+    }
+    let p = prepare(src, opts)?;
+    let plan_id = plan_id(src, &p, shard.count, opts)?;
+    let range = shard.range(p.parts.len());
+    let mine: Vec<usize> = range.clone().collect();
+    let mut report = ShardReport {
+        shard,
+        plan: plan_id.clone(),
+        source: p.source.name(),
+        parts: range.clone(),
+        episodes_written: 0,
+        frames_written: 0,
+        outcome: "written",
+        missing: Vec::new(),
+        committed: None,
+        warnings: p.plan.warnings.clone(),
+    };
+    match ShardWriter::start(
+        out,
+        &plan_id,
+        shard,
+        p.plan.features.clone(),
+        opts.writer.clone(),
+    )? {
+        ShardStart::Committed => {
+            report.outcome = "already committed";
+            report.committed = Some(ptpdata_schemas::Store::open(out)?.manifest().clone());
+            return Ok(report);
+        }
+        ShardStart::Done(_) => report.outcome = "already staged",
+        ShardStart::Write(w) => {
+            let outputs = write_parts(&p, &mine, 0, 0, &|i| w.part_writer(i), opts, progress, src)?;
+            let meta = DatasetMeta {
+                dataset_name: opts
+                    .dataset_name
+                    .clone()
+                    .unwrap_or(p.plan.dataset_name.clone()),
+                fps: p.plan.fps,
+                env: p.plan.env.clone(),
+                sources: p.opened.provenance()?,
+                allow_nonfinite: opts.settings.allow_nonfinite,
+            };
+            let rec = w.finish(outputs, meta)?;
+            for part in &rec.parts {
+                report.episodes_written += part.episodes.len() as u64;
+                report.frames_written += part.episodes.iter().map(|e| e.length).sum::<u64>();
+            }
+        }
+    }
+    report.missing = ptpdata_schemas::shard::plan_status(out, &plan_id)?.missing;
+    if commit && report.missing.is_empty() {
+        // Two shards finishing at once both try; the store's lock orders them and the second
+        // finds the first one's commit.
+        let c = ptpdata_schemas::shard::commit_plan(out, &plan_id, opts.writer.clone())?;
+        report.committed = Some(c.manifest);
+    }
+    Ok(report)
+}
+
+/// What every shard of a set must agree on, hashed: the source (path and format), the features,
+/// the episodes (names, lengths), the part plan, the shard count and the writer's settings.
+fn plan_id(src: &Path, p: &Prepared, count: usize, opts: &IngestOptions) -> Result<String> {
+    let abs = std::fs::canonicalize(src).unwrap_or_else(|_| src.to_path_buf());
+    let eps: Vec<(&str, usize)> = p
+        .plan
+        .episodes
+        .iter()
+        .map(|e| (e.source_name.as_str(), e.len))
+        .collect();
+    let key = serde_json::json!({
+        "source": abs.display().to_string(),
+        "format": p.source.name(),
+        "features": p.plan.features,
+        "episodes": eps,
+        "parts": p.parts,
+        "shards": count,
+        "zstd_level": opts.writer.zstd_level,
+        "row_group_bytes": opts.writer.row_group_bytes,
+        "dataset_name": opts.dataset_name,
+    });
+    let bytes = serde_json::to_vec(&key).map_err(|e| Error::Store(e.into()))?;
+    Ok(blake3::hash(&bytes).to_hex()[..16].to_string())
+}
+
+/// Writes the parts `which` (indices into `p.parts`) on `opts.threads` workers; the merged
+/// statistics ride on the first output (the commit merges every part's builder).
+#[allow(clippy::too_many_arguments)]
+fn write_parts(
+    p: &Prepared,
+    which: &[usize],
+    first_episode: u64,
+    first_part: usize,
+    make_part: &PartFactory<'_>,
+    opts: &IngestOptions,
+    progress: &dyn Progress,
+    src: &Path,
+) -> Result<Vec<PartOutput>> {
+    let plan = &p.plan;
+    let opened = &*p.opened;
+    let parts: Vec<&Vec<usize>> = which.iter().map(|&k| &p.parts[k]).collect();
+    let frames: u64 = parts
+        .iter()
+        .flat_map(|e| e.iter())
+        .map(|&i| plan.episodes[i].len as u64)
+        .sum();
+    progress.start(parts.iter().map(|e| e.len() as u64).sum(), frames);
     // Whole parts are the unit of parallelism; threads left over (a store with fewer parts than
     // threads) inflate chunks inside each episode. A pool of one is not used at all: rayon's
     // idle workers spin, which costs more than it brings when every core already has a part.
@@ -467,8 +679,6 @@ pub fn ingest(
     } else {
         None
     };
-    let first_episode = writer.first_episode_index();
-    let first_part = writer.first_part_index();
     let next = AtomicUsize::new(0);
     let abort = AtomicBool::new(false);
     let outputs: Mutex<Vec<PartOutput>> = Mutex::new(Vec::new());
@@ -489,11 +699,11 @@ pub fn ingest(
                     return;
                 }
                 let res = write_part(
-                    &writer,
-                    &*opened,
-                    &plan,
-                    &parts[k],
-                    first_part + k,
+                    make_part,
+                    opened,
+                    plan,
+                    parts[k],
+                    first_part + which[k],
                     first_episode,
                     pool.as_ref(),
                     &abort,
@@ -528,33 +738,12 @@ pub fn ingest(
         errors.sort_by_key(|(k, _)| *k);
         return Err(errors.remove(0).1);
     }
-    let meta = DatasetMeta {
-        // An append keeps the store's name unless a new one is asked for.
-        dataset_name: opts
-            .dataset_name
-            .clone()
-            .or_else(|| writer.base_dataset_name().map(String::from))
-            .unwrap_or(plan.dataset_name.clone()),
-        fps: plan.fps,
-        env: plan.env.clone(),
-        sources: opened.provenance()?,
-        allow_nonfinite: opts.settings.allow_nonfinite,
-    };
     let mut outputs = outputs.into_inner().expect("not poisoned");
     outputs.sort_by_key(|o| o.index);
     if let Some(first) = outputs.first_mut() {
         first.stats = merged.into_inner().expect("not poisoned").2;
     }
-    let t_commit = Instant::now();
-    let manifest = writer.commit(outputs, meta)?;
-    tracing::info!(commit_ms = ms(t_commit.elapsed()), "store committed");
-    Ok(IngestReport {
-        manifest,
-        source: source.name(),
-        episodes_added: plan.episodes.len() as u64,
-        frames_added: frames,
-        warnings: plan.warnings,
-    })
+    Ok(outputs)
 }
 
 /// Milliseconds, for log fields.

@@ -18,7 +18,7 @@ use crate::manifest::{FileEntry, EPISODES_FILE};
 use crate::{Error, Result};
 
 /// One episode of the store.
-#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeRecord {
     /// 0-based, contiguous, in source order.
     pub episode_index: u64,

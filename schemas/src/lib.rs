@@ -26,6 +26,7 @@ pub mod manifest;
 pub mod part;
 pub mod pq;
 pub mod reader;
+pub mod shard;
 pub mod stats;
 pub mod validate;
 pub mod values;
@@ -108,6 +109,14 @@ pub enum Error {
         file: String,
         /// What is wrong.
         what: String,
+    },
+    /// A sharded write whose shards cannot be committed (missing, from different plans, …).
+    #[error("{}: {why}", staging.display())]
+    Shards {
+        /// The staging directory.
+        staging: PathBuf,
+        /// What is wrong.
+        why: String,
     },
     /// Data that does not fit the declared features.
     #[error("{0}")]

@@ -349,40 +349,53 @@ impl Store {
         let mut parts: Vec<u32> = self.episodes.iter().map(|e| e.part).collect();
         parts.dedup();
         for p in parts {
-            let path = self.root.join(part_path(p as usize));
             self.verify_part(p)?;
-            let file = File::open(&path).map_err(|e| Error::io(&path, e))?;
-            let b = crate::pq::open(file).map_err(|what| Error::Corrupt {
-                file: part_path(p as usize),
-                what,
-            })?;
-            // By root position (the three index columns, then the features): feature names
-            // contain dots, which ProjectionMask::columns would read as path separators.
-            let mask = ProjectionMask::roots(b.parquet_schema(), features.iter().map(|&i| 3 + i));
-            let corrupt = |what: String| Error::Corrupt {
-                file: part_path(p as usize),
-                what,
-            };
-            for batch in b
-                .with_projection(mask)
-                .build()
-                .map_err(|e| corrupt(e.to_string()))?
-            {
-                let batch = batch.map_err(|e| corrupt(e.to_string()))?;
-                for &i in features {
-                    let feat = &self.manifest.features[i];
-                    let col = batch
-                        .column_by_name(&feat.name)
-                        .ok_or_else(|| Error::Corrupt {
-                            file: part_path(p as usize),
-                            what: format!("no column {:?}", feat.name),
-                        })?;
-                    f(i, &values_from_arrow(feat, col)?);
-                }
-            }
+            part_column_values(
+                &self.root.join(part_path(p as usize)),
+                &part_path(p as usize),
+                &self.manifest.features,
+                features,
+                f,
+            )?;
         }
         Ok(())
     }
+}
+
+/// Calls `f(i, values)` for every row batch of features `features` (indices into `all`) of the
+/// frame part at `path` (`rel` names it in errors). The caller checks the part's hash first; the
+/// shard commit uses this on staged parts, which have no store around them yet.
+pub(crate) fn part_column_values(
+    path: &Path,
+    rel: &str,
+    all: &[Feature],
+    features: &[usize],
+    f: &mut impl FnMut(usize, &Values),
+) -> Result<()> {
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let corrupt = |what: String| Error::Corrupt {
+        file: rel.into(),
+        what,
+    };
+    let b = crate::pq::open(file).map_err(corrupt)?;
+    // By root position (the three index columns, then the features): feature names contain
+    // dots, which ProjectionMask::columns would read as path separators.
+    let mask = ProjectionMask::roots(b.parquet_schema(), features.iter().map(|&i| 3 + i));
+    for batch in b
+        .with_projection(mask)
+        .build()
+        .map_err(|e| corrupt(e.to_string()))?
+    {
+        let batch = batch.map_err(|e| corrupt(e.to_string()))?;
+        for &i in features {
+            let feat = &all[i];
+            let col = batch
+                .column_by_name(&feat.name)
+                .ok_or_else(|| corrupt(format!("no column {:?}", feat.name)))?;
+            f(i, &values_from_arrow(feat, col)?);
+        }
+    }
+    Ok(())
 }
 
 /// The manifest's entry for `rel`, or [`Error::Corrupt`].

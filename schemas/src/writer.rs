@@ -86,7 +86,7 @@ impl Default for WriterOptions {
 }
 
 /// Dataset-level facts the source supplies at commit.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct DatasetMeta {
     /// Dataset name.
     pub dataset_name: String,
@@ -329,6 +329,18 @@ impl StoreWriter {
         crate::part::PartWriter::create(self.tmp.path(), index, &self.features, &self.options)
     }
 
+    /// Takes the finished frame part at `src` (a staged shard's) as part `index` of this
+    /// version: hard-linked (copied across file systems), never modified.
+    pub fn adopt_part(&self, src: &Path, index: usize) -> Result<()> {
+        let dst = self.tmp.path().join(part_path(index));
+        if fs::hard_link(src, &dst).is_err() {
+            fs::copy(src, &dst).map_err(|e| Error::io(src, e))?;
+            let f = fs::File::open(&dst).map_err(|e| Error::io(&dst, e))?;
+            f.sync_all().map_err(|e| Error::io(&dst, e))?;
+        }
+        Ok(())
+    }
+
     /// Stitches the parts into a store version, writes the episode table, statistics and the
     /// manifest (last), fsyncs, and moves it into place.
     pub fn commit(self, mut parts: Vec<PartOutput>, meta: DatasetMeta) -> Result<Manifest> {
@@ -512,7 +524,7 @@ fn carry_caches(target: &Path, tmp: &Path) -> Result<()> {
 
 /// Feature names must be non-empty, unique and not those of the index columns; every feature
 /// must have at least one element per frame.
-fn check_features(features: &[Feature]) -> Result<()> {
+pub(crate) fn check_features(features: &[Feature]) -> Result<()> {
     let mut seen = std::collections::BTreeSet::new();
     for f in features {
         if f.name.trim().is_empty() {

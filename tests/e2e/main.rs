@@ -13,6 +13,7 @@ mod mcap;
 mod mcap_ingest;
 mod robomimic;
 mod sampler;
+mod shard;
 mod sim;
 mod store_ops;
 mod train;

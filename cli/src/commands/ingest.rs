@@ -88,6 +88,36 @@ pub struct Args {
     /// Print a JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
+    /// Ingest only shard I of N (from 0): a deterministic, episode-aligned 1/N of the store's
+    /// frame parts, staged in OUT.shards/; the shard that completes the set commits the store
+    /// (or run `ptpdata commit OUT`). Re-running a finished shard does nothing; a failed one can
+    /// be re-run alone. For a Slurm array: `--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT`.
+    #[arg(long, value_name = "I/N", conflicts_with_all = ["append", "overwrite"])]
+    pub shard: Option<ptpdata_ingest::ShardSpec>,
+    /// With --shard: leave the commit to `ptpdata commit OUT`, even when this shard completes
+    /// the set.
+    #[arg(long, requires = "shard")]
+    pub no_commit: bool,
+}
+
+#[derive(Serialize)]
+struct ShardSummary<'a> {
+    store: String,
+    shard: String,
+    plan: &'a str,
+    outcome: &'a str,
+    source_format: &'a str,
+    parts: [usize; 2],
+    episodes_written: u64,
+    frames_written: u64,
+    missing_shards: &'a [usize],
+    committed: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    version: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    content_hash: Option<&'a str>,
+    seconds: f64,
+    warnings: &'a [String],
 }
 
 #[derive(Serialize)]
@@ -149,6 +179,80 @@ impl Args {
         };
         let bar = EpisodeBar::new(self.quiet || self.json, "ingest");
         let t0 = std::time::Instant::now();
+        if let Some(shard) = self.shard {
+            let res = ptpdata_ingest::ingest_shard(
+                &self.src,
+                &self.out,
+                shard,
+                !self.no_commit,
+                &opts,
+                &bar,
+            );
+            bar.finish();
+            let r = res.with_context(|| {
+                format!(
+                    "shard {shard} of the ingest of {} failed; nothing of it was staged for {} \
+                     (run the same command again)",
+                    self.src.display(),
+                    self.out.display()
+                )
+            })?;
+            let secs = t0.elapsed().as_secs_f64();
+            if self.json {
+                print_json(&ShardSummary {
+                    store: self.out.display().to_string(),
+                    shard: shard.to_string(),
+                    plan: &r.plan,
+                    outcome: r.outcome,
+                    source_format: r.source,
+                    parts: [r.parts.start, r.parts.end],
+                    episodes_written: r.episodes_written,
+                    frames_written: r.frames_written,
+                    missing_shards: &r.missing,
+                    committed: r.committed.is_some(),
+                    version: r.committed.as_ref().map(|m| m.version),
+                    content_hash: r.committed.as_ref().map(|m| m.content_hash.as_str()),
+                    seconds: secs,
+                    warnings: &r.warnings,
+                })?;
+            } else {
+                for w in &r.warnings {
+                    eprintln!("warning: {w}");
+                }
+                eprintln!(
+                    "shard {shard} ({}): parts {}..{}, {} episodes / {} frames written in {secs:.2} s",
+                    r.outcome,
+                    r.parts.start,
+                    r.parts.end,
+                    r.episodes_written,
+                    r.frames_written
+                );
+                match (&r.committed, r.missing.is_empty()) {
+                    (Some(m), _) => eprintln!(
+                        "all {} shards are in: store v{} at {} has {} episodes, {} frames",
+                        shard.count,
+                        m.version,
+                        self.out.display(),
+                        m.num_episodes,
+                        m.num_frames
+                    ),
+                    (None, true) => eprintln!(
+                        "all {} shards are staged; commit with `ptpdata commit {}`",
+                        shard.count,
+                        self.out.display()
+                    ),
+                    (None, false) => eprintln!(
+                        "waiting for shard(s) {}",
+                        r.missing
+                            .iter()
+                            .map(|i| i.to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                }
+            }
+            return Ok(0);
+        }
         let res = ptpdata_ingest::ingest(&self.src, &self.out, &opts, &bar);
         bar.finish();
         let report = res.with_context(|| {

@@ -11,6 +11,7 @@ mod bench_train;
 mod bench_zarr;
 mod cache;
 mod collect;
+mod commit;
 mod completions;
 mod demo;
 mod eval;
@@ -64,6 +65,11 @@ enum Command {
     ///
     /// Example: ptpdata ingest image.hdf5 --out stores/square --filter-key train
     Ingest(ingest::Args),
+    /// Merge the shards of a sharded ingest (`ingest --shard I/N`) into one new store version,
+    /// in episode order; refuses a partial set, naming the missing shards.
+    ///
+    /// Example: ptpdata commit stores/droid (after `ptpdata ingest SRC --out stores/droid --shard 0/4` … `3/4`)
+    Commit(commit::Args),
     /// Collect scripted demonstrations in MuJoCo into a store (aloha-return, square-long).
     ///
     /// Example: ptpdata collect aloha-return --episodes 100 --out stores/aloha
@@ -167,6 +173,7 @@ impl Cli {
     pub fn run(self) -> anyhow::Result<i32> {
         match self.command {
             Command::Ingest(a) => a.run(),
+            Command::Commit(a) => a.run(),
             Command::Export(a) => a.run(),
             Command::Collect(c) => c.run(),
             Command::Eval(a) => a.run(),
