@@ -45,6 +45,11 @@ pub struct BuildOptions {
     pub threads: usize,
     /// Name of the device, for the manifest.
     pub device: String,
+    /// Encode only shard I of N of the store's row groups (contiguous, in order) into the
+    /// shared staging directory; the shard that finds every row group staged finalises the
+    /// entry. Several processes (machines sharing the store's file system, Ray tasks) build one
+    /// entry this way.
+    pub shard: Option<ptpdata_schemas::shard::ShardSpec>,
 }
 
 impl Default for BuildOptions {
@@ -54,6 +59,7 @@ impl Default for BuildOptions {
             dtype: EmbeddingDtype::F32,
             threads: 1,
             device: "cpu".into(),
+            shard: None,
         }
     }
 }
@@ -75,6 +81,9 @@ pub enum BuildOutcome {
     Hit,
     /// The entry was built (possibly reusing shards).
     Built,
+    /// A sharded build's row groups were staged; other shards are still missing, and the one
+    /// that completes the set finalises the entry.
+    Staged,
 }
 
 /// What a build did.
@@ -399,7 +408,12 @@ pub fn build(
     // and the store must still be the version that was opened.
     let _store_lock = store_lock(store)?;
     let lock_file = lock_path(root, &key);
-    let Some(_lock) = KeyLock::try_take(&lock_file)? else {
+    let lock = if opts.shard.is_some() {
+        KeyLock::try_take_shared(&lock_file)?
+    } else {
+        KeyLock::try_take(&lock_file)?
+    };
+    let Some(lock) = lock else {
         return Err(Error::Busy {
             key,
             store: root.to_path_buf(),
@@ -424,9 +438,12 @@ pub fn build(
         &staging,
         &final_dir,
         &lock_file,
+        lock,
         started,
     );
-    if res.is_err() {
+    // A shard's staging is shared with the other shards: a failed shard leaves it (and its
+    // own finished row groups) for its rerun.
+    if res.is_err() && opts.shard.is_none() {
         let _ = fs::remove_dir_all(&staging);
         let _ = fs::remove_file(&lock_file);
     }
@@ -492,6 +509,7 @@ fn build_staged(
     staging: &Path,
     final_dir: &Path,
     lock_file: &Path,
+    lock: KeyLock,
     started: Instant,
 ) -> Result<BuildReport> {
     let (key, info, pre, dim) = (
@@ -520,9 +538,18 @@ fn build_staged(
     };
     let sinfo_path = staging.join("building.json");
     if !sinfo_path.exists() {
-        write_synced(&sinfo_path, &serde_json::to_vec_pretty(&sinfo)?)
-            .map_err(|e| Error::io(&sinfo_path, e))?;
+        // temp + rename: the shards of a sharded build may all get here at once
+        static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let tmp = staging.join(format!(".building.json.tmp-{}-{n}", std::process::id()));
+        write_synced(&tmp, &serde_json::to_vec_pretty(&sinfo)?).map_err(|e| Error::io(&tmp, e))?;
+        fs::rename(&tmp, &sinfo_path).map_err(|e| Error::io(&sinfo_path, e))?;
     }
+    // A shard encodes its contiguous slice of the row groups; the finalisation below covers all.
+    let mine: &[RowGroup] = match opts.shard {
+        Some(sh) => &groups[sh.range(groups.len())],
+        None => &groups,
+    };
 
     // 3. resume / reuse / encode
     let donors: HashMap<(String, u32, u64, u64), (PathBuf, String)> = complete_entries(root)?
@@ -547,7 +574,7 @@ fn build_staged(
         .collect();
     let (mut resumed, mut reused) = (0u64, 0u64);
     let mut todo: Vec<RowGroup> = Vec::new();
-    for g in &groups {
+    for g in mine {
         let dst = staging.join(g.shard_path());
         if dst.is_file() {
             if staged_shard_ok(store, staging, g, dim)? {
@@ -585,7 +612,50 @@ fn build_staged(
         store, encoder, plan, pool, &todo, staging, dim, d, opts, total, progress,
     )?;
 
-    // 5. finalise
+    // 5. finalise. A shard lets go of its shared lock and finalises only if every row group is
+    // staged (then it waits for the other shards' locks: the last of them is finishing); two
+    // shards that finish together finalise one after the other, the second finding the entry.
+    let _lock = if opts.shard.is_some() {
+        drop(lock);
+        let all_staged = groups.iter().all(|g| {
+            staged_hash_path(staging, g).is_file() && staging.join(g.shard_path()).is_file()
+        });
+        if !all_staged {
+            return Ok(BuildReport {
+                key,
+                outcome: BuildOutcome::Staged,
+                dir: staging.to_path_buf(),
+                embedding_dim: dim,
+                frames: mine.iter().map(|g| g.rows).sum(),
+                encoded_frames: total,
+                reused_frames: reused,
+                resumed_frames: resumed,
+                seconds: started.elapsed().as_secs_f64(),
+                forward_seconds,
+                bytes: 0,
+            });
+        }
+        let l = KeyLock::take_blocking(lock_file)?;
+        if final_dir.join(MANIFEST).is_file() {
+            let e = CacheEntry::read(final_dir)?;
+            return Ok(BuildReport {
+                key,
+                outcome: BuildOutcome::Built,
+                dir: final_dir.to_path_buf(),
+                embedding_dim: dim,
+                frames: e.manifest.frames,
+                encoded_frames: total,
+                reused_frames: reused,
+                resumed_frames: resumed,
+                seconds: started.elapsed().as_secs_f64(),
+                forward_seconds,
+                bytes: e.bytes(),
+            });
+        }
+        l
+    } else {
+        lock
+    };
     let mut shards = Vec::with_capacity(groups.len());
     for g in &groups {
         let p = staging.join(g.shard_path());

@@ -254,6 +254,22 @@ pub struct KeyLock {
 impl KeyLock {
     /// Takes the lock, or `None` if another process holds it.
     pub fn try_take(path: &Path) -> Result<Option<KeyLock>> {
+        Self::take(path, libc::LOCK_EX | libc::LOCK_NB)
+    }
+
+    /// Takes the lock shared (the builders of a sharded build hold it together, which keeps a
+    /// whole build and `cache gc` out), or `None` if a process holds it exclusively.
+    pub fn try_take_shared(path: &Path) -> Result<Option<KeyLock>> {
+        Self::take(path, libc::LOCK_SH | libc::LOCK_NB)
+    }
+
+    /// Takes the lock exclusively, waiting for its holders.
+    pub fn take_blocking(path: &Path) -> Result<KeyLock> {
+        Self::take(path, libc::LOCK_EX)
+            .and_then(|l| l.ok_or_else(|| Error::io(path, std::io::Error::other("flock failed"))))
+    }
+
+    fn take(path: &Path, op: i32) -> Result<Option<KeyLock>> {
         use std::os::fd::AsRawFd;
         if let Some(d) = path.parent() {
             fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
@@ -265,7 +281,7 @@ impl KeyLock {
             .open(path)
             .map_err(|e| Error::io(path, e))?;
         // SAFETY: flock on a file descriptor we own.
-        let rc = unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+        let rc = unsafe { libc::flock(f.as_raw_fd(), op) };
         Ok((rc == 0).then_some(KeyLock { _file: f }))
     }
 }

@@ -582,3 +582,93 @@ fn live_frames_encode_like_the_entry() {
         .to_string();
     assert!(err.contains("changed since cache entry"), "{err}");
 }
+
+/// `BuildOptions::shard`: three shards of one build, run at once on threads (each its own
+/// encoder, as separate processes would have), stage their row groups and the last one
+/// finalises; the entry is the one a single build writes, shard for shard and byte for byte. A
+/// shard rerun after that is a hit.
+#[test]
+fn a_sharded_build_is_the_single_build() {
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let a = write(&tmp.path().join("a"), &lens(0, 12), WriteMode::CreateNew);
+    let b = write(&tmp.path().join("b"), &lens(0, 12), WriteMode::CreateNew);
+    let ckpt = mean_max_encoder(tmp.path(), &crop_spec(), [3, 6, 8]);
+    let single = build_with(&a, &ckpt, &opts(5)).unwrap();
+    assert!(
+        CacheEntry::open(&a, &single.key)
+            .unwrap()
+            .manifest
+            .shards
+            .len()
+            >= 3
+    );
+
+    let outcomes: Vec<BuildOutcome> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..3)
+            .map(|i| {
+                let (b, ckpt) = (&b, &ckpt);
+                s.spawn(move || {
+                    let o = BuildOptions {
+                        shard: Some(ptpdata_schemas::shard::ShardSpec { index: i, count: 3 }),
+                        ..opts(5)
+                    };
+                    build_with(b, ckpt, &o).unwrap().outcome
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert!(
+        outcomes.contains(&BuildOutcome::Built),
+        "one shard finalised: {outcomes:?}"
+    );
+    let sharded = CacheEntry::open(&b, &single.key).unwrap();
+    let one = CacheEntry::open(&a, &single.key).unwrap();
+    let strip = |e: &CacheEntry| {
+        e.manifest
+            .shards
+            .iter()
+            .map(|s| (s.path.clone(), s.rows, s.blake3.clone()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(strip(&sharded), strip(&one));
+    assert_eq!(sharded.manifest.raw, one.manifest.raw);
+    assert!(verify(&b, &sharded).ok());
+
+    // a rerun of one shard is a hit; a shard number past the count is refused by the parser
+    let again = BuildOptions {
+        shard: Some(ptpdata_schemas::shard::ShardSpec { index: 1, count: 3 }),
+        ..opts(5)
+    };
+    assert_eq!(
+        build_with(&b, &ckpt, &again).unwrap().outcome,
+        BuildOutcome::Hit
+    );
+    assert!("3/3".parse::<ptpdata_schemas::shard::ShardSpec>().is_err());
+}
+
+/// Shards that have not all run leave the entry unbuilt (staged, resumable); a whole build
+/// afterwards uses what the shards staged.
+#[test]
+fn a_partial_sharded_build_stays_staged_and_a_whole_build_finishes_it() {
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let store = write(&tmp.path().join("s"), &lens(0, 12), WriteMode::CreateNew);
+    let ckpt = mean_max_encoder(tmp.path(), &crop_spec(), [3, 6, 8]);
+    let o = BuildOptions {
+        shard: Some(ptpdata_schemas::shard::ShardSpec { index: 0, count: 2 }),
+        ..opts(5)
+    };
+    let r = build_with(&store, &ckpt, &o).unwrap();
+    assert_eq!(r.outcome, BuildOutcome::Staged);
+    assert!(r.encoded_frames > 0 && r.encoded_frames < store.manifest().num_frames);
+    assert!(CacheEntry::open(&store, &r.key).is_err(), "no entry yet");
+    let whole = build_with(&store, &ckpt, &opts(5)).unwrap();
+    assert_eq!(whole.outcome, BuildOutcome::Built);
+    assert_eq!(whole.resumed_frames, r.encoded_frames);
+    assert_eq!(
+        whole.encoded_frames + whole.resumed_frames,
+        store.manifest().num_frames
+    );
+}

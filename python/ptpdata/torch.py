@@ -281,6 +281,7 @@ def build_cache(
     dtype: str = "f32",
     threads: int = 1,
     progress: bool = True,
+    shard: Optional[tuple] = None,
 ) -> dict:
     """Runs ``module`` over every frame of ``store`` and writes a normal cache entry.
 
@@ -297,6 +298,12 @@ def build_cache(
     from its finished shards. Returns the build report (``key``, ``outcome`` ``hit`` or
     ``built``, frames, seconds). The entry is then usable as ``cache=KEY`` here and by
     ``ptpdata train decoder --cache KEY``.
+
+    ``shard=(i, n)`` encodes only shard ``i`` of ``n`` (a contiguous 1/n of the store's row
+    groups) into the entry's shared staging directory, so n processes (or machines sharing the
+    store's file system) build one entry together; each returns ``outcome`` ``staged`` until the
+    one that finds every row group staged finalises the entry (``built``). The result is the
+    entry one process builds, byte for byte.
     """
     st = store if isinstance(store, ptpdata.Store) else ptpdata.Store(store)
     dev = torch.device(device)
@@ -339,6 +346,7 @@ def build_cache(
             threads=int(threads),
             device=str(dev),
             progress=_Bar(f"cache {os.path.basename(os.path.normpath(st.path))}", progress),
+            shard=None if shard is None else (int(shard[0]), int(shard[1])),
         )
     finally:
         module.train(was_training)

@@ -113,7 +113,7 @@ impl Encoder for PyEncoder {
 /// text. `progress(done, total)` is called after every batch.
 #[pyfunction]
 #[pyo3(signature = (store, encode, checkpoint_blake3, spec_json, description, batch=64,
-                    dtype="f32", threads=1, device="cpu", progress=None))]
+                    dtype="f32", threads=1, device="cpu", progress=None, shard=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn build_cache(
     py: Python<'_>,
@@ -127,7 +127,19 @@ pub fn build_cache(
     threads: usize,
     device: &str,
     progress: Option<Py<PyAny>>,
+    shard: Option<(usize, usize)>,
 ) -> PyResult<String> {
+    let shard = match shard {
+        Some((index, count)) if count > 0 && index < count => {
+            Some(ptpdata_schemas::shard::ShardSpec { index, count })
+        }
+        Some((i, n)) => {
+            return Err(value_err(format!(
+                "shard=({i}, {n}): the shard number must be below the count"
+            )))
+        }
+        None => None,
+    };
     let spec: EncoderSpec = serde_json::from_str(spec_json)
         .map_err(|e| value_err(format!("invalid encoder spec {spec_json}: {e}")))?;
     let dtype: EmbeddingDtype = dtype.parse().map_err(value_err)?;
@@ -148,6 +160,7 @@ pub fn build_cache(
         dtype,
         threads: threads.max(1),
         device: device.to_string(),
+        shard,
     };
     let st = &store.inner;
     let report = py.detach(|| {

@@ -179,3 +179,25 @@ def test_a_killed_build_resumes_from_its_finished_shards(tmp_path):
     assert r["outcome"] == "built" and r["key"] == listed[0]["key"]
     assert r["resumed_frames"] == frames // 2 and r["encoded_frames"] == frames - frames // 2
     cli("cache", "verify", store, r["key"])
+
+
+def test_build_cache_by_shards_equals_one_build(tmp_path):
+    """``shard=(i, n)``: the first shard stages, the last finalises, and the entry is the one a
+    single call builds (same key, same shard files)."""
+    import json
+
+    cli("demo", "--out", tmp_path / "demo", "--episodes", "12", "--no-train", "--json")
+    a, b = tmp_path / "a", tmp_path / "b"
+    for st in (a, b):  # 1 MiB parts of 84x84 frames: several row groups, work for both shards
+        cli("ingest", tmp_path / "demo" / "demo.hdf5", "--out", st, "-q", "--part-mib", "1")
+    img = image_feature(a)
+    one = pt.build_cache(a, TinyNet(), images=[img], batch_size=5, progress=False)
+    s0 = pt.build_cache(b, TinyNet(), images=[img], batch_size=5, progress=False, shard=(0, 2))
+    assert s0["outcome"] == "staged" and 0 < s0["encoded_frames"] < one["frames"], s0
+    s1 = pt.build_cache(b, TinyNet(), images=[img], batch_size=5, progress=False, shard=(1, 2))
+    assert s1["outcome"] == "built" and s1["key"] == one["key"]
+    assert s0["encoded_frames"] + s1["encoded_frames"] == one["frames"]
+    shards = lambda st: json.loads((st / "cache" / one["key"] / "manifest.json").read_text())["shards"]
+    assert shards(b) == shards(a)
+    with pytest.raises(ValueError, match="below the count"):
+        pt.build_cache(b, TinyNet(), images=[img], progress=False, shard=(2, 2))

@@ -253,3 +253,57 @@ fn killed_shards_and_a_killed_commit_lose_nothing() {
     ptpdata(&["validate".as_ref(), out.as_os_str()]).ok();
     assert!(temp_leftovers(t.path()).is_empty());
 }
+
+/// `cache --shard I/N` from the command line: the first shard stages, the second completes the
+/// entry — the same key and shard files as one process's build — and `cache verify` passes.
+#[test]
+fn a_cache_built_by_two_shards_is_the_single_process_cache() {
+    let t = tmp();
+    let src = demo_hdf5(t.path(), 12);
+    let (a, b) = (t.path().join("a"), t.path().join("b"));
+    for s in [&a, &b] {
+        ingest(&src, s, &["--part-mib", "1"]).ok();
+    }
+    let cache = |store: &Path, extra: &[&str]| {
+        let mut args: Vec<std::ffi::OsString> = vec![
+            "cache".into(),
+            "--encoder".into(),
+            "identity".into(),
+            "--lowdim-keys".into(),
+            "obs.robot0_eef_pos,obs.robot0_gripper_qpos".into(),
+            store.into(),
+            "--json".into(),
+            "-q".into(),
+        ];
+        args.extend(extra.iter().map(|s| s.into()));
+        json(&ptpdata(&args).ok())
+    };
+    let one = cache(&a, &[]);
+    assert_eq!(one["outcome"], "built");
+    let s0 = cache(&b, &["--shard", "0/2"]);
+    assert_eq!(s0["outcome"], "staged", "{s0}");
+    let s1 = cache(&b, &["--shard", "1/2"]);
+    assert_eq!(s1["outcome"], "built", "{s1}");
+    assert_eq!(s1["key"], one["key"]);
+    assert_eq!(
+        s0["encoded_frames"].as_u64().unwrap() + s1["encoded_frames"].as_u64().unwrap(),
+        one["frames"].as_u64().unwrap()
+    );
+    let key = one["key"].as_str().unwrap();
+    let shards = |store: &Path| {
+        let m: Value = serde_json::from_slice(
+            &std::fs::read(store.join("cache").join(key).join("manifest.json")).unwrap(),
+        )
+        .unwrap();
+        m["shards"].clone()
+    };
+    assert_eq!(shards(&a), shards(&b));
+    ptpdata(&[
+        "cache".as_ref(),
+        "verify".as_ref(),
+        b.as_os_str(),
+        key.as_ref(),
+    ])
+    .ok();
+    assert_eq!(cache(&b, &["--shard", "0/2"])["outcome"], "hit");
+}

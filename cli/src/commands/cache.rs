@@ -128,6 +128,11 @@ struct BuildArgs {
     /// Threads (libtorch intra-op and preprocessing); default: all cores.
     #[arg(long)]
     threads: Option<usize>,
+    /// Encode only shard I of N (from 0) of the store's row groups into the entry's shared
+    /// staging; the shard that finds every row group staged finalises the entry (the same entry
+    /// one process builds). For N processes or machines sharing the store's file system.
+    #[arg(long, value_name = "I/N")]
+    shard: Option<ptpdata_schemas::shard::ShardSpec>,
     /// Print the build report as JSON.
     #[arg(long)]
     json: bool,
@@ -214,6 +219,7 @@ impl BuildArgs {
             dtype: self.dtype,
             threads,
             device: self.device.clone(),
+            shard: self.shard,
         };
         let report = ptpdata_cache_store::build(&store, enc.as_mut(), &opts, &mut |p| {
             bar.set_length(p.total);
@@ -231,6 +237,15 @@ impl BuildArgs {
                     report.frames,
                     report.embedding_dim,
                     report.dir.display()
+                ),
+                BuildOutcome::Staged => eprintln!(
+                    "staged shard {}: {} frames ({} encoded, {} reused, {} resumed) in {:.1} s; the shard that completes the set finalises the entry",
+                    self.shard.map(|s| s.to_string()).unwrap_or_default(),
+                    report.frames,
+                    report.encoded_frames,
+                    report.reused_frames,
+                    report.resumed_frames,
+                    report.seconds
                 ),
                 BuildOutcome::Built => eprintln!(
                     "built {}: {} frames x {} ({} encoded at {:.0} frames/s, {} reused from older entries, {} resumed), {} on disk, {:.1} s",
