@@ -31,7 +31,10 @@ PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap
   "polars==2.2.0" "duckdb==2.0.1"
   # `ptpdata view` writes rerun recordings through it (python/ptpdata/view.py); the tests read
   # them back with it. The viewer itself comes with it (`rerun FILE.rrd`).
-  "rerun-sdk==0.46.1")
+  "rerun-sdk==0.46.1"
+  # ptpdata.ray (sharded cache builds as Ray tasks, windows as a Ray Dataset) and its tests on a
+  # local Ray cluster (python/tests/test_ray.py).
+  "ray[data,train]==2.61.0")
 
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
