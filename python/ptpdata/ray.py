@@ -63,3 +63,51 @@ def build_cache(
     out = dict(final[0])
     out["shards"] = reports
     return out
+
+
+_OPEN: dict = {}
+
+
+def _windows(path: str, spec: dict):
+    """The worker's ``Windows`` of (path, spec), opened once per process."""
+    import json
+
+    from ptpdata import Windows
+
+    k = (path, json.dumps(spec, sort_keys=True))
+    if k not in _OPEN:
+        _OPEN[k] = Windows(path, **spec)
+    return _OPEN[k]
+
+
+def read_windows(store, *, windows_per_block: int = 1024, **spec):
+    """The training windows of ``store`` (``ptpdata.Windows(store, **spec)``: the same windows,
+    pad masks and arrays) as a ``ray.data.Dataset``, one row per window, in window order.
+
+    Blocks hold whole episodes (at least ``windows_per_block`` windows each, cut at episode
+    boundaries), so consumers that take whole blocks — Ray Train's ``get_dataset_shard`` over
+    ``streaming_split`` — see disjoint episodes. The windows are assembled in Rust on the workers
+    (each opens the store once); the driver only reads each window's episode to cut the blocks
+    (~5 s per million windows). The store must be on a file system every worker sees.
+    """
+    import numpy as np
+    import ray
+
+    path = str(getattr(store, "path", store))
+    w = _windows(path, spec)
+    n = len(w)
+    if n == 0:
+        raise ValueError(f"{path}: no windows for {spec}")
+    ep = np.fromiter((w.window_info(i)["episode_index"] for i in range(n)), np.int64, n)
+    starts = (np.flatnonzero(np.diff(ep)) + 1).tolist() + [n]
+    blocks, lo = [], 0
+    for s in starts:
+        if s - lo >= windows_per_block or s == n:
+            blocks.append({"lo": lo, "hi": s})
+            lo = s
+    ds = ray.data.from_items(blocks, override_num_blocks=len(blocks))
+
+    def fetch(batch):
+        return _windows(path, spec).get(range(int(batch["lo"][0]), int(batch["hi"][0])))
+
+    return ds.map_batches(fetch, batch_size=1)

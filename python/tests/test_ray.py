@@ -43,3 +43,37 @@ def test_a_two_worker_ray_build_equals_one_process(cluster, tmp_path):
     # again: every worker finds the entry
     again = pr.build_cache(b, TinyNet(), images=[img], num_workers=2, batch_size=5, threads=1)
     assert {s["outcome"] for s in again["shards"]} == {"hit"}
+
+
+def test_read_windows_is_the_windows_and_splits_by_episode(cluster, store_path):
+    import numpy as np
+
+    import ptpdata
+
+    spec = dict(n_obs=2, horizon=4)
+    w = ptpdata.Windows(store_path, **spec)
+    want = w.get(range(len(w)))
+    ds = pr.read_windows(store_path, windows_per_block=10, **spec)
+    rows = ds.take_all()
+    assert len(rows) == len(w)
+    for k in ("action", "obs_is_pad", "action_is_pad", "episode_index", "t"):
+        np.testing.assert_array_equal(np.stack([r[k] for r in rows]), want[k])
+    # two consumers of whole blocks (as Ray Train's workers; they must read at the same time)
+    # see disjoint episodes, together all of them
+    import threading
+
+    its = ds.streaming_split(2, equal=False)
+    seen = [set(), set()]
+
+    def consume(k):
+        for batch in its[k].iter_batches(batch_size=None):
+            seen[k] |= set(np.asarray(batch["episode_index"]).tolist())
+
+    ts = [threading.Thread(target=consume, args=(k,)) for k in range(2)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join(120)
+    assert not any(t.is_alive() for t in ts), "a consumer hung"
+    assert not (seen[0] & seen[1]), seen
+    assert seen[0] | seen[1] == set(want["episode_index"].tolist())
