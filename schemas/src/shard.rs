@@ -99,6 +99,15 @@ impl ShardSpec {
     }
 }
 
+/// Shard numbers as people read them in a message: `0, 3, 7`.
+pub fn shard_list(shards: &[usize]) -> String {
+    shards
+        .iter()
+        .map(|i| i.to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// `<store>.shards`: where the shards of `store` are staged.
 pub fn staging_dir(store: &Path) -> PathBuf {
     let name = store
@@ -426,12 +435,7 @@ fn commit_staged(store: &Path, plan_dir: PathBuf, options: WriterOptions) -> Res
                  then commit again",
                 status.done.len(),
                 status.count,
-                status
-                    .missing
-                    .iter()
-                    .map(|i| i.to_string())
-                    .collect::<Vec<_>>()
-                    .join(", "),
+                shard_list(&status.missing),
                 status.count
             ),
         ));

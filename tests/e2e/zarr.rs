@@ -2,19 +2,21 @@
 //! default (Blosc zstd/lz4 with no/byte/bit shuffle, zstd, zlib, none), chunks split on several
 //! axes, big-endian dtypes, a missing chunk (fill value) — and the bad ones.
 
+use std::path::Path;
+
 use crate::util::*;
 
-#[test]
-fn replay_buffer_matches_zarr_python() {
-    let d = tmp();
-    let src = d.path().join("pusht.zarr");
+/// `zarr_buffer.py make PATH VARIANT`: a replay buffer written by zarr-python 2.
+fn make_buffer(path: &Path, variant: &str) {
     py(
         "zarr_buffer.py",
-        &["make".as_ref(), src.as_os_str(), "good".as_ref()],
+        &["make".as_ref(), path.as_os_str(), variant.as_ref()],
     )
     .ok();
-    let store = d.path().join("store");
-    ingest(&src, &store, &[]).ok();
+}
+
+/// The store equals zarr-python 2's reading of the "good" buffer (or its zip twin).
+fn check_buffer(src: &Path, store: &Path) {
     let o = py(
         "zarr_buffer.py",
         &["check".as_ref(), src.as_os_str(), store.as_os_str()],
@@ -25,6 +27,16 @@ fn replay_buffer_matches_zarr_python() {
         o.stdout,
         o.stderr
     );
+}
+
+#[test]
+fn replay_buffer_matches_zarr_python() {
+    let d = tmp();
+    let src = d.path().join("pusht.zarr");
+    make_buffer(&src, "good");
+    let store = d.path().join("store");
+    ingest(&src, &store, &[]).ok();
+    check_buffer(&src, &store);
     ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
     let m = manifest(&store);
     assert_eq!(m["sources"][0]["format"], "zarr");
@@ -66,7 +78,7 @@ fn bad_replay_buffers_fail_clearly_and_write_nothing() {
         ("filters", "filters: expected no filters"),
     ] {
         let src = d.path().join(format!("{variant}.zarr"));
-        py("zarr_buffer.py", &["make".as_ref(), src.as_os_str(), variant.as_ref()]).ok();
+        make_buffer(&src, variant);
         let store = d.path().join("out");
         let o = ingest(&src, &store, &[]);
         assert_eq!(o.code, 2, "{variant}: {}", o.stderr);
@@ -75,11 +87,7 @@ fn bad_replay_buffers_fail_clearly_and_write_nothing() {
     }
     // a damaged chunk names its file
     let src = d.path().join("good.zarr");
-    py(
-        "zarr_buffer.py",
-        &["make".as_ref(), src.as_os_str(), "good".as_ref()],
-    )
-    .ok();
+    make_buffer(&src, "good");
     std::fs::write(src.join("data/img/1.0.0.0"), b"not blosc").unwrap();
     let o = ingest(&src, &d.path().join("out"), &[]);
     assert_eq!(o.code, 2);
@@ -96,11 +104,7 @@ fn bad_replay_buffers_fail_clearly_and_write_nothing() {
 fn float_images_are_recognised_uint8_when_lossless_float_otherwise() {
     let d = tmp();
     let src = d.path().join("f.zarr");
-    py(
-        "zarr_buffer.py",
-        &["make".as_ref(), src.as_os_str(), "float_images".as_ref()],
-    )
-    .ok();
+    make_buffer(&src, "float_images");
     let store = d.path().join("store");
     let o = ingest(&src, &store, &["--json"]).ok();
     let j: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
@@ -165,11 +169,7 @@ fn float_images_are_recognised_uint8_when_lossless_float_otherwise() {
 fn a_100k_wide_feature_ingests_in_bounded_memory() {
     let d = tmp();
     let src = d.path().join("wide.zarr");
-    py(
-        "zarr_buffer.py",
-        &["make".as_ref(), src.as_os_str(), "wide".as_ref()],
-    )
-    .ok();
+    make_buffer(&src, "wide");
     let store = d.path().join("store");
     let o = ingest(&src, &store, &["--json"]).ok();
     let j: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
@@ -221,32 +221,15 @@ fn zarr3(args: &[&std::ffi::OsStr]) -> Out {
 fn zip_stores_read_in_place_and_jpeg2000_is_named() {
     let d = tmp();
     let src = d.path().join("real.zarr.zip");
-    py(
-        "zarr_buffer.py",
-        &["make".as_ref(), src.as_os_str(), "zip".as_ref()],
-    )
-    .ok();
+    make_buffer(&src, "zip");
     let store = d.path().join("store");
     ingest(&src, &store, &[]).ok();
-    let o = py(
-        "zarr_buffer.py",
-        &["check".as_ref(), src.as_os_str(), store.as_os_str()],
-    );
-    assert!(
-        o.code == 0 && o.stdout.starts_with("OK 4 episodes, 83 frames, 6 arrays"),
-        "{}\n{}",
-        o.stdout,
-        o.stderr
-    );
+    check_buffer(&src, &store);
     let m = manifest(&store);
     assert_eq!(m["sources"][0]["format"], "zarr");
     assert_eq!(m["dataset_name"], "real");
     let j2k = d.path().join("j2k.zarr.zip");
-    py(
-        "zarr_buffer.py",
-        &["make".as_ref(), j2k.as_os_str(), "jpeg2k".as_ref()],
-    )
-    .ok();
+    make_buffer(&j2k, "jpeg2k");
     let out = d.path().join("j2k-store");
     let o = ingest(&j2k, &out, &[]);
     assert_eq!(o.code, 2, "{}", o.stderr);

@@ -53,11 +53,7 @@ impl Args {
                     } else {
                         format!(
                             "; missing {}",
-                            s.missing
-                                .iter()
-                                .map(|i| i.to_string())
-                                .collect::<Vec<_>>()
-                                .join(", ")
+                            ptpdata_schemas::shard::shard_list(&s.missing)
                         )
                     }
                 );

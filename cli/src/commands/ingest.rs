@@ -243,11 +243,7 @@ impl Args {
                     ),
                     (None, false) => eprintln!(
                         "waiting for shard(s) {}",
-                        r.missing
-                            .iter()
-                            .map(|i| i.to_string())
-                            .collect::<Vec<_>>()
-                            .join(", ")
+                        ptpdata_schemas::shard::shard_list(&r.missing)
                     ),
                 }
             }
