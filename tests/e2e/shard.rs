@@ -173,6 +173,30 @@ fn mixed_plans_bad_specs_and_appends_are_refused() {
     assert_eq!(o.code, 2);
     assert!(o.stderr.contains("cannot be used with"), "{}", o.stderr);
 
+    // a damaged shard record is named, and nothing is committed
+    let t2 = tmp();
+    let out2 = t2.path().join("s");
+    shard(&src, &out2, "0/2", &["--no-commit"]).ok();
+    let rec = plan_dir(&out2).join("shard-00000-of-00002/shard.json");
+    std::fs::write(&rec, b"{\"format\": 1").unwrap();
+    // shard 1 stages, then cannot read the set: an error naming the damaged record
+    let o = shard(&src, &out2, "1/2", &[]);
+    assert_ne!(o.code, 0);
+    assert!(
+        o.stderr.contains("shard-00000-of-00002/shard.json"),
+        "{}",
+        o.stderr
+    );
+    let c = ptpdata(&["commit".as_ref(), out2.as_os_str()]);
+    assert_ne!(c.code, 0);
+    assert!(
+        c.stderr.contains("shard-00000-of-00002/shard.json")
+            && c.stderr.contains("not a shard record"),
+        "{}",
+        c.stderr
+    );
+    assert!(!out2.exists());
+
     // a store that already exists and was not made by these shards
     let other = t.path().join("other");
     ingest(&src, &other, &[]).ok();

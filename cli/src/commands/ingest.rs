@@ -191,8 +191,8 @@ impl Args {
             bar.finish();
             let r = res.with_context(|| {
                 format!(
-                    "shard {shard} of the ingest of {} failed; nothing of it was staged for {} \
-                     (run the same command again)",
+                    "shard {shard} of the ingest of {} for {} failed; what it had not staged is \
+                     not visible (run the same command again)",
                     self.src.display(),
                     self.out.display()
                 )
