@@ -34,7 +34,10 @@ PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap
   "rerun-sdk==0.46.1"
   # ptpdata.ray (sharded cache builds as Ray tasks, windows as a Ray Dataset) and its tests on a
   # local Ray cluster (python/tests/test_ray.py).
-  "ray[data,train]==2.61.0")
+  "ray[data,train]==2.61.0"
+  # The loopback S3 server of the object-storage tests (tests/e2e/s3.rs): moto's server honours
+  # conditional writes (`If-None-Match: *` → 412), which the store's commit protocol relies on.
+  "moto[server]==5.2.7")
 
 missing=()
 for p in "${APT_PACKAGES[@]}"; do

@@ -329,6 +329,7 @@ pub fn build(
     opts: &BuildOptions,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<BuildReport> {
+    crate::entry::local_only(store.root())?;
     let started = Instant::now();
     let mut spec = encoder.spec().clone();
     spec.check(store, None)?;

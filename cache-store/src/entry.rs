@@ -215,6 +215,7 @@ impl CacheEntry {
 
 /// All complete entries under `STORE/cache/`, sorted by creation time.
 pub fn complete_entries(store_root: &Path) -> Result<Vec<CacheEntry>> {
+    local_only(store_root)?;
     let dir = cache_dir(store_root);
     let mut out = Vec::new();
     let rd = match fs::read_dir(&dir) {
@@ -233,6 +234,18 @@ pub fn complete_entries(store_root: &Path) -> Result<Vec<CacheEntry>> {
         (&a.manifest.created_at, &a.manifest.key).cmp(&(&b.manifest.created_at, &b.manifest.key))
     });
     Ok(out)
+}
+
+/// Caches live beside a local store; a store on object storage has none yet (refused by name
+/// instead of making a local folder called `s3:`).
+pub(crate) fn local_only(store_root: &Path) -> Result<()> {
+    if ptpdata_schemas::is_remote(store_root) {
+        return Err(Error::Store(ptpdata_schemas::Error::Remote {
+            url: store_root.display().to_string(),
+            what: "embedding caches of stores on object storage are not supported yet; build the cache on a local copy of the store".into(),
+        }));
+    }
+    Ok(())
 }
 
 /// Staging directory of a key.

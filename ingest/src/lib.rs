@@ -461,6 +461,66 @@ pub fn ingest(
     opts: &IngestOptions,
     progress: &dyn Progress,
 ) -> Result<IngestReport> {
+    if ptpdata_schemas::is_remote(out) {
+        return ingest_remote(src, out, opts, progress);
+    }
+    ingest_local(src, out, opts, progress)
+}
+
+/// [`ingest`] into a store on object storage (`s3://bucket/prefix`): the store is written in a
+/// local staging directory (`$PTPDATA_STAGING`, else the system's temporary directory; for
+/// `--append` the latest version is downloaded there first), uploaded into a new version
+/// directory and committed by creating its version record with put-if-absent
+/// (`ptpdata_schemas::remote`).
+#[cfg(feature = "object-store")]
+fn ingest_remote(
+    src: &Path,
+    out: &Path,
+    opts: &IngestOptions,
+    progress: &dyn Progress,
+) -> Result<IngestReport> {
+    let staging = std::env::var_os("PTPDATA_STAGING")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(std::env::temp_dir);
+    let url = out.to_str().unwrap_or_default();
+    let w = ptpdata_schemas::remote::write_via_local(
+        url,
+        opts.mode,
+        &staging,
+        &|_| {},
+        |local, mode| {
+            let o = IngestOptions {
+                mode,
+                ..opts.clone()
+            };
+            ingest_local(src, local, &o, progress)
+        },
+    )?;
+    let mut report = w.local;
+    report.manifest = w.record.manifest;
+    Ok(report)
+}
+
+#[cfg(not(feature = "object-store"))]
+fn ingest_remote(
+    _src: &Path,
+    out: &Path,
+    _opts: &IngestOptions,
+    _progress: &dyn Progress,
+) -> Result<IngestReport> {
+    Err(ptpdata_schemas::Error::Remote {
+        url: out.display().to_string(),
+        what: "this build has no object-store support (feature `object-store`)".into(),
+    }
+    .into())
+}
+
+fn ingest_local(
+    src: &Path,
+    out: &Path,
+    opts: &IngestOptions,
+    progress: &dyn Progress,
+) -> Result<IngestReport> {
     let p = prepare(src, opts)?;
     let writer = StoreWriter::create(out, p.plan.features.clone(), opts.mode, opts.writer.clone())?;
     let all: Vec<usize> = (0..p.parts.len()).collect();

@@ -44,11 +44,16 @@ impl Store {
     /// last digit of some floats).
     fn stats_json(&self, py: Python<'_>) -> PyResult<String> {
         py.detach(|| self.inner.stats()).map_err(err)?;
-        let p = self
-            .inner
-            .root()
-            .join(ptpdata_schemas::manifest::STATS_FILE);
-        std::fs::read_to_string(&p).map_err(|e| err(format!("{}: {e}", p.display())))
+        let b = py
+            .detach(|| self.inner.read_file(ptpdata_schemas::manifest::STATS_FILE))
+            .map_err(err)?;
+        String::from_utf8(b.to_vec()).map_err(|e| {
+            err(format!(
+                "{}/{}: {e}",
+                self.inner.root().display(),
+                ptpdata_schemas::manifest::STATS_FILE
+            ))
+        })
     }
 
     /// The cache entries beside the store, as `ptpdata cache list --json` shows them.

@@ -121,7 +121,16 @@ pub fn write_episodes(root: &Path, eps: &[EpisodeRecord]) -> Result<FileEntry> {
 
 /// Reads `root/episodes.parquet`.
 pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRecord>> {
-    crate::pq::guard(|| read_episodes_unguarded(root)).unwrap_or_else(|what| {
+    let path = root.join(EPISODES_FILE);
+    let file = File::open(&path).map_err(|e| Error::io(&path, e))?;
+    read_episodes_from(file)
+}
+
+/// Reads an episode table from `r` (a file, or the bytes of a remote store's table).
+pub fn read_episodes_from<R: parquet::file::reader::ChunkReader + 'static>(
+    r: R,
+) -> Result<Vec<EpisodeRecord>> {
+    crate::pq::guard(|| read_episodes_unguarded(r)).unwrap_or_else(|what| {
         Err(Error::Corrupt {
             file: EPISODES_FILE.into(),
             what,
@@ -129,9 +138,9 @@ pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRecord>> {
     })
 }
 
-fn read_episodes_unguarded(root: &Path) -> Result<Vec<EpisodeRecord>> {
-    let path = root.join(EPISODES_FILE);
-    let file = File::open(&path).map_err(|e| Error::io(&path, e))?;
+fn read_episodes_unguarded<R: parquet::file::reader::ChunkReader + 'static>(
+    file: R,
+) -> Result<Vec<EpisodeRecord>> {
     let bad = |what: &str| Error::Corrupt {
         file: EPISODES_FILE.into(),
         what: what.to_string(),
@@ -140,7 +149,7 @@ fn read_episodes_unguarded(root: &Path) -> Result<Vec<EpisodeRecord>> {
         file: EPISODES_FILE.into(),
         what: e.to_string(),
     };
-    let reader = crate::pq::open(file)
+    let reader = crate::pq::open_reader(file)
         .map_err(|what| Error::Corrupt {
             file: EPISODES_FILE.into(),
             what,

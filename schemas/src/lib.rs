@@ -26,6 +26,8 @@ pub mod manifest;
 pub mod part;
 pub mod pq;
 pub mod reader;
+#[cfg(feature = "object-store")]
+pub mod remote;
 pub mod shard;
 pub mod stats;
 pub mod validate;
@@ -118,6 +120,21 @@ pub enum Error {
         /// What is wrong.
         why: String,
     },
+    /// Object storage refused or failed a request.
+    #[error("{url}: {what}")]
+    Remote {
+        /// The object's address.
+        url: String,
+        /// What went wrong.
+        what: String,
+    },
+    /// Another writer created the same version of a store on object storage first; nothing of
+    /// this write is visible.
+    #[error("{url} already exists: another writer committed this version first; nothing of this write was committed (run it again to write on top of the new version)")]
+    Conflict {
+        /// The version record's address.
+        url: String,
+    },
     /// Data that does not fit the declared features.
     #[error("{0}")]
     Schema(String),
@@ -143,6 +160,11 @@ impl Error {
             source,
         }
     }
+}
+
+/// Whether `p` names a store on object storage (`s3://bucket/prefix`) rather than a local path.
+pub fn is_remote(p: &Path) -> bool {
+    p.to_str().is_some_and(|s| s.starts_with("s3://"))
 }
 
 /// Result with this crate's [`Error`].

@@ -10,6 +10,7 @@ use std::fs::File;
 
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::file::metadata::ParquetMetaData;
+use parquet::file::reader::ChunkReader;
 
 /// Checks the footer's row groups and column chunks against the file's length: offsets and
 /// sizes non-negative, every column chunk inside the file, row counts non-negative.
@@ -45,10 +46,69 @@ pub fn check_metadata(meta: &ParquetMetaData, file_len: u64) -> Result<(), Strin
 /// [`ParquetRecordBatchReaderBuilder::try_new`] followed by [`check_metadata`]; the error is the
 /// message to put after the file's name.
 pub fn open(file: File) -> Result<ParquetRecordBatchReaderBuilder<File>, String> {
-    let len = file.metadata().map_err(|e| e.to_string())?.len();
-    let b = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| e.to_string())?;
+    open_reader(file)
+}
+
+/// [`open`] for any [`ChunkReader`] (a file, or bytes fetched from object storage).
+pub fn open_reader<R: ChunkReader + 'static>(
+    r: R,
+) -> Result<ParquetRecordBatchReaderBuilder<R>, String> {
+    let len = r.len();
+    let b = ParquetRecordBatchReaderBuilder::try_new(r).map_err(|e| e.to_string())?;
     check_metadata(b.metadata(), len)?;
     Ok(b)
+}
+
+/// A Parquet file for the blocking reader: a local file, or the bytes of a remote one.
+pub enum Blob {
+    /// A local file.
+    File(File),
+    /// Bytes fetched whole.
+    Mem(bytes::Bytes),
+}
+
+/// The reader [`Blob::get_read`] returns.
+pub enum BlobRead {
+    /// From a file.
+    File(<File as ChunkReader>::T),
+    /// From bytes.
+    Mem(<bytes::Bytes as ChunkReader>::T),
+}
+
+impl std::io::Read for BlobRead {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        match self {
+            BlobRead::File(r) => r.read(buf),
+            BlobRead::Mem(r) => r.read(buf),
+        }
+    }
+}
+
+impl parquet::file::reader::Length for Blob {
+    fn len(&self) -> u64 {
+        match self {
+            Blob::File(f) => parquet::file::reader::Length::len(f),
+            Blob::Mem(b) => b.len() as u64,
+        }
+    }
+}
+
+impl ChunkReader for Blob {
+    type T = BlobRead;
+
+    fn get_read(&self, start: u64) -> parquet::errors::Result<BlobRead> {
+        Ok(match self {
+            Blob::File(f) => BlobRead::File(f.get_read(start)?),
+            Blob::Mem(b) => BlobRead::Mem(b.get_read(start)?),
+        })
+    }
+
+    fn get_bytes(&self, start: u64, length: usize) -> parquet::errors::Result<bytes::Bytes> {
+        match self {
+            Blob::File(f) => f.get_bytes(start, length),
+            Blob::Mem(b) => b.get_bytes(start, length),
+        }
+    }
 }
 
 thread_local! {

@@ -28,6 +28,7 @@ use parquet::file::metadata::PageIndexPolicy;
 use crate::episodes::{read_episodes, EpisodeRecord};
 use crate::feature::{DType, Feature};
 use crate::manifest::*;
+use crate::pq::Blob;
 use crate::stats::StoreStats;
 use crate::values::Values;
 use crate::{Error, Result};
@@ -45,6 +46,16 @@ pub struct Store {
         std::sync::Arc<std::sync::Mutex<std::collections::HashMap<u32, ArrowReaderMetadata>>>,
     /// Frame parts whose blake3 was checked against the manifest.
     verified: std::sync::Arc<std::sync::Mutex<std::collections::HashSet<u32>>>,
+    /// Where the files are.
+    backend: Backend,
+}
+
+/// Where a store's files are: a local directory, or one version's directory on object storage.
+#[derive(Clone, Debug)]
+enum Backend {
+    Local,
+    #[cfg(feature = "object-store")]
+    Remote(Box<crate::remote::RemoteDir>),
 }
 
 impl Store {
@@ -62,6 +73,9 @@ impl Store {
     }
 
     fn open_with(root: &Path, verify: bool) -> Result<Store> {
+        if crate::is_remote(root) {
+            return Self::open_remote(root, verify);
+        }
         if !root.is_dir() {
             return Err(Error::NotAStore {
                 path: root.to_path_buf(),
@@ -99,6 +113,54 @@ impl Store {
             check_file(root, &manifest, EPISODES_FILE)?;
         }
         let episodes = read_episodes(root)?;
+        Self::assemble(root, manifest, episodes, verify, Backend::Local)
+    }
+
+    #[cfg(not(feature = "object-store"))]
+    fn open_remote(root: &Path, _verify: bool) -> Result<Store> {
+        Err(Error::Remote {
+            url: root.display().to_string(),
+            what: "this build of ptpdata has no object-store support (feature `object-store`)"
+                .into(),
+        })
+    }
+
+    /// Opens the latest version of a store on object storage (`s3://bucket/prefix`).
+    #[cfg(feature = "object-store")]
+    fn open_remote(root: &Path, verify: bool) -> Result<Store> {
+        let url = root.to_str().unwrap_or_default();
+        let dir = crate::remote::RemoteDir::open_latest(url)?;
+        let manifest = dir.record.manifest.clone();
+        if manifest.format != STORE_FORMAT || manifest.format_version > STORE_FORMAT_VERSION {
+            return Err(Error::NotAStore {
+                path: root.to_path_buf(),
+                why: format!(
+                    "version {} is a {:?} of format version {} (this ptpdata reads {STORE_FORMAT} up to {STORE_FORMAT_VERSION})",
+                    dir.record.version, manifest.format, manifest.format_version
+                ),
+            });
+        }
+        let eb = dir.remote.get(&dir.rel(EPISODES_FILE))?;
+        if verify {
+            check_bytes(&manifest, EPISODES_FILE, &eb)?;
+        }
+        let episodes = crate::episodes::read_episodes_from(eb)?;
+        Self::assemble(
+            root,
+            manifest,
+            episodes,
+            verify,
+            Backend::Remote(Box::new(dir)),
+        )
+    }
+
+    fn assemble(
+        root: &Path,
+        manifest: Manifest,
+        episodes: Vec<EpisodeRecord>,
+        verify: bool,
+        backend: Backend,
+    ) -> Result<Store> {
         if verify {
             check_index(&manifest, &episodes)?;
         }
@@ -120,12 +182,90 @@ impl Store {
             offset_in_group,
             part_meta: Default::default(),
             verified: Default::default(),
+            backend,
         })
     }
 
-    /// The store directory.
+    /// The store directory (for a store on object storage: its `s3://` address, which names it
+    /// in messages but is not a local path; see [`Store::is_remote`]).
     pub fn root(&self) -> &Path {
         &self.root
+    }
+
+    /// Whether the store is on object storage rather than in a local directory.
+    pub fn is_remote(&self) -> bool {
+        !matches!(self.backend, Backend::Local)
+    }
+
+    /// The remote version directory this store reads, for a store on object storage.
+    #[cfg(feature = "object-store")]
+    pub fn remote(&self) -> Option<&crate::remote::RemoteDir> {
+        match &self.backend {
+            Backend::Remote(d) => Some(d),
+            Backend::Local => None,
+        }
+    }
+
+    /// The bytes of the store file `rel` (unchecked).
+    pub fn read_file(&self, rel: &str) -> Result<bytes::Bytes> {
+        match &self.backend {
+            Backend::Local => {
+                let p = self.root.join(rel);
+                std::fs::read(&p)
+                    .map(bytes::Bytes::from)
+                    .map_err(|e| Error::io(&p, e))
+            }
+            #[cfg(feature = "object-store")]
+            Backend::Remote(d) => d.remote.get(&d.rel(rel)),
+        }
+    }
+
+    /// blake3 (hex) and size of the store file `rel`, read whole.
+    pub fn hash_file(&self, rel: &str) -> Result<(String, u64)> {
+        match &self.backend {
+            Backend::Local => {
+                let p = self.root.join(rel);
+                crate::fsutil::hash_file(&p).map_err(|e| Error::io(&p, e))
+            }
+            #[cfg(feature = "object-store")]
+            Backend::Remote(d) => d.remote.hash(&d.rel(rel)),
+        }
+    }
+
+    /// Names (relative to the store root) of the files in the store's folder `dir`, listed or
+    /// not in the manifest.
+    pub fn list_dir(&self, dir: &str) -> Result<Vec<String>> {
+        match &self.backend {
+            Backend::Local => Ok(std::fs::read_dir(self.root.join(dir))
+                .map(|rd| {
+                    rd.flatten()
+                        .map(|e| format!("{dir}/{}", e.file_name().to_string_lossy()))
+                        .collect()
+                })
+                .unwrap_or_default()),
+            #[cfg(feature = "object-store")]
+            Backend::Remote(d) => {
+                let base = format!("{}/", d.record.dir);
+                Ok(d.remote
+                    .list(&d.rel(dir))?
+                    .into_iter()
+                    .filter_map(|(r, _)| r.strip_prefix(&base).map(str::to_string))
+                    .collect())
+            }
+        }
+    }
+
+    /// A readable handle on the store file `rel` for the blocking Parquet reader: the file
+    /// itself, or for a remote store its bytes fetched whole.
+    pub(crate) fn open_blob(&self, rel: &str) -> Result<Blob> {
+        match &self.backend {
+            Backend::Local => {
+                let p = self.root.join(rel);
+                File::open(&p).map(Blob::File).map_err(|e| Error::io(&p, e))
+            }
+            #[cfg(feature = "object-store")]
+            Backend::Remote(_) => self.read_file(rel).map(Blob::Mem),
+        }
     }
 
     /// The manifest.
@@ -149,8 +289,7 @@ impl Store {
 
     /// Reads `stats.json` (checked against its blake3 in the manifest).
     pub fn stats(&self) -> Result<StoreStats> {
-        let p = self.root.join(STATS_FILE);
-        let b = std::fs::read(&p).map_err(|e| Error::io(&p, e))?;
+        let b = self.read_file(STATS_FILE)?;
         check_bytes(&self.manifest, STATS_FILE, &b)?;
         serde_json::from_slice(&b).map_err(|e| Error::Corrupt {
             file: STATS_FILE.into(),
@@ -160,6 +299,9 @@ impl Store {
 
     /// Bytes of all files listed in the manifest, plus the manifest.
     pub fn size_on_disk(&self) -> u64 {
+        if self.is_remote() {
+            return self.manifest.files.iter().map(|f| f.bytes).sum();
+        }
         let m = std::fs::metadata(self.root.join(MANIFEST_FILE))
             .map(|m| m.len())
             .unwrap_or(0);
@@ -227,6 +369,11 @@ impl Store {
             .get(index)
             .ok_or(Error::NoSuchEpisode(index as u64))?;
         let rel = part_path(e.part as usize);
+        #[cfg(feature = "object-store")]
+        if let Backend::Remote(d) = &self.backend {
+            let batches = self.read_rows_remote(d, index, columns)?;
+            return finish_episode(&rel, index, e, batches);
+        }
         let path = self.root.join(&rel);
         let file = File::open(&path).map_err(|err| Error::io(&path, err))?;
         let meta = self.part_metadata(e.part, &file)?;
@@ -263,25 +410,84 @@ impl Store {
         let batches: Vec<RecordBatch> = reader
             .collect::<std::result::Result<_, _>>()
             .map_err(|err| corrupt(err.to_string()))?;
-        let schema = batches
-            .first()
-            .map(|b| b.schema())
-            .ok_or_else(|| Error::Corrupt {
-                file: rel.clone(),
-                what: format!("row group {} has no rows for episode {index}", e.row_group),
-            })?;
-        let all = arrow_select_concat(&schema, &batches)?;
-        if all.num_rows() != len {
-            return Err(Error::Corrupt {
-                file: rel,
-                what: format!(
-                    "row group {} holds {} rows of episode {index}, expected {len}",
+        finish_episode(&rel, index, e, batches)
+    }
+
+    /// The rows of episode `index` of a remote store, through parquet's async reader: the
+    /// footer and page index once per part (cached), then byte ranges of only the selected
+    /// columns' pages that hold the episode's rows.
+    #[cfg(feature = "object-store")]
+    fn read_rows_remote(
+        &self,
+        d: &crate::remote::RemoteDir,
+        index: usize,
+        columns: Option<&[usize]>,
+    ) -> Result<Vec<RecordBatch>> {
+        use futures::TryStreamExt;
+        use parquet::arrow::async_reader::ParquetRecordBatchStreamBuilder;
+        let e = &self.episodes[index];
+        let rel = part_path(e.part as usize);
+        let corrupt = |what: String| Error::Corrupt {
+            file: format!("{}/{rel}", d.remote.url()),
+            what,
+        };
+        let size = listed(&self.manifest, &rel)?.bytes;
+        let reader = crate::remote::RangeReader::new(
+            d.remote.object_store(),
+            d.key(&rel),
+            size,
+            d.remote.fetched.clone(),
+        );
+        let cached = self
+            .part_meta
+            .lock()
+            .ok()
+            .and_then(|c| c.get(&e.part).cloned());
+        d.remote.block_on(async {
+            let mut reader = reader;
+            let meta = match cached {
+                Some(m) => m,
+                None => {
+                    let opts =
+                        ArrowReaderOptions::new().with_page_index_policy(PageIndexPolicy::Optional);
+                    let m = ArrowReaderMetadata::load_async(&mut reader, opts)
+                        .await
+                        .map_err(|err| corrupt(err.to_string()))?;
+                    crate::pq::check_metadata(m.metadata(), size).map_err(corrupt)?;
+                    if let Ok(mut c) = self.part_meta.lock() {
+                        c.insert(e.part, m.clone());
+                    }
+                    m
+                }
+            };
+            let b = ParquetRecordBatchStreamBuilder::new_with_metadata(reader, meta);
+            if e.row_group as usize >= b.metadata().num_row_groups() {
+                return Err(corrupt(format!(
+                    "episode {index} is recorded in row group {}, but the part has {}",
                     e.row_group,
-                    all.num_rows()
-                ),
-            });
-        }
-        Ok(all)
+                    b.metadata().num_row_groups()
+                )));
+            }
+            let b = match columns {
+                Some(c) => {
+                    let mask = ProjectionMask::roots(b.parquet_schema(), c.iter().copied());
+                    b.with_projection(mask)
+                }
+                None => b,
+            };
+            let off = self.offset_in_group[index];
+            let len = e.length as usize;
+            let selection =
+                RowSelection::from(vec![RowSelector::skip(off), RowSelector::select(len)]);
+            b.with_row_groups(vec![e.row_group as usize])
+                .with_row_selection(selection)
+                .with_batch_size(len.max(1))
+                .build()
+                .map_err(|err| corrupt(err.to_string()))?
+                .try_collect::<Vec<_>>()
+                .await
+                .map_err(|err| corrupt(err.to_string()))
+        })
     }
 
     /// Checks part `part` against the manifest's blake3, once per `Store` (and its clones).
@@ -289,7 +495,8 @@ impl Store {
         if self.verified.lock().is_ok_and(|v| v.contains(&part)) {
             return Ok(());
         }
-        check_file(&self.root, &self.manifest, &part_path(part as usize))?;
+        let rel = part_path(part as usize);
+        check_hash(&self.manifest, &rel, self.hash_file(&rel)?)?;
         if let Ok(mut v) = self.verified.lock() {
             v.insert(part);
         }
@@ -349,6 +556,11 @@ impl Store {
         let mut parts: Vec<u32> = self.episodes.iter().map(|e| e.part).collect();
         parts.dedup();
         for p in parts {
+            #[cfg(feature = "object-store")]
+            if let Backend::Remote(d) = &self.backend {
+                self.part_columns_remote(d, p, features, f)?;
+                continue;
+            }
             self.verify_part(p)?;
             part_column_values(
                 &self.root.join(part_path(p as usize)),
@@ -359,6 +571,86 @@ impl Store {
             )?;
         }
         Ok(())
+    }
+}
+
+/// Concatenates the batches read for episode `index` and checks that they hold its rows.
+fn finish_episode(
+    rel: &str,
+    index: usize,
+    e: &EpisodeRecord,
+    batches: Vec<RecordBatch>,
+) -> Result<RecordBatch> {
+    let rel = rel.to_string();
+    let len = e.length as usize;
+    let schema = batches
+        .first()
+        .map(|b| b.schema())
+        .ok_or_else(|| Error::Corrupt {
+            file: rel.clone(),
+            what: format!("row group {} has no rows for episode {index}", e.row_group),
+        })?;
+    let all = arrow_select_concat(&schema, &batches)?;
+    if all.num_rows() != len {
+        return Err(Error::Corrupt {
+            file: rel,
+            what: format!(
+                "row group {} holds {} rows of episode {index}, expected {len}",
+                e.row_group,
+                all.num_rows()
+            ),
+        });
+    }
+    Ok(all)
+}
+
+impl Store {
+    /// [`part_column_values`] for a remote part: only the selected columns' byte ranges.
+    #[cfg(feature = "object-store")]
+    fn part_columns_remote(
+        &self,
+        d: &crate::remote::RemoteDir,
+        part: u32,
+        features: &[usize],
+        f: &mut impl FnMut(usize, &Values),
+    ) -> Result<()> {
+        use futures::StreamExt;
+        use parquet::arrow::async_reader::ParquetRecordBatchStreamBuilder;
+        let rel = part_path(part as usize);
+        let corrupt = |what: String| Error::Corrupt {
+            file: format!("{}/{rel}", d.remote.url()),
+            what,
+        };
+        let size = listed(&self.manifest, &rel)?.bytes;
+        let reader = crate::remote::RangeReader::new(
+            d.remote.object_store(),
+            d.key(&rel),
+            size,
+            d.remote.fetched.clone(),
+        );
+        let all = &self.manifest.features;
+        d.remote.block_on(async {
+            let b = ParquetRecordBatchStreamBuilder::new(reader)
+                .await
+                .map_err(|e| corrupt(e.to_string()))?;
+            crate::pq::check_metadata(b.metadata(), size).map_err(corrupt)?;
+            let mask = ProjectionMask::roots(b.parquet_schema(), features.iter().map(|&i| 3 + i));
+            let mut stream = b
+                .with_projection(mask)
+                .build()
+                .map_err(|e| corrupt(e.to_string()))?;
+            while let Some(batch) = stream.next().await {
+                let batch = batch.map_err(|e| corrupt(e.to_string()))?;
+                for &i in features {
+                    let feat = &all[i];
+                    let col = batch
+                        .column_by_name(&feat.name)
+                        .ok_or_else(|| corrupt(format!("no column {:?}", feat.name)))?;
+                    f(i, &values_from_arrow(feat, col)?);
+                }
+            }
+            Ok(())
+        })
     }
 }
 
@@ -412,9 +704,14 @@ fn listed<'a>(manifest: &'a Manifest, rel: &str) -> Result<&'a FileEntry> {
 
 /// Checks the file `rel` of the store at `root` against its size and blake3 in the manifest.
 fn check_file(root: &Path, manifest: &Manifest, rel: &str) -> Result<()> {
-    let want = listed(manifest, rel)?;
     let path = root.join(rel);
-    let (h, n) = crate::fsutil::hash_file(&path).map_err(|e| Error::io(&path, e))?;
+    let got = crate::fsutil::hash_file(&path).map_err(|e| Error::io(&path, e))?;
+    check_hash(manifest, rel, got)
+}
+
+/// Checks `(blake3, size)` of the file `rel` against the manifest.
+fn check_hash(manifest: &Manifest, rel: &str, (h, n): (String, u64)) -> Result<()> {
+    let want = listed(manifest, rel)?;
     if n != want.bytes || h != want.blake3 {
         return Err(Error::Corrupt {
             file: rel.into(),

@@ -14,12 +14,10 @@
 //! Validation never stops at the first problem: it collects them all.
 
 use std::collections::BTreeSet;
-use std::fs::File;
 
 use arrow_array::{Array, Int64Array};
 use serde::Serialize;
 
-use crate::fsutil::hash_file;
 use crate::manifest::{content_hash, part_path, FRAMES_DIR};
 use crate::reader::{values_from_arrow, Store};
 use crate::writer::frames_schema;
@@ -94,7 +92,6 @@ pub fn validate_with_progress(store: &Store, progress: &dyn ByteProgress) -> Val
 fn validate_unguarded(store: &Store, progress: &dyn ByteProgress) -> ValidationReport {
     let mut r = ValidationReport::default();
     let m = store.manifest();
-    let root = store.root();
     let part_bytes = |rel: &str| {
         m.files
             .iter()
@@ -118,7 +115,7 @@ fn validate_unguarded(store: &Store, progress: &dyn ByteProgress) -> ValidationR
 
     // 1. files, sizes, hashes, content hash
     for f in &m.files {
-        let hashed = hash_file(&root.join(&f.path));
+        let hashed = store.hash_file(&f.path);
         progress.advance(f.bytes);
         match hashed {
             Ok((h, n)) => {
@@ -150,13 +147,10 @@ fn validate_unguarded(store: &Store, progress: &dyn ByteProgress) -> ValidationR
         ));
     }
     let listed: BTreeSet<&str> = m.files.iter().map(|f| f.path.as_str()).collect();
-    if let Ok(rd) = std::fs::read_dir(root.join(FRAMES_DIR)) {
-        for e in rd.flatten() {
-            let rel = format!("{FRAMES_DIR}/{}", e.file_name().to_string_lossy());
-            if !listed.contains(rel.as_str()) {
-                r.problems
-                    .push(p(&rel, None, "file is not listed in the manifest".into()));
-            }
+    for rel in store.list_dir(FRAMES_DIR).unwrap_or_default() {
+        if !listed.contains(rel.as_str()) {
+            r.problems
+                .push(p(&rel, None, "file is not listed in the manifest".into()));
         }
     }
 
@@ -220,14 +214,14 @@ fn validate_unguarded(store: &Store, progress: &dyn ByteProgress) -> ValidationR
             .sum::<u64>()
             .max(1);
         'part: {
-            let file = match File::open(root.join(&rel)) {
+            let file = match store.open_blob(&rel) {
                 Ok(f) => f,
                 Err(e) => {
                     r.problems.push(p(&rel, None, format!("cannot open: {e}")));
                     break 'part;
                 }
             };
-            let builder = match crate::pq::open(file) {
+            let builder = match crate::pq::open_reader(file) {
                 Ok(b) => b,
                 Err(e) => {
                     r.problems

@@ -12,6 +12,7 @@ mod lerobot;
 mod mcap;
 mod mcap_ingest;
 mod robomimic;
+mod s3;
 mod sampler;
 mod shard;
 mod sim;

@@ -17,6 +17,7 @@ mod demo;
 mod eval;
 mod experiment;
 mod export;
+mod gc;
 mod info;
 mod ingest;
 mod mcap;
@@ -70,6 +71,11 @@ enum Command {
     ///
     /// Example: ptpdata commit stores/droid (after `ptpdata ingest SRC --out stores/droid --shard 0/4` … `3/4`)
     Commit(commit::Args),
+    /// Remove what killed or out-raced writers left in a store on object storage: version
+    /// directories that no version record names, older than a grace period.
+    ///
+    /// Example: ptpdata gc s3://bucket/stores/droid --grace 3600 --dry-run
+    Gc(gc::Args),
     /// Collect scripted demonstrations in MuJoCo into a store (aloha-return, square-long).
     ///
     /// Example: ptpdata collect aloha-return --episodes 100 --out stores/aloha
@@ -174,6 +180,7 @@ impl Cli {
         match self.command {
             Command::Ingest(a) => a.run(),
             Command::Commit(a) => a.run(),
+            Command::Gc(a) => a.run(),
             Command::Export(a) => a.run(),
             Command::Collect(c) => c.run(),
             Command::Eval(a) => a.run(),

@@ -12,7 +12,7 @@ use crate::util::print_json;
 /// Arguments of `ptpdata sample`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// The store directory.
+    /// The store directory, or `s3://bucket/prefix`.
     pub store: PathBuf,
     /// History length (observations per window).
     #[arg(long, default_value_t = 16)]
@@ -88,6 +88,10 @@ struct Report<'a> {
     skipped_episodes: usize,
     windows: usize,
     shown: Vec<Shown>,
+    /// For a store on object storage: bytes its Parquet readers fetched (ranged reads of the
+    /// columns and pages needed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    bytes_fetched: Option<u64>,
 }
 
 fn mask(m: &[bool]) -> String {
@@ -213,6 +217,9 @@ impl Args {
             skipped_episodes: sampler.skipped_episodes(),
             windows: sampler.len(),
             shown,
+            bytes_fetched: store
+                .remote()
+                .map(|d| d.remote.fetched.load(std::sync::atomic::Ordering::Relaxed)),
         };
         if self.json {
             print_json(&report)?;

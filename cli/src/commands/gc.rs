@@ -1,0 +1,60 @@
+//! `ptpdata gc s3://BUCKET/PREFIX`: removes the version directories of a store on object storage
+//! that no version record names (left by a writer that was killed, or that lost a commit race
+//! and could not clean up), once they are older than the grace period. Thin: the work is
+//! `ptpdata_schemas::remote::Remote::gc`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use crate::util::{human_bytes, print_json};
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The store, `s3://bucket/prefix` (local stores need no gc: their writers clean up).
+    pub store: PathBuf,
+    /// Keep unreferenced directories younger than this many seconds: a write may still be
+    /// uploading into one (its record comes last).
+    #[arg(long, default_value_t = 3600.0, value_name = "SECONDS")]
+    pub grace: f64,
+    /// Only report what would be removed.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Print a JSON report on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl Args {
+    pub fn run(&self) -> anyhow::Result<i32> {
+        let url = self.store.to_str().unwrap_or_default();
+        if !ptpdata_schemas::is_remote(&self.store) {
+            anyhow::bail!(
+                "{}: gc is for stores on object storage (s3://bucket/prefix); a local store's \
+                 writers remove what they leave behind themselves",
+                self.store.display()
+            );
+        }
+        let grace = std::time::Duration::from_secs_f64(self.grace.clamp(0.0, 1e12));
+        let remote = ptpdata_schemas::remote::Remote::connect(url)?;
+        let r = remote
+            .gc(grace, self.dry_run)
+            .with_context(|| format!("gc of {url} failed part way; run it again"))?;
+        if self.json {
+            print_json(&r)?;
+        } else {
+            eprintln!(
+                "{url}: {} live version director{}, {} {} ({} objects, {}), {} younger than {:.0} s kept",
+                r.live_dirs.len(),
+                if r.live_dirs.len() == 1 { "y" } else { "ies" },
+                r.removed_dirs.len(),
+                if self.dry_run { "would be removed" } else { "removed" },
+                r.removed_objects,
+                human_bytes(r.removed_bytes),
+                r.young_dirs.len(),
+                self.grace
+            );
+        }
+        Ok(0)
+    }
+}

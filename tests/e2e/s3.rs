@@ -1,0 +1,430 @@
+//! Stores on S3-compatible object storage, against a real S3 server on loopback (moto's
+//! `moto_server`, from the project venv) that each test starts on a free port and stops: an
+//! ingest to `s3://` reads back as the local store does (info, stats, validate, windows, through
+//! ranged reads); version records are created with put-if-absent, so of two writers of one
+//! version exactly one commits; a writer killed at any point leaves nothing visible, and `gc`
+//! removes what it left once the grace period has passed.
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+use crate::util::*;
+
+const BUCKET: &str = "ptpdata-test";
+
+/// A moto S3 server on 127.0.0.1, with one bucket; killed on drop.
+struct Moto {
+    child: Child,
+    endpoint: String,
+}
+
+impl Moto {
+    fn start() -> Moto {
+        let port = TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let bin = python().with_file_name("moto_server");
+        assert!(
+            bin.exists(),
+            "{} not found: run scripts/setup.sh (it installs moto[server] into .venv)",
+            bin.display()
+        );
+        let child = Command::new(&bin)
+            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {}: {e}", bin.display()));
+        let m = Moto {
+            child,
+            endpoint: format!("http://127.0.0.1:{port}"),
+        };
+        let t0 = Instant::now();
+        loop {
+            // Creating the bucket (moto does not check signatures) is also the readiness probe.
+            if let Ok(mut s) = TcpStream::connect(("127.0.0.1", port)) {
+                let req = format!(
+                    "PUT /{BUCKET} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+                );
+                let mut resp = String::new();
+                if s.write_all(req.as_bytes()).is_ok() && s.read_to_string(&mut resp).is_ok() {
+                    assert!(resp.starts_with("HTTP/1.1 200"), "create bucket: {resp}");
+                    return m;
+                }
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "moto_server did not come up on port {port}"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    /// `ptpdata ARGS` with the S3 environment pointing at this server.
+    fn cmd(&self, staging: &Path) -> Command {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_ptpdata"));
+        c.env("AWS_ENDPOINT_URL", &self.endpoint)
+            .env_remove("AWS_ENDPOINT")
+            .env("AWS_ALLOW_HTTP", "true")
+            .env("AWS_ACCESS_KEY_ID", "test")
+            .env("AWS_SECRET_ACCESS_KEY", "test")
+            .env("AWS_REGION", "us-east-1")
+            .env("PTPDATA_STAGING", staging);
+        c
+    }
+
+    fn run<S: AsRef<std::ffi::OsStr>>(&self, staging: &Path, args: &[S]) -> Out {
+        run(self.cmd(staging).args(args))
+    }
+
+    /// A library connection to `url` on this server.
+    fn remote(&self, url: &str) -> std::sync::Arc<ptpdata_schemas::remote::Remote> {
+        ptpdata_schemas::remote::Remote::connect_with(
+            url,
+            &[
+                ("aws_endpoint", self.endpoint.as_str()),
+                ("aws_allow_http", "true"),
+                ("aws_access_key_id", "test"),
+                ("aws_secret_access_key", "test"),
+                ("aws_region", "us-east-1"),
+            ],
+        )
+        .unwrap()
+    }
+
+    /// Object keys under `prefix` (ListObjectsV2 on loopback, unsigned).
+    fn keys(&self, prefix: &str) -> Vec<String> {
+        let port = self.endpoint.rsplit(':').next().unwrap();
+        let mut s = TcpStream::connect(("127.0.0.1", port.parse::<u16>().unwrap())).unwrap();
+        let req = format!(
+            "GET /{BUCKET}?list-type=2&prefix={prefix} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\n\r\n"
+        );
+        s.write_all(req.as_bytes()).unwrap();
+        let mut resp = String::new();
+        s.read_to_string(&mut resp).unwrap();
+        resp.split("<Key>")
+            .skip(1)
+            .map(|k| k.split("</Key>").next().unwrap().to_string())
+            .collect()
+    }
+}
+
+impl Drop for Moto {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn json(o: &Out) -> Value {
+    serde_json::from_str(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}\n{}", o.stdout, o.stderr))
+}
+
+fn ingest_s3(m: &Moto, staging: &Path, src: &Path, url: &str, extra: &[&str]) -> Out {
+    let mut a: Vec<std::ffi::OsString> = vec![
+        "ingest".into(),
+        src.into(),
+        "--out".into(),
+        url.into(),
+        "-q".into(),
+        "--json".into(),
+    ];
+    a.extend(extra.iter().map(|s| s.into()));
+    m.run(staging, &a)
+}
+
+/// Directories `v-*` under the store prefix.
+fn version_dirs(m: &Moto, prefix: &str) -> Vec<String> {
+    let mut d: Vec<String> = m
+        .keys(prefix)
+        .iter()
+        .filter_map(|k| {
+            k.strip_prefix(&format!("{prefix}/"))
+                .and_then(|r| r.split('/').next())
+                .filter(|t| t.starts_with("v-"))
+                .map(str::to_string)
+        })
+        .collect();
+    d.dedup();
+    d
+}
+
+#[test]
+fn an_s3_store_reads_back_as_the_local_one() {
+    let m = Moto::start();
+    let t = tmp();
+    let staging = t.path().join("staging");
+    let src = demo_hdf5(t.path(), 24);
+    let local = t.path().join("local");
+    ingest(&src, &local, &["--part-mib", "1"]).ok();
+    let url = format!("s3://{BUCKET}/stores/demo");
+    let r = json(&ingest_s3(&m, &staging, &src, &url, &["--part-mib", "1"]).ok());
+    assert_eq!(r["version"], 1);
+    assert_eq!(r["content_hash"], manifest(&local)["content_hash"]);
+    // nothing of the local staging is left
+    assert_eq!(std::fs::read_dir(&staging).unwrap().count(), 0);
+
+    // info and stats: the same as the local store's
+    let info = |s: &str| {
+        let mut v = json(&m.run(&staging, &["info", s, "--json"]).ok());
+        for k in ["store", "size_on_disk", "created_at"] {
+            v.as_object_mut().unwrap().remove(k);
+        }
+        v
+    };
+    let (li, ri) = (info(local.to_str().unwrap()), info(&url));
+    assert_eq!(li, ri);
+    let stats = |s: &str| m.run(&staging, &["stats", s, "--json"]).ok().stdout;
+    assert_eq!(stats(local.to_str().unwrap()), stats(&url));
+
+    // validate re-reads and hashes every object
+    let v = m.run(&staging, &["validate", &url, "--json"]);
+    assert_eq!(v.code, 0, "{}\n{}", v.stdout, v.stderr);
+    assert_eq!(json(&v)["problems"], serde_json::json!([]), "{}", v.stdout);
+    assert_eq!(json(&v)["files_checked"], 26, "{}", v.stdout);
+
+    // windows: every one equal, values included
+    let sample = |s: &str, extra: &[&str]| {
+        let mut a = vec!["sample", s, "--json", "--all", "--contents"];
+        a.extend_from_slice(extra);
+        json(&m.run(&staging, &a).ok())
+    };
+    let (mut lw, rw) = (sample(local.to_str().unwrap(), &[]), sample(&url, &[]));
+    assert!(lw.get("bytes_fetched").is_none());
+    lw["bytes_fetched"] = rw["bytes_fetched"].clone();
+    assert_eq!(lw, rw);
+    // ranged reads: the windows of 3 held-out episodes fetch a small part of the store (their
+    // low-dim columns' pages, the footers), not its images
+    let total: u64 = manifest(&local)["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["bytes"].as_u64().unwrap())
+        .sum();
+    let few = sample(&url, &["--val-ratio", "0.125", "--val"]);
+    assert_eq!(few["episodes"], 3, "{few}");
+    let fetched = few["bytes_fetched"].as_u64().unwrap();
+    assert!(
+        fetched > 0 && fetched * 10 < total,
+        "fetched {fetched} of {total} bytes"
+    );
+
+    // the store's files are the local layout inside the version directory, readable as is
+    let dirs = version_dirs(&m, "stores/demo");
+    assert_eq!(dirs.len(), 1, "{dirs:?}");
+    let keys = m.keys(&format!("stores/demo/{}", dirs[0]));
+    for f in ["manifest.json", "episodes.parquet", "stats.json"] {
+        assert!(keys.iter().any(|k| k.ends_with(f)), "{f} in {keys:?}");
+    }
+
+    // a second create is refused by name; --append makes version 2 with both sets
+    let again = ingest_s3(&m, &staging, &src, &url, &[]);
+    assert_ne!(again.code, 0);
+    assert!(again.stderr.contains("already exists"), "{}", again.stderr);
+    let a = json(&ingest_s3(&m, &staging, &src, &url, &["--append"]).ok());
+    assert_eq!(a["version"], 2);
+    assert_eq!(a["episodes"], 48);
+    let v2 = json(&m.run(&staging, &["info", &url, "--json"]).ok());
+    assert_eq!(v2["version"], 2, "{v2}");
+    assert_eq!(v2["episodes"], 48);
+
+    // a damaged object is found by validate, named, and the exit code says so
+    let dirs = version_dirs(&m, "stores/demo");
+    let live = dirs
+        .iter()
+        .find(|d| d.starts_with("v-00000000000000000002"))
+        .unwrap();
+    m.remote(&url)
+        .put(
+            &format!("{live}/frames/part-00000.parquet"),
+            "not parquet any more".into(),
+            false,
+        )
+        .unwrap();
+    let bad = m.run(&staging, &["validate", &url, "--json"]);
+    assert_eq!(bad.code, 1, "{}\n{}", bad.stdout, bad.stderr);
+    let problems = json(&bad)["problems"].to_string();
+    assert!(problems.contains("frames/part-00000.parquet"), "{problems}");
+
+    // caches of a remote store are refused by name, not made in a local folder named `s3:`
+    let c = m.run(
+        &staging,
+        &[
+            "cache",
+            "--encoder",
+            "identity",
+            "--lowdim-keys",
+            "obs.robot0_eef_pos",
+            &url,
+        ],
+    );
+    assert_ne!(c.code, 0);
+    assert!(c.stderr.contains("not supported yet"), "{}", c.stderr);
+    assert!(!Path::new("s3:").exists());
+}
+
+#[test]
+fn of_two_writers_of_one_version_exactly_one_commits() {
+    let m = Moto::start();
+    let t = tmp();
+    let staging = t.path().join("staging");
+    let src = demo_hdf5(t.path(), 12);
+    let url = format!("s3://{BUCKET}/race");
+    ingest_s3(&m, &staging, &src, &url, &[]).ok();
+
+    // Two appends started together: each reads version 1 and commits version 2 with
+    // put-if-absent. Whatever the interleaving, no version is lost or mixed: either one wins and
+    // the other fails by name, or they ran one after the other (versions 2 and 3).
+    for round in 0..3 {
+        let spawn = || {
+            let mut c = m.cmd(&staging);
+            c.args(["ingest".as_ref(), src.as_os_str(), "--out".as_ref()])
+                .arg(&url)
+                .args(["-q", "--append", "--json"])
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped());
+            c.spawn().unwrap()
+        };
+        let (a, b) = (spawn(), spawn());
+        let outs: Vec<_> = [a, b]
+            .into_iter()
+            .map(|c| c.wait_with_output().unwrap())
+            .collect();
+        let ok = outs.iter().filter(|o| o.status.success()).count();
+        let info = json(&m.run(&staging, &["info", &url, "--json"]).ok());
+        let v = info["version"].as_u64().unwrap();
+        let eps = info["episodes"].as_u64().unwrap();
+        assert_eq!(eps, 12 * v, "round {round}: version {v} has {eps} episodes");
+        for o in outs.iter().filter(|o| !o.status.success()) {
+            let e = String::from_utf8_lossy(&o.stderr);
+            assert!(
+                e.contains("another writer committed this version first"),
+                "round {round}: {e}"
+            );
+        }
+        assert!(ok >= 1, "round {round}: neither append committed");
+        // every version directory is named by a record: the loser removed its upload
+        let dirs = version_dirs(&m, "race");
+        assert_eq!(dirs.len() as u64, v, "round {round}: {dirs:?}");
+    }
+
+    // The deterministic race, one step below the CLI: two complete uploads that both want the
+    // next version; the server refuses the second record (If-None-Match: *), and the loser's
+    // upload is removed. Then the same from two threads at once.
+    let local = t.path().join("local");
+    ingest(&src, &local, &[]).ok();
+    let remote = m.remote(&url);
+    let next = remote.versions().unwrap().last().unwrap() + 1;
+    let first = remote.publish(&local, next, &|_| {});
+    assert_eq!(first.unwrap().version, next);
+    let second = remote.publish(&local, next, &|_| {});
+    assert!(
+        matches!(second, Err(ptpdata_schemas::Error::Conflict { .. })),
+        "{second:?}"
+    );
+    let results: Vec<_> = std::thread::scope(|sc| {
+        let hs: Vec<_> = (0..2)
+            .map(|_| sc.spawn(|| remote.publish(&local, next + 1, &|_| {})))
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(
+        results.iter().filter(|r| r.is_ok()).count(),
+        1,
+        "{results:?}"
+    );
+    assert!(results
+        .iter()
+        .any(|r| matches!(r, Err(ptpdata_schemas::Error::Conflict { .. }))));
+    assert_eq!(version_dirs(&m, "race").len() as u64, next + 1);
+    let info = json(&m.run(&staging, &["info", &url, "--json"]).ok());
+    assert_eq!(info["version"], next + 1);
+}
+
+#[test]
+fn a_killed_writer_leaves_nothing_visible_and_gc_removes_it_after_the_grace_period() {
+    let m = Moto::start();
+    let t = tmp();
+    let staging = t.path().join("staging");
+    let src = demo_hdf5(t.path(), 24);
+    let url = format!("s3://{BUCKET}/killed");
+    ingest_s3(&m, &staging, &src, &url, &["--part-mib", "1"]).ok();
+    let full = {
+        let t0 = Instant::now();
+        ingest_s3(&m, &staging, &src, &url, &["--part-mib", "1", "--append"]).ok();
+        t0.elapsed()
+    };
+    let v0 = 2u64;
+    // kill -9 an append at points spread over a whole run's duration
+    let mut committed = v0;
+    for frac in [0.2, 0.4, 0.6, 0.8, 0.9, 0.95] {
+        let mut c = m.cmd(&staging);
+        let mut child = c
+            .args(["ingest".as_ref(), src.as_os_str(), "--out".as_ref()])
+            .arg(&url)
+            .args(["-q", "--part-mib", "1", "--append"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(full.mul_f64(frac));
+        let _ = child.kill();
+        let status = child.wait().unwrap();
+        let info = json(&m.run(&staging, &["info", &url, "--json"]).ok());
+        let v = info["version"].as_u64().unwrap();
+        let eps = info["episodes"].as_u64().unwrap();
+        // either the kill came after the commit (a whole new version) or nothing is visible
+        assert!(
+            v == committed || v == committed + 1,
+            "after a kill at {frac} ({status:?}): version {v}, was {committed}"
+        );
+        assert_eq!(eps, 24 * v, "version {v} has {eps} episodes");
+        committed = v;
+        let val = m.run(&staging, &["validate", &url, "--json"]);
+        assert_eq!(val.code, 0, "{}\n{}", val.stdout, val.stderr);
+    }
+    // what the killed writers left: unreferenced version directories (and local staging)
+    let dirs = version_dirs(&m, "killed");
+    let orphans = dirs.len() as u64 - committed;
+    // a young orphan survives a gc with the default grace period …
+    let g = json(&m.run(&staging, &["gc", &url, "--json"]).ok());
+    assert_eq!(g["removed_dirs"].as_array().unwrap().len(), 0, "{g}");
+    assert_eq!(
+        g["young_dirs"].as_array().unwrap().len() as u64,
+        orphans,
+        "{g}"
+    );
+    // … and goes with --grace 0; every live version stays readable
+    let g = json(
+        &m.run(&staging, &["gc", &url, "--grace", "0", "--json"])
+            .ok(),
+    );
+    assert_eq!(
+        g["removed_dirs"].as_array().unwrap().len() as u64,
+        orphans,
+        "{g}"
+    );
+    assert_eq!(
+        g["live_dirs"].as_array().unwrap().len() as u64,
+        committed,
+        "{g}"
+    );
+    assert_eq!(version_dirs(&m, "killed").len() as u64, committed);
+    let val = m.run(&staging, &["validate", &url, "--json"]);
+    assert_eq!(val.code, 0, "{}\n{}", val.stdout, val.stderr);
+    // the next writer removes the dead writers' local staging
+    ingest_s3(&m, &staging, &src, &url, &["--part-mib", "1", "--append"]).ok();
+    let left: Vec<PathBuf> = std::fs::read_dir(&staging)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
