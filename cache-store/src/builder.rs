@@ -329,7 +329,20 @@ pub fn build(
     opts: &BuildOptions,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<BuildReport> {
-    crate::entry::local_only(store.root())?;
+    let report = build_here(store, encoder, opts, progress)?;
+    if store.is_remote() && matches!(report.outcome, BuildOutcome::Built | BuildOutcome::Hit) {
+        crate::remote::publish(store, &report.dir, &report.key)?;
+    }
+    Ok(report)
+}
+
+/// [`build`] into the store's cache root (its directory, or a remote store's local mirror).
+fn build_here(
+    store: &Store,
+    encoder: &mut dyn Encoder,
+    opts: &BuildOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<BuildReport> {
     let started = Instant::now();
     let mut spec = encoder.spec().clone();
     spec.check(store, None)?;
@@ -382,7 +395,8 @@ pub fn build(
         &pre,
         &store.manifest().content_hash,
     );
-    let root = store.root();
+    let root_dir = crate::cache_root(store)?;
+    let root = root_dir.as_path();
     let final_dir = cache_dir(root).join(&key);
     let hit = |seconds: f64| -> Result<BuildReport> {
         let e = CacheEntry::read(&final_dir)?;
@@ -472,7 +486,11 @@ fn spec_info(key: &str, info: &EncoderInfo, pre: &Preprocessing, dim: usize) -> 
 /// was opened at.
 fn store_lock(store: &Store) -> Result<ptpdata_schemas::fsutil::PathLock> {
     use ptpdata_schemas::fsutil::{resolve_target, PathLock};
-    let root = resolve_target(store.root()).map_err(|e| Error::io(store.root(), e))?;
+    let root = if store.is_remote() {
+        crate::cache_root(store)?
+    } else {
+        resolve_target(store.root()).map_err(|e| Error::io(store.root(), e))?
+    };
     let lock = match PathLock::shared(&root, std::time::Duration::ZERO)
         .map_err(|e| Error::io(&PathLock::lock_path(&root), e))?
     {
@@ -486,7 +504,11 @@ fn store_lock(store: &Store) -> Result<ptpdata_schemas::fsutil::PathLock> {
             }))
         }
     };
-    let now = Store::open(&root)?;
+    let now = Store::open(if store.is_remote() {
+        store.root()
+    } else {
+        &root
+    })?;
     if now.manifest().content_hash != store.manifest().content_hash {
         return Err(Error::Store(ptpdata_schemas::Error::Changed {
             path: root,
@@ -519,7 +541,8 @@ fn build_staged(
         entry.pre.clone(),
         entry.dim,
     );
-    let root = store.root();
+    let root_dir = crate::cache_root(store)?;
+    let root = root_dir.as_path();
     let shards_dir = staging.join(SHARDS_DIR);
     fs::create_dir_all(&shards_dir).map_err(|e| Error::io(&shards_dir, e))?;
     let groups = row_groups(store);

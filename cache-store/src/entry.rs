@@ -171,7 +171,7 @@ impl CacheEntry {
 
     /// The entry of `store` whose key is `key` or starts with it.
     pub fn open(store: &Store, key: &str) -> Result<CacheEntry> {
-        let entries = complete_entries(store.root())?;
+        let entries = complete_entries(&crate::cache_root(store)?)?;
         let matches: Vec<&CacheEntry> = entries
             .iter()
             .filter(|e| e.manifest.key.starts_with(key) && !key.is_empty())
@@ -236,13 +236,13 @@ pub fn complete_entries(store_root: &Path) -> Result<Vec<CacheEntry>> {
     Ok(out)
 }
 
-/// Caches live beside a local store; a store on object storage has none yet (refused by name
-/// instead of making a local folder called `s3:`).
+/// Entries are found under a local root: a store on object storage is read through its mirror
+/// ([`crate::cache_root`]), never by making a local folder called `s3:`.
 pub(crate) fn local_only(store_root: &Path) -> Result<()> {
     if ptpdata_schemas::is_remote(store_root) {
         return Err(Error::Store(ptpdata_schemas::Error::Remote {
             url: store_root.display().to_string(),
-            what: "embedding caches of stores on object storage are not supported yet; build the cache on a local copy of the store".into(),
+            what: "caches of a store on object storage live in its local mirror (ptpdata_cache_store::cache_root)".into(),
         }));
     }
     Ok(())
@@ -335,7 +335,8 @@ pub struct EntryListing {
 
 /// Lists the entries (and staging directories) of a store.
 pub fn list(store: &Store) -> Result<Vec<EntryListing>> {
-    let mut out: Vec<EntryListing> = complete_entries(store.root())?
+    let root = crate::cache_root(store)?;
+    let mut out: Vec<EntryListing> = complete_entries(&root)?
         .into_iter()
         .map(|e| {
             let stale = e.check_current(store).is_err();
@@ -352,7 +353,7 @@ pub fn list(store: &Store) -> Result<Vec<EntryListing>> {
             }
         })
         .collect();
-    for (key, dir) in staging_dirs(store.root()) {
+    for (key, dir) in staging_dirs(&root) {
         let (mut frames, mut bytes) = (0, 0);
         let info: Option<crate::builder::StagingInfo> = fs::read(dir.join("building.json"))
             .ok()
@@ -368,7 +369,7 @@ pub fn list(store: &Store) -> Result<Vec<EntryListing>> {
         }
         // A staging directory whose lock nobody holds is a killed build, resumable by the next
         // `ptpdata cache` with the same encoder.
-        let building = lock_held(&lock_path(store.root(), &key));
+        let building = lock_held(&lock_path(&root, &key));
         out.push(EntryListing {
             status: if building { "building" } else { "interrupted" }.into(),
             key,
@@ -573,7 +574,8 @@ pub struct GcReport {
 /// builds that no process is running are removed too. `dry_run` only reports.
 pub fn gc(store: &Store, keep: &[String], dry_run: bool) -> Result<GcReport> {
     let mut r = GcReport::default();
-    let entries = complete_entries(store.root())?;
+    let root = crate::cache_root(store)?;
+    let entries = complete_entries(&root)?;
     for k in keep {
         if !entries
             .iter()
@@ -617,8 +619,8 @@ pub fn gc(store: &Store, keep: &[String], dry_run: bool) -> Result<GcReport> {
         r.removed.push(e.manifest.key.clone());
     }
     r.kept = kept.iter().map(|e| e.manifest.key.clone()).collect();
-    for (key, dir) in staging_dirs(store.root()) {
-        let lock = lock_path(store.root(), &key);
+    for (key, dir) in staging_dirs(&root) {
+        let lock = lock_path(&root, &key);
         let Some(_held) = KeyLock::try_take(&lock)? else {
             continue; // a build is running
         };
@@ -630,7 +632,7 @@ pub fn gc(store: &Store, keep: &[String], dry_run: bool) -> Result<GcReport> {
         r.removed_staging.push(key);
     }
     // directories a killed gc had renamed aside but not yet deleted
-    for e in fs::read_dir(cache_dir(store.root()))
+    for e in fs::read_dir(cache_dir(&root))
         .into_iter()
         .flatten()
         .flatten()
@@ -643,7 +645,7 @@ pub fn gc(store: &Store, keep: &[String], dry_run: bool) -> Result<GcReport> {
         }
     }
     if !dry_run {
-        let d = cache_dir(store.root());
+        let d = cache_dir(&root);
         if d.is_dir() {
             fsync_dir(&d).map_err(|e| Error::io(&d, e))?;
         }

@@ -43,6 +43,7 @@ pub mod frames;
 #[cfg(feature = "torch")]
 pub mod live;
 pub mod prep;
+pub mod remote;
 pub mod spec;
 #[cfg(feature = "torch")]
 pub mod torchscript;
@@ -199,4 +200,15 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 /// Where the caches of a store live.
 pub fn cache_dir(store_root: &Path) -> PathBuf {
     store_root.join(ptpdata_schemas::manifest::CACHE_DIR)
+}
+
+/// The folder whose `cache/` holds the entries of `store`: the store's own directory, or for a
+/// store on object storage its local mirror, brought up to date with the entries published
+/// beside it ([`remote`]).
+pub fn cache_root(store: &ptpdata_schemas::Store) -> Result<PathBuf> {
+    if store.is_remote() {
+        remote::mirror_root(store)
+    } else {
+        Ok(store.root().to_path_buf())
+    }
 }

@@ -235,6 +235,114 @@ fn an_s3_store_reads_back_as_the_local_one() {
     assert_eq!(v2["version"], 2, "{v2}");
     assert_eq!(v2["episodes"], 48);
 
+    // an embedding cache of the remote store: built in the local mirror, published beside the
+    // store (manifest last), found again from a fresh mirror on another "machine"
+    let cache_home = t.path().join("cache-home");
+    let cache = |home: &Path, args: &[&str]| {
+        let mut c = m.cmd(&staging);
+        c.env("PTPDATA_CACHE_HOME", home).args(args);
+        run(&mut c)
+    };
+    let ident = [
+        "--encoder",
+        "identity",
+        "--lowdim-keys",
+        "obs.robot0_eef_pos,obs.robot0_gripper_qpos",
+    ];
+    let mut a = vec!["cache"];
+    a.extend_from_slice(&ident);
+    a.extend_from_slice(&["--json", &url]);
+    let built = json(&cache(&cache_home, &a).ok());
+    let key = built["key"].as_str().unwrap().to_string();
+    assert_eq!(built["outcome"], "built", "{built}");
+    assert!(!Path::new("s3:").exists());
+    let published = m.keys(&format!("stores/demo/cache/{key}/"));
+    assert!(
+        published.iter().any(|k| k.ends_with("/manifest.json")),
+        "{published:?}"
+    );
+    // the same cache over the local store of the same contents: the same embeddings
+    let lv2 = t.path().join("local-v2");
+    ingest(&src, &lv2, &["--part-mib", "1"]).ok();
+    ingest(&src, &lv2, &["--append"]).ok();
+    assert_eq!(manifest(&lv2)["content_hash"], v2["content_hash"]);
+    let mut a = vec!["cache"];
+    a.extend_from_slice(&ident);
+    a.extend_from_slice(&["--json", lv2.to_str().unwrap()]);
+    let lb = json(&cache(&cache_home, &a).ok());
+    assert_eq!(
+        lb["key"], built["key"],
+        "the key names the contents, not the place"
+    );
+    let other_home = t.path().join("other-cache-home");
+    let windows = |home: &Path, s: &str| {
+        json(
+            &cache(
+                home,
+                &[
+                    "sample",
+                    s,
+                    "--cache",
+                    &key[..12],
+                    "--json",
+                    "--all",
+                    "--contents",
+                ],
+            )
+            .ok(),
+        )
+    };
+    let mut lw = windows(&cache_home, lv2.to_str().unwrap());
+    let rw = windows(&other_home, &url);
+    lw["bytes_fetched"] = rw["bytes_fetched"].clone();
+    assert_eq!(lw, rw);
+    let listed = json(&cache(&other_home, &["cache", "list", &url, "--json"]).ok());
+    assert_eq!(listed[0]["key"], key.as_str(), "{listed}");
+    assert_eq!(listed[0]["status"], "complete", "{listed}");
+
+    // train decoder from the remote store (windows read from it, the cache mirrored): the
+    // same run, loss for loss, as on the local store
+    let train = |home: &Path, s: &str, out: &Path| {
+        let o = cache(
+            home,
+            &[
+                "train",
+                "decoder",
+                s,
+                "--cache",
+                &key,
+                "--out",
+                out.to_str().unwrap(),
+                "--n-obs",
+                "4",
+                "--horizon",
+                "8",
+                "--steps",
+                "20",
+                "--batch",
+                "8",
+                "--layers",
+                "1",
+                "--width",
+                "32",
+                "--threads",
+                "1",
+                "--json",
+                "--quiet",
+            ],
+        );
+        json(&o.ok())
+    };
+    let tr = train(&other_home, &url, &t.path().join("run-s3"));
+    let tl = train(
+        &cache_home,
+        lv2.to_str().unwrap(),
+        &t.path().join("run-local"),
+    );
+    assert_eq!(tr["step"], 20, "{tr}");
+    assert_eq!(tr["last_loss"], tl["last_loss"], "{tr} vs {tl}");
+    assert_eq!(tr["last_val_loss"], tl["last_val_loss"], "{tr} vs {tl}");
+
     // a damaged object is found by validate, named, and the exit code says so
     let dirs = version_dirs(&m, "stores/demo");
     let live = dirs
@@ -252,22 +360,6 @@ fn an_s3_store_reads_back_as_the_local_one() {
     assert_eq!(bad.code, 1, "{}\n{}", bad.stdout, bad.stderr);
     let problems = json(&bad)["problems"].to_string();
     assert!(problems.contains("frames/part-00000.parquet"), "{problems}");
-
-    // caches of a remote store are refused by name, not made in a local folder named `s3:`
-    let c = m.run(
-        &staging,
-        &[
-            "cache",
-            "--encoder",
-            "identity",
-            "--lowdim-keys",
-            "obs.robot0_eef_pos",
-            &url,
-        ],
-    );
-    assert_ne!(c.code, 0);
-    assert!(c.stderr.contains("not supported yet"), "{}", c.stderr);
-    assert!(!Path::new("s3:").exists());
 }
 
 #[test]

@@ -304,7 +304,9 @@ impl Args {
                 let store = Store::open(store)?;
                 let entries = match key {
                     Some(k) => vec![CacheEntry::open(&store, k)?],
-                    None => ptpdata_cache_store::entry::complete_entries(store.root())?,
+                    None => ptpdata_cache_store::entry::complete_entries(
+                        &ptpdata_cache_store::cache_root(&store)?,
+                    )?,
                 };
                 let reports: Vec<_> = entries
                     .iter()
