@@ -7,8 +7,9 @@ encodes a contiguous 1/n of a store's row groups into the entry's shared staging
 that completes the set finalises it — so here each shard is just a Ray task. The entry is the one
 a single process builds, byte for byte (tested on a local cluster).
 
-The store must be on a file system every worker sees (a shared mount). Object storage is not
-supported yet (issue 15).
+The store must be on a file system every worker sees (a shared mount), or on object storage
+(``s3://bucket/prefix``, with the ``AWS_*`` environment in every worker: set it before
+``ray.init`` or pass it in ``runtime_env={"env_vars": …}``).
 """
 
 from __future__ import annotations
@@ -88,7 +89,14 @@ def read_windows(store, *, windows_per_block: int = 1024, **spec):
     boundaries), so consumers that take whole blocks — Ray Train's ``get_dataset_shard`` over
     ``streaming_split`` — see disjoint episodes. The windows are assembled in Rust on the workers
     (each opens the store once); the driver only reads each window's episode to cut the blocks
-    (~5 s per million windows). The store must be on a file system every worker sees.
+    (~5 s per million windows). The store must be on a file system every worker sees, or on
+    object storage (``s3://…``).
+
+    For Ray Train, pass ``dataset_config=ptpdata.ray.EpisodeDataConfig()`` to the trainer: Ray
+    Train's default config splits with ``streaming_split(equal=True)``, which cuts blocks to give
+    every worker the same number of rows and so can hand two workers parts of one episode; this
+    one hands out whole blocks (``equal=False``), so each worker sees whole, disjoint episodes and
+    the workers' counts may differ by up to a block.
     """
     import numpy as np
     import ray
@@ -111,3 +119,45 @@ def read_windows(store, *, windows_per_block: int = 1024, **spec):
         return _windows(path, spec).get(range(int(batch["lo"][0]), int(batch["hi"][0])))
 
     return ds.map_batches(fetch, batch_size=1)
+
+
+def _episode_data_config():
+    from ray.train import DataConfig
+
+    class EpisodeDataConfig(DataConfig):
+        """Ray Train's :class:`ray.train.DataConfig`, but splitting datasets into whole blocks
+        (``streaming_split(equal=False)``): with :func:`read_windows`' blocks of whole episodes,
+        every worker sees whole episodes and no two workers the same one."""
+
+        def configure(self, datasets, world_size, worker_handles, worker_node_ids, **kwargs):
+            out = [{} for _ in range(world_size)]
+            split = (
+                set(datasets) if self._datasets_to_split == "all" else set(self._datasets_to_split)
+            )
+            hints = worker_node_ids if self._enable_shard_locality else None
+            for name, ds in datasets.items():
+                if ds.name is None:
+                    ds.set_name(name)
+                ds = ds.copy(ds)
+                ds.context.execution_options = self._resolve_execution_options(name)
+                if name in split:
+                    for i, it in enumerate(
+                        ds.streaming_split(world_size, equal=False, locality_hints=hints)
+                    ):
+                        out[i][name] = it
+                else:
+                    for i in range(world_size):
+                        out[i][name] = ds.iterator()
+            return out
+
+    return EpisodeDataConfig
+
+
+def __getattr__(name):
+    # EpisodeDataConfig subclasses ray.train.DataConfig: made on first use, so that importing
+    # ptpdata.ray does not import Ray Train.
+    if name == "EpisodeDataConfig":
+        cls = _episode_data_config()
+        globals()[name] = cls
+        return cls
+    raise AttributeError(name)

@@ -4,6 +4,7 @@ so that every result here is checked against what `ptpdata` itself says."""
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -54,3 +55,41 @@ def store_path(tmp_path_factory) -> Path:
 def fresh_store(tmp_path) -> Path:
     """A store of its own (for tests that write caches)."""
     return _make_store(tmp_path, "fresh")
+
+
+BUCKET = "ptpdata-test"
+
+
+@pytest.fixture(scope="session")
+def s3(tmp_path_factory):
+    """A moto server (scripts/setup.sh installs moto[server]) on a free loopback port with one
+    bucket; the AWS_* environment points at it (the CLI child processes, the native module and
+    Ray workers started after it all read it)."""
+    import boto3
+    from moto.server import ThreadedMotoServer
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port)
+    server.start()
+    endpoint = f"http://127.0.0.1:{port}"
+    env = {
+        "AWS_ENDPOINT_URL": endpoint,
+        "AWS_ALLOW_HTTP": "true",
+        "AWS_ACCESS_KEY_ID": "test",
+        "AWS_SECRET_ACCESS_KEY": "test",
+        "AWS_REGION": "us-east-1",
+        "PTPDATA_STAGING": str(tmp_path_factory.mktemp("s3-staging")),
+        "PTPDATA_CACHE_HOME": str(tmp_path_factory.mktemp("s3-cache-home")),
+    }
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1").create_bucket(Bucket=BUCKET)
+    yield endpoint
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    server.stop()

@@ -16,7 +16,8 @@ from test_cache import TinyNet  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def cluster():
+def cluster(s3):
+    # after the S3 fixture: the workers inherit its AWS_* environment
     # the workers unpickle TinyNet by reference: they need this directory on their path
     here = str(Path(__file__).resolve().parent)
     path = os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH", "")) if p)
@@ -77,3 +78,74 @@ def test_read_windows_is_the_windows_and_splits_by_episode(cluster, store_path):
     assert not any(t.is_alive() for t in ts), "a consumer hung"
     assert not (seen[0] & seen[1]), seen
     assert seen[0] | seen[1] == set(want["episode_index"].tolist())
+
+
+def test_a_two_worker_torch_trainer_trains_on_windows_from_s3(cluster, tmp_path):
+    """Ray Train's TorchTrainer, 2 CPU workers on gloo, a few DDP steps on windows that
+    read_windows streams from a store on the loopback S3 server; every worker sees whole episodes
+    and no episode reaches both."""
+    import numpy as np
+    from ray.train import RunConfig, ScalingConfig
+    from ray.train.torch import TorchConfig, TorchTrainer
+
+    from conftest import BUCKET
+
+    cli("demo", "--out", tmp_path / "demo", "--episodes", "12", "--no-train", "--json")
+    url = f"s3://{BUCKET}/ray/demo"
+    cli("ingest", tmp_path / "demo" / "demo.hdf5", "--out", url, "-q")
+    spec = dict(n_obs=2, horizon=4, obs=["obs.robot0_eef_pos"])
+    ds = pr.read_windows(url, windows_per_block=10, **spec)
+    out = tmp_path / "seen"
+    out.mkdir()
+
+    def loop(config):
+        import json as _json
+
+        import torch
+        import ray.train as rt
+        import ray.train.torch as rtt
+
+        torch.manual_seed(0)
+        ctx = rt.get_context()
+        model = rtt.prepare_model(torch.nn.Linear(2 * 3, 4 * 7))
+        opt = torch.optim.SGD(model.parameters(), lr=0.01)
+        losses, episodes, windows = [], set(), 0
+        for batch in rt.get_dataset_shard("train").iter_torch_batches(batch_size=8):
+            episodes |= set(batch["episode_index"].tolist())
+            windows += len(batch["episode_index"])
+            if len(losses) < config["steps"]:  # same step count on both: DDP's all-reduce
+                x = batch["obs.robot0_eef_pos"].reshape(-1, 6).float()
+                y = batch["action"].reshape(-1, 28).float()
+                loss = torch.nn.functional.mse_loss(model(x), y)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                losses.append(loss.item())
+        w = model.module.weight.detach().sum().item()
+        (config["out"] / f"rank{ctx.get_world_rank()}.json").write_text(
+            _json.dumps({"losses": losses, "episodes": sorted(episodes), "windows": windows,
+                         "weight_sum": w, "world": ctx.get_world_size()})
+        )
+
+    trainer = TorchTrainer(
+        loop,
+        train_loop_config={"steps": 3, "out": out},
+        # half a CPU each: the other CPU of the 2-CPU cluster runs read_windows' tasks
+        scaling_config=ScalingConfig(num_workers=2, resources_per_worker={"CPU": 0.5}),
+        torch_config=TorchConfig(backend="gloo"),
+        datasets={"train": ds},
+        dataset_config=pr.EpisodeDataConfig(),
+        run_config=RunConfig(storage_path=str(tmp_path / "ray"), name="ptp"),
+    )
+    trainer.fit()
+    r = [json.loads((out / f"rank{k}.json").read_text()) for k in (0, 1)]
+    assert all(x["world"] == 2 and len(x["losses"]) == 3 for x in r), r
+    assert all(np.isfinite(x["losses"]).all() for x in r), r
+    # DDP kept the replicas equal: the same weights after the same steps
+    assert r[0]["weight_sum"] == pytest.approx(r[1]["weight_sum"], rel=1e-6, abs=1e-6)
+    a, b = set(r[0]["episodes"]), set(r[1]["episodes"])
+    assert a and b and not (a & b), (a, b)
+    assert a | b == set(range(12))
+    import ptpdata
+
+    assert r[0]["windows"] + r[1]["windows"] == len(ptpdata.Windows(url, **spec))

@@ -4,55 +4,18 @@ frames and statistics as the local store; its version directory is plain Parquet
 own S3 file system reads."""
 
 import json
-import os
-import socket
 
 import pyarrow.parquet as pq
 import pytest
 
 import ptpdata
-from conftest import cli
-
-BUCKET = "ptpdata-test"
-
-
-@pytest.fixture(scope="module")
-def s3():
-    """A moto server on a free loopback port with one bucket; the AWS_* environment points at
-    it (the CLI child processes and the native module both read it)."""
-    boto3 = pytest.importorskip("boto3")
-    from moto.server import ThreadedMotoServer
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port)
-    server.start()
-    endpoint = f"http://127.0.0.1:{port}"
-    env = {
-        "AWS_ENDPOINT_URL": endpoint,
-        "AWS_ALLOW_HTTP": "true",
-        "AWS_ACCESS_KEY_ID": "test",
-        "AWS_SECRET_ACCESS_KEY": "test",
-        "AWS_REGION": "us-east-1",
-    }
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1").create_bucket(Bucket=BUCKET)
-    yield endpoint
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
-    server.stop()
+from conftest import BUCKET, cli
 
 
 def test_an_s3_store_opens_in_python_as_the_local_one(s3, store_path, tmp_path):
     url = f"s3://{BUCKET}/py/good"
     src = store_path.with_suffix(".hdf5")
     assert src.exists(), src
-    os.environ["PTPDATA_STAGING"] = str(tmp_path / "staging")
     r = cli("ingest", src, "--out", url, "-q", "--json", json_out=True)
     assert r["version"] == 1
     local, remote = ptpdata.Store(store_path), ptpdata.Store(url)
