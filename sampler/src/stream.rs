@@ -26,6 +26,9 @@ pub struct StreamStats {
     pub max_buffered_bytes: usize,
 }
 
+/// One episode's columns as read.
+type Read = Result<Vec<Vec<f32>>>;
+
 /// One episode held in the buffer: its columns as `f32`, local rows.
 struct Held {
     episode: EpisodeRef,
@@ -81,6 +84,7 @@ pub struct StreamingSampler<'s> {
     episodes: Vec<EpisodeRef>,
     buffer_bytes: usize,
     seed: u64,
+    readers: usize,
 }
 
 impl<'s> StreamingSampler<'s> {
@@ -112,7 +116,18 @@ impl<'s> StreamingSampler<'s> {
             features,
             dims,
         };
-        Self::with_columns(Box::new(columns), spec, episodes, buffer_bytes, seed)
+        let s = Self::with_columns(Box::new(columns), spec, episodes, buffer_bytes, seed)?;
+        // A store on object storage answers each ranged read after a round trip: read the
+        // episodes that enter the buffer together, several at a time, to overlap those waits.
+        Ok(s.with_readers(if store.is_remote() { 8 } else { 1 }))
+    }
+
+    /// Reads up to `n` episodes at a time when several enter the buffer together (each on a
+    /// thread of its own). The windows and their order are the same for every `n`; only the
+    /// reading overlaps. Default: 1 for a local store, 8 for one on object storage.
+    pub fn with_readers(mut self, n: usize) -> Self {
+        self.readers = n.max(1);
+        self
     }
 
     /// A streaming sampler over `episodes`, reading them through `columns` (observation columns
@@ -146,6 +161,7 @@ impl<'s> StreamingSampler<'s> {
             episodes,
             buffer_bytes,
             seed,
+            readers: 1,
         })
     }
 
@@ -153,8 +169,34 @@ impl<'s> StreamingSampler<'s> {
         e.len * self.dims.iter().sum::<usize>() * 4
     }
 
-    fn read(&self, e: EpisodeRef, rng: &mut Rng) -> Result<Held> {
-        let data = self.columns.read(&e)?;
+    /// Reads the columns of `eps`, up to `self.readers` at a time, in order.
+    fn fetch(&self, eps: &[EpisodeRef]) -> Vec<Read> {
+        if self.readers <= 1 || eps.len() <= 1 {
+            return eps.iter().map(|e| self.columns.read(e)).collect();
+        }
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let out: Vec<std::sync::Mutex<Option<Read>>> =
+            eps.iter().map(|_| std::sync::Mutex::new(None)).collect();
+        std::thread::scope(|sc| {
+            for _ in 0..self.readers.min(eps.len()) {
+                sc.spawn(|| loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(e) = eps.get(i) else { return };
+                    let r = self.columns.read(e);
+                    *out[i].lock().unwrap_or_else(|p| p.into_inner()) = Some(r);
+                });
+            }
+        });
+        out.into_iter()
+            .map(|m| {
+                m.into_inner()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .unwrap_or_else(|| Err(Error::Spec("an episode read did not finish".into())))
+            })
+            .collect()
+    }
+
+    fn hold(&self, e: EpisodeRef, data: Vec<Vec<f32>>, rng: &mut Rng) -> Result<Held> {
         if data.len() != self.dims.len()
             || data
                 .iter()
@@ -210,15 +252,24 @@ impl<'s> StreamingSampler<'s> {
         let (mut held, mut buffered, mut next, mut k) =
             (Vec::<Held>::new(), 0usize, 0usize, 0usize);
         loop {
+            // The episodes that enter the buffer now (the same rule as reading them one by
+            // one), read together, then held in order (the window shuffles use the RNG in order).
+            let mut enter = Vec::new();
+            let mut pending = 0usize;
             while next < order.len()
-                && (held.is_empty() || buffered + self.bytes_of(&order[next]) <= self.buffer_bytes)
+                && ((held.is_empty() && enter.is_empty())
+                    || buffered + pending + self.bytes_of(&order[next]) <= self.buffer_bytes)
             {
                 let e = order[next];
                 next += 1;
                 if self.spec.starts(e.len).is_empty() {
                     continue;
                 }
-                let h = self.read(e, &mut rng)?;
+                pending += self.bytes_of(&e);
+                enter.push(e);
+            }
+            for (e, data) in enter.iter().zip(self.fetch(&enter)) {
+                let h = self.hold(*e, data?, &mut rng)?;
                 buffered += h.bytes;
                 stats.episodes_read += 1;
                 held.push(h);

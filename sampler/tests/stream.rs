@@ -135,6 +135,27 @@ fn streaming_equals_in_memory_and_stays_within_its_buffer() {
         let mut sorted = order.clone();
         sorted.sort();
         assert_ne!(order, sorted);
+        // reading several episodes at a time (as for a store on object storage) changes
+        // nothing: the same batches in the same order
+        for readers in [3, 8] {
+            let par = StreamingSampler::new(&s, spec, &keys, "actions", &Selection::All, bound, 9)
+                .unwrap()
+                .with_readers(readers);
+            let (mut again, mut batches_a, mut batches_b) = (Vec::new(), Vec::new(), Vec::new());
+            let pstats = par
+                .epoch(epoch, 16, |b| {
+                    again.extend(b.anchors.iter().copied());
+                    batches_a.push((b.obs.clone(), b.actions.clone()));
+                })
+                .unwrap();
+            st.epoch(epoch, 16, |b| {
+                batches_b.push((b.obs.clone(), b.actions.clone()))
+            })
+            .unwrap();
+            assert_eq!(again, order, "{readers} readers: the same order");
+            assert_eq!(batches_a, batches_b, "{readers} readers: the same batches");
+            assert_eq!(pstats, stats);
+        }
     }
 }
 

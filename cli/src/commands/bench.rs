@@ -50,6 +50,10 @@ pub enum BenchCommand {
     /// step at 1 and 2 threads, default (spinning) vs passive waiting, idle and beside one busy
     /// process.
     Threads(super::bench_threads::ThreadsBench),
+    /// A store on S3-compatible object storage vs the same store on local disk, in one run:
+    /// windows/s streamed (ranged Parquet reads, bounded shuffle buffer) and cache-build frames/s
+    /// with 1 vs 2 shards. Starts moto's server on loopback unless --endpoint is given.
+    S3(super::bench_s3::S3Bench),
 }
 
 impl BenchCommand {
@@ -57,6 +61,7 @@ impl BenchCommand {
         match self {
             BenchCommand::Ingest(b) => b.run(),
             BenchCommand::Sampler(b) => b.run(SAMPLER_REFERENCE_PY),
+            BenchCommand::S3(b) => b.run(),
             BenchCommand::Cache(b) => b.run(),
             BenchCommand::Train(b) => b.run(),
             BenchCommand::Lerobot(b) => b.run(),

@@ -5,6 +5,7 @@ mod bench_cache;
 mod bench_collect;
 mod bench_lerobot;
 mod bench_mcap;
+mod bench_s3;
 mod bench_sampler;
 mod bench_threads;
 mod bench_train;
