@@ -460,6 +460,23 @@ impl Store {
                     m
                 }
             };
+            // The episode's row group's column chunks go through the connection's chunk
+            // cache: the next episodes of the same row group are then served without a request.
+            let chunks = meta
+                .metadata()
+                .row_groups()
+                .get(e.row_group as usize)
+                .map(|rg| {
+                    rg.columns()
+                        .iter()
+                        .map(|c| {
+                            let (s, n) = c.byte_range();
+                            s..s + n
+                        })
+                        .collect()
+                })
+                .unwrap_or_default();
+            let reader = reader.with_chunks(chunks, d.remote.chunks.clone());
             let b = ParquetRecordBatchStreamBuilder::new_with_metadata(reader, meta);
             if e.row_group as usize >= b.metadata().num_row_groups() {
                 return Err(corrupt(format!(

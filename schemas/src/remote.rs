@@ -73,6 +73,8 @@ pub struct Remote {
     rt: tokio::runtime::Runtime,
     /// Bytes fetched by the Parquet readers of this connection (ranged reads).
     pub fetched: Arc<std::sync::atomic::AtomicU64>,
+    /// Column chunks fetched whole for the episode reads of this connection.
+    pub chunks: Arc<ChunkCache>,
 }
 
 impl std::fmt::Debug for Remote {
@@ -162,6 +164,7 @@ impl Remote {
             prefix: ObjPath::from(prefix),
             rt,
             fetched: Default::default(),
+            chunks: Default::default(),
         }))
     }
 
@@ -529,6 +532,50 @@ pub struct RangeReader {
     path: ObjPath,
     size: u64,
     fetched: Arc<std::sync::atomic::AtomicU64>,
+    /// Column chunks (byte ranges, sorted) whose reads go through `cache` whole.
+    chunks: Arc<Vec<std::ops::Range<u64>>>,
+    cache: Option<Arc<ChunkCache>>,
+}
+
+/// Column chunks fetched whole and kept, shared by the readers of one connection, so that the
+/// episodes of one row group (a few pages each of the same column chunks) cost one request per
+/// column chunk instead of one per episode. Bounded: at most [`ChunkCache::BOUND`] bytes are
+/// kept (first in, first out); chunks larger than [`ChunkCache::MAX_CHUNK`] (image columns of
+/// big row groups) are never cached, their pages are read by range as before.
+#[derive(Debug, Default)]
+pub struct ChunkCache {
+    inner: std::sync::Mutex<CacheInner>,
+}
+
+#[derive(Debug, Default)]
+struct CacheInner {
+    cells: std::collections::HashMap<(String, u64), Arc<tokio::sync::OnceCell<Bytes>>>,
+    order: std::collections::VecDeque<((String, u64), u64)>,
+    bytes: u64,
+}
+
+impl ChunkCache {
+    /// Bytes of column chunks kept at most.
+    pub const BOUND: u64 = 256 << 20;
+    /// Largest column chunk that is fetched whole.
+    pub const MAX_CHUNK: u64 = 32 << 20;
+
+    fn cell(&self, key: &(String, u64), len: u64) -> Arc<tokio::sync::OnceCell<Bytes>> {
+        let mut g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(c) = g.cells.get(key) {
+            return c.clone();
+        }
+        let c = Arc::new(tokio::sync::OnceCell::new());
+        g.cells.insert(key.clone(), c.clone());
+        g.order.push_back((key.clone(), len));
+        g.bytes += len;
+        while g.bytes > Self::BOUND && g.order.len() > 1 {
+            let (k, n) = g.order.pop_front().expect("not empty");
+            g.cells.remove(&k);
+            g.bytes -= n;
+        }
+        c
+    }
 }
 
 impl RangeReader {
@@ -544,6 +591,65 @@ impl RangeReader {
             path,
             size,
             fetched,
+            chunks: Default::default(),
+            cache: None,
+        }
+    }
+
+    /// Reads inside these column chunks (of at most [`ChunkCache::MAX_CHUNK`] bytes) fetch the
+    /// whole chunk once into `cache` and are served from it.
+    pub fn with_chunks(
+        mut self,
+        chunks: Vec<std::ops::Range<u64>>,
+        cache: Arc<ChunkCache>,
+    ) -> Self {
+        let mut c: Vec<_> = chunks
+            .into_iter()
+            .filter(|r| r.end > r.start && r.end - r.start <= ChunkCache::MAX_CHUNK)
+            .collect();
+        c.sort_by_key(|r| r.start);
+        self.chunks = Arc::new(c);
+        self.cache = Some(cache);
+        self
+    }
+
+    /// The bytes `range`, through the chunk cache when a cached chunk holds them.
+    async fn read(&self, range: std::ops::Range<u64>) -> parquet::errors::Result<Bytes> {
+        let i = self.chunks.partition_point(|c| c.start <= range.start);
+        let chunk = i
+            .checked_sub(1)
+            .map(|k| self.chunks[k].clone())
+            .filter(|c| range.end <= c.end);
+        match (chunk, &self.cache) {
+            (Some(c), Some(cache)) => {
+                let key = (self.path.to_string(), c.start);
+                let cell = cache.cell(&key, c.end - c.start);
+                let b = cell
+                    .get_or_try_init(|| async {
+                        let b = self
+                            .store
+                            .get_range(&self.path, c.clone())
+                            .await
+                            .map_err(parquet_err)?;
+                        self.count(b.len() as u64);
+                        Ok::<_, parquet::errors::ParquetError>(b)
+                    })
+                    .await?;
+                let (a, z) = (
+                    (range.start - c.start) as usize,
+                    (range.end - c.start) as usize,
+                );
+                Ok(b.slice(a..z))
+            }
+            _ => {
+                let b = self
+                    .store
+                    .get_range(&self.path, range)
+                    .await
+                    .map_err(parquet_err)?;
+                self.count(b.len() as u64);
+                Ok(b)
+            }
         }
     }
 
@@ -563,16 +669,7 @@ impl parquet::arrow::async_reader::AsyncFileReader for RangeReader {
         range: std::ops::Range<u64>,
     ) -> futures::future::BoxFuture<'_, parquet::errors::Result<Bytes>> {
         use futures::FutureExt;
-        async move {
-            let b = self
-                .store
-                .get_range(&self.path, range)
-                .await
-                .map_err(parquet_err)?;
-            self.count(b.len() as u64);
-            Ok(b)
-        }
-        .boxed()
+        async move { self.read(range).await }.boxed()
     }
 
     fn get_byte_ranges(
@@ -581,13 +678,20 @@ impl parquet::arrow::async_reader::AsyncFileReader for RangeReader {
     ) -> futures::future::BoxFuture<'_, parquet::errors::Result<Vec<Bytes>>> {
         use futures::FutureExt;
         async move {
-            let v = self
-                .store
-                .get_ranges(&self.path, &ranges)
-                .await
-                .map_err(parquet_err)?;
-            self.count(v.iter().map(|b| b.len() as u64).sum());
-            Ok(v)
+            if self.cache.is_none() {
+                let v = self
+                    .store
+                    .get_ranges(&self.path, &ranges)
+                    .await
+                    .map_err(parquet_err)?;
+                self.count(v.iter().map(|b| b.len() as u64).sum());
+                return Ok(v);
+            }
+            let mut out = Vec::with_capacity(ranges.len());
+            for r in ranges {
+                out.push(self.read(r).await?);
+            }
+            Ok(out)
         }
         .boxed()
     }

@@ -39,6 +39,8 @@ pub struct S3Bench {
 
 #[derive(Serialize)]
 struct Streamed {
+    /// The first epoch alone: every byte read from the store (for S3: fetched).
+    first_epoch_windows_per_second: f64,
     windows_per_second: f64,
     epochs: u64,
     seconds: f64,
@@ -65,6 +67,9 @@ struct Results {
     local: Streamed,
     s3: Streamed,
     ratio_s3_vs_local: f64,
+    ratio_s3_vs_local_first_epoch: f64,
+    /// Column chunks the S3 connection keeps (first in, first out), MiB.
+    chunk_cache_bound_mib: u64,
     upload_seconds: f64,
     cache_build: Vec<CacheRun>,
     ratio_two_shards_vs_one: f64,
@@ -130,17 +135,21 @@ fn stream(store: &Store, seconds: f64) -> anyhow::Result<Streamed> {
         64 << 20,
         1,
     )?;
-    let (t0, mut n, mut epochs) = (Instant::now(), 0u64, 0u64);
+    let (t0, mut n, mut epochs, mut first) = (Instant::now(), 0u64, 0u64, 0.0);
     while epochs < 2 || t0.elapsed().as_secs_f64() < seconds {
         n += s
             .epoch(epochs, 64, |b| {
                 std::hint::black_box(b);
             })?
             .windows;
+        if epochs == 0 {
+            first = n as f64 / t0.elapsed().as_secs_f64();
+        }
         epochs += 1;
     }
     let secs = t0.elapsed().as_secs_f64();
     Ok(Streamed {
+        first_epoch_windows_per_second: first,
         windows_per_second: n as f64 / secs,
         epochs,
         seconds: secs,
@@ -251,6 +260,9 @@ impl S3Bench {
             spec: WindowSpec::PTP_LONG,
             shuffle_buffer_mib: 64,
             ratio_s3_vs_local: r.windows_per_second / l.windows_per_second,
+            ratio_s3_vs_local_first_epoch: r.first_epoch_windows_per_second
+                / l.first_epoch_windows_per_second,
+            chunk_cache_bound_mib: ptpdata_schemas::remote::ChunkCache::BOUND >> 20,
             local: l,
             s3: r,
             upload_seconds,
