@@ -594,6 +594,15 @@ pub fn ingest_shard(
     opts: &IngestOptions,
     progress: &dyn Progress,
 ) -> Result<ShardReport> {
+    if ptpdata_schemas::is_remote(out) {
+        return Err(Error::Store(ptpdata_schemas::Error::Remote {
+            url: out.display().to_string(),
+            what: "sharded ingest straight to object storage is not supported yet: ingest the \
+                   shards into a local store on a file system they share, then upload it with \
+                   one `ptpdata ingest` of that store's source to s3://"
+                .into(),
+        }));
+    }
     if opts.mode != WriteMode::CreateNew {
         return Err(Error::Store(ptpdata_schemas::Error::Schema(
             "a sharded ingest writes a new store: --append and --overwrite cannot be combined \

@@ -407,6 +407,13 @@ pub struct CommitReport {
 /// Merges the staged shards of `store` into one new store version (a new store: sharded
 /// appends are not supported), in episode order; refuses a partial set, naming what is missing.
 pub fn commit_shards(store: &Path, options: WriterOptions) -> Result<CommitReport> {
+    if crate::is_remote(store) {
+        return Err(Error::Remote {
+            url: store.display().to_string(),
+            what: "sharded writes to object storage are not supported yet (their staging is local)"
+                .into(),
+        });
+    }
     commit_staged(store, only_plan(store)?, options)
 }
 

@@ -224,6 +224,19 @@ fn an_s3_store_reads_back_as_the_local_one() {
         assert!(keys.iter().any(|k| k.ends_with(f)), "{f} in {keys:?}");
     }
 
+    // sharded ingest straight to object storage is refused by name, nothing written
+    let sh = ingest_s3(
+        &m,
+        &staging,
+        &src,
+        &url.replace("demo", "sharded"),
+        &["--shard", "0/2"],
+    );
+    assert_ne!(sh.code, 0);
+    assert!(sh.stderr.contains("not supported yet"), "{}", sh.stderr);
+    assert!(m.keys("stores/sharded").is_empty());
+    assert!(!Path::new("s3:").exists());
+
     // a second create is refused by name; --append makes version 2 with both sets
     let again = ingest_s3(&m, &staging, &src, &url, &[]);
     assert_ne!(again.code, 0);
