@@ -413,6 +413,29 @@ impl Store {
         finish_episode(&rel, index, e, batches)
     }
 
+    /// A remote frame part: its size (from the manifest), a ranged reader on it, and the
+    /// error for what is wrong inside it (naming its address).
+    #[cfg(feature = "object-store")]
+    fn remote_part(
+        &self,
+        d: &crate::remote::RemoteDir,
+        part: u32,
+    ) -> Result<(u64, crate::remote::RangeReader, impl Fn(String) -> Error)> {
+        let rel = part_path(part as usize);
+        let size = listed(&self.manifest, &rel)?.bytes;
+        let reader = crate::remote::RangeReader::new(
+            d.remote.object_store(),
+            d.key(&rel),
+            size,
+            d.remote.fetched.clone(),
+        );
+        let file = format!("{}/{rel}", d.remote.url());
+        Ok((size, reader, move |what| Error::Corrupt {
+            file: file.clone(),
+            what,
+        }))
+    }
+
     /// The rows of episode `index` of a remote store, through parquet's async reader: the
     /// footer and page index once per part (cached), then byte ranges of only the selected
     /// columns' pages that hold the episode's rows.
@@ -426,18 +449,7 @@ impl Store {
         use futures::TryStreamExt;
         use parquet::arrow::async_reader::ParquetRecordBatchStreamBuilder;
         let e = &self.episodes[index];
-        let rel = part_path(e.part as usize);
-        let corrupt = |what: String| Error::Corrupt {
-            file: format!("{}/{rel}", d.remote.url()),
-            what,
-        };
-        let size = listed(&self.manifest, &rel)?.bytes;
-        let reader = crate::remote::RangeReader::new(
-            d.remote.object_store(),
-            d.key(&rel),
-            size,
-            d.remote.fetched.clone(),
-        );
+        let (size, reader, corrupt) = self.remote_part(d, e.part)?;
         let cached = self
             .part_meta
             .lock()
@@ -453,7 +465,7 @@ impl Store {
                     let m = ArrowReaderMetadata::load_async(&mut reader, opts)
                         .await
                         .map_err(|err| corrupt(err.to_string()))?;
-                    crate::pq::check_metadata(m.metadata(), size).map_err(corrupt)?;
+                    crate::pq::check_metadata(m.metadata(), size).map_err(&corrupt)?;
                     if let Ok(mut c) = self.part_meta.lock() {
                         c.insert(e.part, m.clone());
                     }
@@ -633,24 +645,13 @@ impl Store {
     ) -> Result<()> {
         use futures::StreamExt;
         use parquet::arrow::async_reader::ParquetRecordBatchStreamBuilder;
-        let rel = part_path(part as usize);
-        let corrupt = |what: String| Error::Corrupt {
-            file: format!("{}/{rel}", d.remote.url()),
-            what,
-        };
-        let size = listed(&self.manifest, &rel)?.bytes;
-        let reader = crate::remote::RangeReader::new(
-            d.remote.object_store(),
-            d.key(&rel),
-            size,
-            d.remote.fetched.clone(),
-        );
+        let (size, reader, corrupt) = self.remote_part(d, part)?;
         let all = &self.manifest.features;
         d.remote.block_on(async {
             let b = ParquetRecordBatchStreamBuilder::new(reader)
                 .await
                 .map_err(|e| corrupt(e.to_string()))?;
-            crate::pq::check_metadata(b.metadata(), size).map_err(corrupt)?;
+            crate::pq::check_metadata(b.metadata(), size).map_err(&corrupt)?;
             let mask = ProjectionMask::roots(b.parquet_schema(), features.iter().map(|&i| 3 + i));
             let mut stream = b
                 .with_projection(mask)

@@ -317,9 +317,7 @@ impl Remote {
                 file: MANIFEST_FILE.into(),
                 what: e.to_string(),
             })?;
-        if manifest.version != version {
-            manifest.version = version;
-        }
+        manifest.version = version;
         let dir = format!("v-{version:020}-{}", writer_id());
         let mut files: Vec<String> = manifest.files.iter().map(|f| f.path.clone()).collect();
         files.push(crate::manifest::STATS_FILE.to_string());
