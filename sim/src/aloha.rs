@@ -6,8 +6,8 @@
 //! Scene: gym-aloha's joint-position-actuated bimanual model (`scene.xml`, the two `vx300s_*`
 //! arms, their meshes), composed here with a 4 cm cube; physics at 2 ms, control at 50 Hz (10
 //! substeps), 500 control steps. Cameras `top` and `right_wrist` at 84×84. Observations: the
-//! right arm's 6 joint angles plus the gripper opening in [0, 1] (`observation.state`, 7-d);
-//! actions: 6 joint targets plus the gripper command in [0, 1] (7-d).
+//! right arm's 6 joint angles plus the gripper opening in [0, 1] (`observation.state`, 7-d) and
+//! the cube's pose (`observation.object`, position 3 + quaternion xyzw 4); actions: 6 joint targets plus the gripper command in [0, 1] (7-d).
 //!
 //! The scripted policy solves IK (damped least squares on the gripper's pinch site, gripper
 //! pointing down) for noisy waypoints: approach and grasp (t 0–170), lift, carry to the meeting
@@ -366,7 +366,13 @@ impl Env for AlohaEnv {
         let state = self.state();
         let images = self.cameras.render(&mut self.data)?;
         Ok(Obs {
-            lowdim: vec![("observation.state".into(), state)],
+            lowdim: vec![
+                ("observation.state".into(), state),
+                (
+                    crate::OBJECT_KEY.into(),
+                    crate::object_pose(self.cube(), self.data.xquat()[self.cube_body]),
+                ),
+            ],
             images,
         })
     }

@@ -108,6 +108,11 @@ pub struct MemoryStat {
     /// of `train --subsample`; before the episode's start its first state repeats). Shows how far
     /// back a policy must see for the task.
     pub history: Vec<HistoryStat>,
+    /// The halfway 1-NN accuracy from the robot's state and the object's pose
+    /// ([`crate::OBJECT_KEY`]) together: what a policy observing the object (`--obs
+    /// lowdim-object`, or a camera) could read off one frame. The numbers above are from the
+    /// robot's own state only. `None` when the task records no object pose.
+    pub with_object: Option<f64>,
 }
 
 /// The memory statistic from an observation history.
@@ -151,9 +156,9 @@ pub struct CollectReport {
     pub memory: MemoryStat,
 }
 
-/// What collection keeps of each written episode: (index, low-dim state at every step, target
-/// mode, success, steps).
-type Kept = (usize, Vec<Vec<f32>>, usize, bool, usize);
+/// What collection keeps of each written episode: (index, the robot's low-dim state at every
+/// step, target mode, success, steps, the object's pose at every step).
+type Kept = (usize, Vec<Vec<f32>>, usize, bool, usize, Vec<Vec<f32>>);
 
 /// Where in each episode (fraction of its steps) the memory statistic looks at the state; the
 /// headline number is the one halfway.
@@ -165,6 +170,7 @@ struct Rollout {
     data: Option<EpisodeData>,
     success: bool,
     states: Vec<Vec<f32>>,
+    objects: Vec<Vec<f32>>,
     mode: usize,
     meta: serde_json::Value,
     steps: usize,
@@ -198,6 +204,7 @@ fn rollout<E: Task>(env: &mut E, seed: u64, noise: f64, record: bool) -> Result<
     let mut images: Vec<Vec<u8>> = Vec::new();
     let mut actions = Vec::new();
     let mut states = Vec::new();
+    let mut objects = Vec::new();
     for t in 0..steps {
         let obs = if record { Some(env.obs()?) } else { None };
         let a = env.script_act(&mut script, t);
@@ -205,6 +212,14 @@ fn rollout<E: Task>(env: &mut E, seed: u64, noise: f64, record: bool) -> Result<
             states.push(
                 o.lowdim
                     .iter()
+                    .filter(|(n, _)| n != crate::OBJECT_KEY)
+                    .flat_map(|(_, v)| v.iter().copied())
+                    .collect(),
+            );
+            objects.push(
+                o.lowdim
+                    .iter()
+                    .filter(|(n, _)| n == crate::OBJECT_KEY)
                     .flat_map(|(_, v)| v.iter().copied())
                     .collect(),
             );
@@ -239,6 +254,7 @@ fn rollout<E: Task>(env: &mut E, seed: u64, noise: f64, record: bool) -> Result<
         data,
         success,
         states,
+        objects,
         mode: env.target_mode(),
         meta,
         steps,
@@ -254,12 +270,20 @@ impl Task for AlohaEnv {
         AlohaEnv::new(cameras)
     }
     fn features(cameras: &[String]) -> Vec<Feature> {
-        let mut f = vec![feature(
-            "observation.state",
-            DType::Float32,
-            vec![7],
-            FeatureKind::State,
-        )];
+        let mut f = vec![
+            feature(
+                "observation.state",
+                DType::Float32,
+                vec![7],
+                FeatureKind::State,
+            ),
+            feature(
+                crate::OBJECT_KEY,
+                DType::Float32,
+                vec![7],
+                FeatureKind::State,
+            ),
+        ];
         f.extend(image_features(cameras, crate::aloha::IMAGE));
         f.push(feature(
             "action",
@@ -335,6 +359,12 @@ impl Task for SquareEnv {
                 "observation.gripper_qpos",
                 DType::Float32,
                 vec![2],
+                FeatureKind::State,
+            ),
+            feature(
+                crate::OBJECT_KEY,
+                DType::Float32,
+                vec![7],
                 FeatureKind::State,
             ),
         ];
@@ -425,6 +455,7 @@ pub fn memory_stat(x: &[Vec<f32>], labels: &[usize], at: &'static str) -> Memory
         episodes: n,
         profile: Vec::new(),
         history: Vec::new(),
+        with_object: None,
     }
 }
 
@@ -539,7 +570,7 @@ pub fn collect<E: Task>(
                         results
                             .lock()
                             .expect("not poisoned")
-                            .push((i, r.states, r.mode, r.success, r.steps));
+                            .push((i, r.states, r.mode, r.success, r.steps, r.objects));
                         let k = if r.success {
                             succ.fetch_add(1, Ordering::SeqCst) + 1
                         } else {
@@ -602,6 +633,19 @@ pub fn collect<E: Task>(
         })
         .collect();
     let x: Vec<Vec<f32>> = res.iter().map(|r| r.1[at(0.5, r)].clone()).collect();
+    let with_object: Vec<Vec<f32>> = res
+        .iter()
+        .map(|r| {
+            let t = at(0.5, r);
+            let mut v = r.1[t].clone();
+            v.extend_from_slice(&r.5[t]);
+            v
+        })
+        .collect();
+    let with_object = (res
+        .iter()
+        .any(|r| r.5.first().is_some_and(|o| !o.is_empty())))
+    .then(|| memory_stat(&with_object, &y, "").nn_accuracy);
     let written = res.len();
     let successes_written = res.iter().filter(|r| r.3).count();
     let successes = if opts.only_success {
@@ -623,6 +667,7 @@ pub fn collect<E: Task>(
         memory: MemoryStat {
             profile,
             history,
+            with_object,
             ..memory_stat(&x, &y, "halfway")
         },
     })

@@ -84,6 +84,23 @@ pub fn assets_dir() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from(env!("PTPDATA_SIM_ASSETS")))
 }
 
+/// The low-dim feature holding the pose of the object to move (the nut, the cube): position (3)
+/// and orientation quaternion (4, xyzw), like robomimic's `object` key. It is not the robot's own
+/// state: the memory statistic leaves it out (see [`collect::MemoryStat`]), and the experiment's
+/// `--obs lowdim` does not observe it, while `--obs lowdim-object` does — the setting in which
+/// the policy can see where the object is (to grasp it) but not where it came from (the memory
+/// decision), as a camera sees it in the paper.
+pub const OBJECT_KEY: &str = "observation.object";
+
+/// The object pose as [`OBJECT_KEY`] stores it, from a body's position and MuJoCo's wxyz
+/// quaternion (MuJoCo keeps a free body's quaternion continuous in time, so no sign flips).
+pub(crate) fn object_pose(pos: [f64; 3], wxyz: [f64; 4]) -> Vec<f32> {
+    [pos[0], pos[1], pos[2], wxyz[1], wxyz[2], wxyz[3], wxyz[0]]
+        .iter()
+        .map(|&v| v as f32)
+        .collect()
+}
+
 /// One observation: named low-dim vectors and RGB images (HWC).
 #[derive(Clone, Debug, Default)]
 pub struct Obs {

@@ -20,7 +20,8 @@
 //! computed-torque PD law on robosuite's torque motors (mass matrix and bias forces from MuJoCo).
 //! Observations: `agentview` and `robot0_eye_in_hand` RGB 84×84, `observation.eef_pos` (3),
 //! `observation.eef_quat` (4, xyzw, sign kept continuous within an episode) and
-//! `observation.gripper_qpos` (2), like robomimic's.
+//! `observation.gripper_qpos` (2), like robomimic's, and the nut's pose `observation.object`
+//! (position 3 + quaternion xyzw 4; robomimic's `object` key has these and their relative forms).
 //!
 //! Success (robosuite's `on_peg`): the nut's centre within 3 cm of the target peg in x and y, and
 //! lower than 5 cm above the table.
@@ -506,6 +507,10 @@ impl Env for SquareEnv {
                 ("observation.eef_pos".into(), p),
                 ("observation.eef_quat".into(), q),
                 ("observation.gripper_qpos".into(), g),
+                (
+                    crate::OBJECT_KEY.into(),
+                    crate::object_pose(self.nut(), self.data.xquat()[self.nut_body]),
+                ),
             ],
             images,
         })

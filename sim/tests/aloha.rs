@@ -17,6 +17,19 @@ fn scene_loads_and_renders_non_blank_images() {
     let obs = env.obs().unwrap();
     assert_eq!(obs.lowdim[0].0, "observation.state");
     assert_eq!(obs.lowdim[0].1.len(), 7);
+    // the cube's pose: still where it started, upright
+    assert_eq!(obs.lowdim[1].0, "observation.object");
+    let o = &obs.lowdim[1].1;
+    let cube = env.cube();
+    for i in 0..3 {
+        assert!((o[i] as f64 - cube[i]).abs() < 1e-5, "{o:?} vs {cube:?}");
+        assert!(
+            (o[i] as f64 - env.start[i]).abs() < 0.01,
+            "{o:?} vs {:?}",
+            env.start
+        );
+    }
+    assert!((o[6] - 1.0).abs() < 1e-3, "upright, xyzw: {o:?}");
     assert_eq!(obs.images.len(), 2);
     for (name, px) in &obs.images {
         common::assert_rendered(name, px, IMAGE);

@@ -38,12 +38,34 @@ fn scene_loads_and_renders_non_blank_images() {
         [
             ("observation.eef_pos", 3),
             ("observation.eef_quat", 4),
-            ("observation.gripper_qpos", 2)
+            ("observation.gripper_qpos", 2),
+            ("observation.object", 7)
         ]
     );
     let q = &obs.lowdim[1].1;
     let norm: f32 = q.iter().map(|v| v * v).sum();
     assert!((norm - 1.0).abs() < 1e-4, "unit quaternion: {q:?}");
+    // the object pose is the nut's: where it started (it has not been touched), unit quaternion
+    // whose yaw is the nut's
+    let o = &obs.lowdim[3].1;
+    let nut = env.nut();
+    for i in 0..3 {
+        assert!((o[i] as f64 - nut[i]).abs() < 1e-5, "{o:?} vs {nut:?}");
+        assert!(
+            (o[i] as f64 - env.start[i]).abs() < 0.01,
+            "{o:?} vs start {:?}",
+            env.start
+        );
+    }
+    let norm: f32 = o[3..].iter().map(|v| v * v).sum();
+    assert!((norm - 1.0).abs() < 1e-4, "unit quaternion: {o:?}");
+    let (x, y, z, w) = (o[3] as f64, o[4] as f64, o[5] as f64, o[6] as f64);
+    let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+    assert!(
+        (yaw - env.nut_yaw()).abs() < 1e-4,
+        "{yaw} vs {}",
+        env.nut_yaw()
+    );
     assert_eq!(obs.images.len(), 2);
     for (name, px) in &obs.images {
         common::assert_rendered(name, px, IMAGE);

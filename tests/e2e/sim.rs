@@ -57,7 +57,12 @@ fn collect_validate_and_evaluate_aloha_return() {
         .collect();
     assert_eq!(
         names,
-        ["observation.state", "observation.images.top", "action"]
+        [
+            "observation.state",
+            "observation.object",
+            "observation.images.top",
+            "action"
+        ]
     );
     // --only-success (a blind pre-pass finds failures first) into a second store.
     let kept = d.path().join("kept");
@@ -77,7 +82,7 @@ fn collect_validate_and_evaluate_aloha_return() {
     .ok();
     assert!(o.stderr.contains("failures dropped"), "{}", o.stderr);
     assert_eq!(
-        manifest(&kept)["features"][1]["name"],
+        manifest(&kept)["features"][2]["name"],
         "observation.images.right_wrist"
     );
     // An existing store is not replaced without --overwrite.
@@ -214,6 +219,7 @@ fn collect_validate_and_evaluate_square_long() {
         ("observation.eef_pos", serde_json::json!([3])),
         ("observation.eef_quat", serde_json::json!([4])),
         ("observation.gripper_qpos", serde_json::json!([2])),
+        ("observation.object", serde_json::json!([7])),
         (
             "observation.images.agentview",
             serde_json::json!([84, 84, 3]),

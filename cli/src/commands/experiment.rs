@@ -44,8 +44,11 @@ pub struct Args {
     #[arg(value_parser = ["square-long", "aloha-return"])]
     pub task: String,
     /// What the policies observe: lowdim (the identity cache of the robot's own state — no object
-    /// pose, so only history can tell the target) or image (stage-1 encoder + its cache).
-    #[arg(long, default_value = "lowdim", value_parser = ["lowdim", "image"])]
+    /// pose, so only history can tell the target), lowdim-object (the same plus the object's pose,
+    /// `observation.object`: the policy can see where the nut or cube is, as a camera would, but
+    /// not where it started once it has been carried — closed loop can then succeed), or image
+    /// (stage-1 encoder + its cache).
+    #[arg(long, default_value = "lowdim", value_parser = ["lowdim", "lowdim-object", "image"])]
     pub obs: String,
     /// Experiment directory (stores, runs, evaluations, results.{json,md,png}).
     #[arg(long)]
@@ -250,7 +253,18 @@ impl Args {
 
         // 2. the embeddings
         let lowdim = self.lowdim_keys();
-        let (key, test_key) = if self.obs == "lowdim" {
+        if self.obs == "lowdim-object" {
+            for st in [&store, &test_store] {
+                if Store::open(st)?.feature(ptpdata_sim::OBJECT_KEY).is_none() {
+                    bail!(
+                        "{}: no {} column (the object's pose; stores collected before it was recorded lack it); collect the task again, or use --obs lowdim",
+                        st.display(),
+                        ptpdata_sim::OBJECT_KEY
+                    );
+                }
+            }
+        }
+        let (key, test_key) = if self.obs != "image" {
             let enc = vec![
                 "cache".into(),
                 "--encoder".into(),
@@ -510,9 +524,9 @@ impl Args {
         }
     }
 
-    /// The robot's own state (no object pose).
+    /// The robot's own state, and with `--obs lowdim-object` the object's pose after it.
     fn lowdim_keys(&self) -> Vec<String> {
-        if self.task == "square-long" {
+        let mut keys: Vec<String> = if self.task == "square-long" {
             vec![
                 "observation.eef_pos".into(),
                 "observation.eef_quat".into(),
@@ -520,7 +534,11 @@ impl Args {
             ]
         } else {
             vec!["observation.state".into()]
+        };
+        if self.obs == "lowdim-object" {
+            keys.push(ptpdata_sim::OBJECT_KEY.into());
         }
+        keys
     }
 
     fn stride(&self, runner: &Runner) -> anyhow::Result<usize> {

@@ -442,10 +442,12 @@ pub fn image_model(
             .iter()
             .filter(|f| {
                 // robomimic's `obs.*`, LeRobot's and the collectors' `observation.*` (not the
-                // raw simulator `states`)
+                // raw simulator `states`, nor the collectors' object pose: robomimic's and
+                // Diffusion Policy's image configs observe the robot and the cameras only)
                 !f.is_image()
                     && f.kind == FeatureKind::State
                     && (f.name.starts_with("obs.") || f.name.starts_with("observation."))
+                    && f.name != ptpdata_sim::OBJECT_KEY
             })
             .map(|f| f.name.clone())
             .collect()
