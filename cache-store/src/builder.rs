@@ -332,6 +332,9 @@ pub fn build(
     let report = build_here(store, encoder, opts, progress)?;
     if store.is_remote() && matches!(report.outcome, BuildOutcome::Built | BuildOutcome::Hit) {
         crate::remote::publish(store, &report.dir, &report.key)?;
+        if opts.shard.is_some() {
+            crate::remote::remove_shared(store, &report.key);
+        }
     }
     Ok(report)
 }
@@ -635,6 +638,20 @@ fn build_staged(
     let forward_seconds = encode_groups(
         store, encoder, plan, pool, &todo, staging, dim, d, opts, total, progress,
     )?;
+
+    // 4b. The shards of a remote store's build may run on machines that share no disk: their
+    // staged row groups meet on the server.
+    if opts.shard.is_some() && store.is_remote() {
+        let rels = |gs: &[RowGroup]| -> Vec<(String, String)> {
+            gs.iter()
+                .map(|g| {
+                    let h = staged_hash_path(Path::new(""), g);
+                    (g.shard_path(), h.to_string_lossy().replace('\\', "/"))
+                })
+                .collect()
+        };
+        crate::remote::share_staged(store, &key, staging, &rels(mine), &rels(&groups))?;
+    }
 
     // 5. finalise. A shard lets go of its shared lock and finalises only if every row group is
     // staged (then it waits for the other shards' locks: the last of them is finishing); two

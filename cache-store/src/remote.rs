@@ -10,6 +10,14 @@
 //! content, so both built the same thing). Entries are immutable, so the mirror never goes
 //! stale: opening a remote store's caches downloads the entries the mirror lacks (files first,
 //! then the manifest, into a hidden folder renamed into place) and reuses the rest.
+//!
+//! A *sharded* build of a remote store may run on machines that share no disk (Ray tasks on
+//! several nodes, a Slurm array): each shard encodes into its own mirror's staging as beside a
+//! local store, then shares its row groups through the server
+//! (`_ptpdata/cache-shards/KEY/`, each file before its staged hash) and takes the others' that
+//! its staging lacks (checked against their hash), so the shard that completes the set finalises
+//! and publishes the entry wherever it runs. The shared row groups are removed once the entry is
+//! published.
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -134,4 +142,68 @@ fn walk(base: &Path, dir: &Path, out: &mut Vec<String>) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Where the sharded builds of entry `key` share their staged row groups, relative to the store
+/// prefix (outside `cache/`, which holds only published entries).
+fn shared_prefix(key: &str) -> String {
+    format!("_ptpdata/cache-shards/{key}")
+}
+
+/// Shares a sharded build's staged row groups through the server (see the module docs): uploads
+/// this shard's (`mine`), then downloads those of `all` that `staging` lacks and the server has.
+/// Each item is (row-group file, its staged-hash file), relative to `staging`.
+pub(crate) fn share_staged(
+    store: &Store,
+    key: &str,
+    staging: &Path,
+    mine: &[(String, String)],
+    all: &[(String, String)],
+) -> Result<()> {
+    let d = store
+        .remote()
+        .expect("share_staged is only called for remote stores");
+    let r = &d.remote;
+    let prefix = shared_prefix(key);
+    for (f, h) in mine {
+        r.upload_file(&staging.join(f), &format!("{prefix}/{f}"), &|_| {})?;
+        let p = staging.join(h);
+        let b = fs::read(&p).map_err(|e| Error::io(&p, e))?;
+        r.put(&format!("{prefix}/{h}"), b.into(), false)?;
+    }
+    let shared: std::collections::HashSet<String> =
+        r.list(&prefix)?.into_iter().map(|(rel, _)| rel).collect();
+    for (f, h) in all {
+        let (fp, hp) = (staging.join(f), staging.join(h));
+        let (fr, hr) = (format!("{prefix}/{f}"), format!("{prefix}/{h}"));
+        if (fp.is_file() && hp.is_file()) || !shared.contains(&hr) {
+            continue;
+        }
+        let want = String::from_utf8_lossy(&r.get(&hr)?).trim().to_string();
+        let b = r.get(&fr)?;
+        if blake3::hash(&b).to_hex().as_str() != want {
+            return Err(Error::Corrupt {
+                file: PathBuf::from(format!("{}/{fr}", r.url())),
+                what: format!("does not hash to its staged blake3 {want}"),
+            });
+        }
+        // the row group, then its hash, as a shard writes them locally
+        let tmp = fp.with_extension("parquet.download");
+        ptpdata_schemas::fsutil::write_synced(&tmp, &b).map_err(|e| Error::io(&tmp, e))?;
+        fs::rename(&tmp, &fp).map_err(|e| Error::io(&fp, e))?;
+        if let Some(parent) = hp.parent() {
+            fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        }
+        ptpdata_schemas::fsutil::write_synced(&hp, want.as_bytes())
+            .map_err(|e| Error::io(&hp, e))?;
+    }
+    Ok(())
+}
+
+/// Removes what the sharded builds of `key` shared, once the entry is published (best effort:
+/// an entry is complete without it).
+pub(crate) fn remove_shared(store: &Store, key: &str) {
+    if let Some(d) = store.remote() {
+        let _ = d.remote.remove_dir(&shared_prefix(key));
+    }
 }

@@ -479,9 +479,7 @@ fn ingest_remote(
     opts: &IngestOptions,
     progress: &dyn Progress,
 ) -> Result<IngestReport> {
-    let staging = std::env::var_os("PTPDATA_STAGING")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(std::env::temp_dir);
+    let staging = ptpdata_schemas::remote::staging_root();
     let url = out.to_str().unwrap_or_default();
     let w = ptpdata_schemas::remote::write_via_local(
         url,
@@ -594,15 +592,6 @@ pub fn ingest_shard(
     opts: &IngestOptions,
     progress: &dyn Progress,
 ) -> Result<ShardReport> {
-    if ptpdata_schemas::is_remote(out) {
-        return Err(Error::Store(ptpdata_schemas::Error::Remote {
-            url: out.display().to_string(),
-            what: "sharded ingest straight to object storage is not supported yet: ingest the \
-                   shards into a local store on a file system they share, then upload it with \
-                   one `ptpdata ingest` of that store's source to s3://"
-                .into(),
-        }));
-    }
     if opts.mode != WriteMode::CreateNew {
         return Err(Error::Store(ptpdata_schemas::Error::Schema(
             "a sharded ingest writes a new store: --append and --overwrite cannot be combined \

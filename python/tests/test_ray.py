@@ -80,10 +80,14 @@ def test_read_windows_is_the_windows_and_splits_by_episode(cluster, store_path):
     assert seen[0] | seen[1] == set(want["episode_index"].tolist())
 
 
-def test_a_two_worker_torch_trainer_trains_on_windows_from_s3(cluster, tmp_path):
-    """Ray Train's TorchTrainer, 2 CPU workers on gloo, a few DDP steps on windows that
-    read_windows streams from a store on the loopback S3 server; every worker sees whole episodes
-    and no episode reaches both."""
+def test_an_s3_store_from_two_shards_embedded_by_ray_trains_with_ptpdata_and_ray_train(
+    cluster, tmp_path
+):
+    """The scale-out path end to end on the loopback S3 server: a store ingested by two shards
+    (staged on the server, the second commits), embedded by a 2-worker Ray build (equal to one
+    process's cache over the local store), trained from by `ptpdata train decoder`, and by Ray
+    Train's TorchTrainer — 2 CPU workers on gloo, a few DDP steps on windows that read_windows
+    streams from the store; every worker sees whole episodes and no episode reaches both."""
     import numpy as np
     from ray.train import RunConfig, ScalingConfig
     from ray.train.torch import TorchConfig, TorchTrainer
@@ -91,8 +95,25 @@ def test_a_two_worker_torch_trainer_trains_on_windows_from_s3(cluster, tmp_path)
     from conftest import BUCKET
 
     cli("demo", "--out", tmp_path / "demo", "--episodes", "12", "--no-train", "--json")
+    h5 = tmp_path / "demo" / "demo.hdf5"
     url = f"s3://{BUCKET}/ray/demo"
-    cli("ingest", tmp_path / "demo" / "demo.hdf5", "--out", url, "-q")
+    shards = [cli("ingest", h5, "--out", url, "-q", "--part-mib", "1", "--shard", f"{i}/2",
+                  "--json", json_out=True) for i in (0, 1)]
+    assert [s["committed"] for s in shards] == [False, True], shards
+    local = tmp_path / "local"
+    cli("ingest", h5, "--out", local, "-q", "--part-mib", "1")
+    assert shards[1]["content_hash"] == json.loads((local / "manifest.json").read_text())["content_hash"]
+
+    img = "obs.agentview_image"
+    one = pt.build_cache(local, TinyNet(), images=[img], batch_size=5, threads=1, progress=False)
+    r = pr.build_cache(url, TinyNet(), images=[img], num_workers=2, batch_size=5, threads=1)
+    assert r["key"] == one["key"] and r["outcome"] in ("built", "hit"), r
+    assert sum(s["encoded_frames"] for s in r["shards"]) == one["frames"]
+    run = tmp_path / "run"
+    tr = cli("train", "decoder", url, "--cache", r["key"], "--out", run, "--n-obs", "2",
+             "--horizon", "4", "--steps", "5", "--batch", "8", "--layers", "1", "--width", "32",
+             "--threads", "1", "--json", "--quiet", json_out=True)
+    assert tr["step"] == 5 and np.isfinite(tr["last_loss"]), tr
     spec = dict(n_obs=2, horizon=4, obs=["obs.robot0_eef_pos"])
     ds = pr.read_windows(url, windows_per_block=10, **spec)
     out = tmp_path / "seen"

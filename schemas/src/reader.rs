@@ -708,6 +708,56 @@ pub(crate) fn part_column_values(
     Ok(())
 }
 
+/// [`part_column_values`] of a remote part (`rel`: the object relative to the store prefix, of
+/// `size` bytes): parquet's async reader on ranged GETs, so only the footer and the selected
+/// columns' chunks are fetched.
+#[cfg(feature = "object-store")]
+pub(crate) fn part_column_values_remote(
+    remote: &crate::remote::Remote,
+    rel: &str,
+    size: u64,
+    all: &[Feature],
+    features: &[usize],
+    f: &mut impl FnMut(usize, &Values),
+) -> Result<()> {
+    use futures::TryStreamExt;
+    use parquet::arrow::async_reader::ParquetRecordBatchStreamBuilder;
+    let file = format!("{}/{rel}", remote.url());
+    let corrupt = |what: String| Error::Corrupt {
+        file: file.clone(),
+        what,
+    };
+    let reader = crate::remote::RangeReader::new(
+        remote.object_store(),
+        remote.key(rel),
+        size,
+        remote.fetched.clone(),
+    );
+    let batches: Vec<RecordBatch> = remote.block_on(async {
+        let b = ParquetRecordBatchStreamBuilder::new(reader)
+            .await
+            .map_err(|e| corrupt(e.to_string()))?;
+        crate::pq::check_metadata(b.metadata(), size).map_err(&corrupt)?;
+        let mask = ProjectionMask::roots(b.parquet_schema(), features.iter().map(|&i| 3 + i));
+        b.with_projection(mask)
+            .build()
+            .map_err(|e| corrupt(e.to_string()))?
+            .try_collect::<Vec<_>>()
+            .await
+            .map_err(|e| corrupt(e.to_string()))
+    })?;
+    for batch in batches {
+        for &i in features {
+            let feat = &all[i];
+            let col = batch
+                .column_by_name(&feat.name)
+                .ok_or_else(|| corrupt(format!("no column {:?}", feat.name)))?;
+            f(i, &values_from_arrow(feat, col)?);
+        }
+    }
+    Ok(())
+}
+
 /// The manifest's entry for `rel`, or [`Error::Corrupt`].
 fn listed<'a>(manifest: &'a Manifest, rel: &str) -> Result<&'a FileEntry> {
     manifest

@@ -213,6 +213,18 @@ impl Remote {
         })
     }
 
+    /// The whole object `rel`, or `None` if there is none.
+    pub fn get_opt(&self, rel: &str) -> Result<Option<Bytes>> {
+        let key = self.key(rel);
+        self.block_on(async {
+            match self.store.get(&key).await {
+                Ok(r) => r.bytes().await.map(Some).map_err(|e| self.err(rel, e)),
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
+                Err(e) => Err(self.err(rel, e)),
+            }
+        })
+    }
+
     /// blake3 (hex) and size of object `rel`, streamed.
     pub fn hash(&self, rel: &str) -> Result<(String, u64)> {
         let key = self.key(rel);
@@ -310,6 +322,20 @@ impl Remote {
         version: u64,
         progress: &(dyn Fn(u64) + Sync),
     ) -> Result<VersionRecord> {
+        self.publish_with(local, version, &[], progress)
+    }
+
+    /// [`Remote::publish`], where the files named in `copies` (`(path in the version, object
+    /// relative to the prefix)`) are not local but copied on the server from objects already
+    /// uploaded (a sharded commit's staged parts), so their bytes never pass through this
+    /// machine.
+    pub fn publish_with(
+        &self,
+        local: &Path,
+        version: u64,
+        copies: &[(String, String)],
+        progress: &(dyn Fn(u64) + Sync),
+    ) -> Result<VersionRecord> {
         let mbytes = std::fs::read(local.join(MANIFEST_FILE))
             .map_err(|e| Error::io(&local.join(MANIFEST_FILE), e))?;
         let mut manifest: Manifest =
@@ -325,6 +351,10 @@ impl Remote {
         files.dedup();
         let upload = || -> Result<()> {
             for rel in &files {
+                if let Some((_, from)) = copies.iter().find(|(r, _)| r == rel) {
+                    self.copy(from, &format!("{dir}/{rel}"))?;
+                    continue;
+                }
                 let src = local.join(rel);
                 if !src.exists() {
                     continue;
@@ -382,8 +412,20 @@ impl Remote {
         })
     }
 
+    /// Copies object `from` to `to` on the server (both relative to the prefix).
+    pub fn copy(&self, from: &str, to: &str) -> Result<()> {
+        let (a, b) = (self.key(from), self.key(to));
+        self.block_on(async { self.store.copy(&a, &b).await })
+            .map_err(|e| self.err(from, e))
+    }
+
     /// Uploads a local file to `rel` (multipart in 16 MiB pieces when larger).
-    fn upload_file(&self, src: &Path, rel: &str, progress: &(dyn Fn(u64) + Sync)) -> Result<()> {
+    pub fn upload_file(
+        &self,
+        src: &Path,
+        rel: &str,
+        progress: &(dyn Fn(u64) + Sync),
+    ) -> Result<()> {
         use std::io::Read;
         const PIECE: usize = 16 << 20;
         let mut f = std::fs::File::open(src).map_err(|e| Error::io(src, e))?;
@@ -419,7 +461,7 @@ impl Remote {
     }
 
     /// Removes every object under `rel`; returns (objects, bytes).
-    fn remove_dir(&self, rel: &str) -> Result<(usize, u64)> {
+    pub fn remove_dir(&self, rel: &str) -> Result<(usize, u64)> {
         let objs = self.list(rel)?;
         let (n, bytes) = (objs.len(), objs.iter().map(|(_, m)| m.size).sum());
         self.block_on(async {
@@ -747,14 +789,8 @@ pub fn write_via_local<T, E: From<Error>>(
             );
         }
     }
-    remove_dead_staging(staging);
-    let tmp = Staging(staging.join(format!(
-        ".ptpdata-s3-{}-{}",
-        std::process::id(),
-        writer_id()
-    )));
+    let tmp = Staging::new(staging)?;
     let local = tmp.0.join("store");
-    std::fs::create_dir_all(&tmp.0).map_err(|e| Error::io(&tmp.0, e))?;
     let local_mode = match (&latest, mode) {
         (Some(r), WriteMode::Append) => {
             remote.download(r, &local)?;
@@ -787,8 +823,36 @@ fn remove_dead_staging(staging: &Path) {
     }
 }
 
+/// Where writes to object storage stage their local files: `$PTPDATA_STAGING`, else the
+/// system's temporary directory.
+pub fn staging_root() -> std::path::PathBuf {
+    std::env::var_os("PTPDATA_STAGING")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(std::env::temp_dir)
+}
+
 /// A local staging directory, removed on drop.
-struct Staging(std::path::PathBuf);
+pub(crate) struct Staging(std::path::PathBuf);
+
+impl Staging {
+    /// A fresh `.ptpdata-s3-PID-ID` directory in `staging`, after removing those of dead
+    /// writers.
+    pub(crate) fn new(staging: &Path) -> Result<Staging> {
+        remove_dead_staging(staging);
+        let tmp = Staging(staging.join(format!(
+            ".ptpdata-s3-{}-{}",
+            std::process::id(),
+            writer_id()
+        )));
+        std::fs::create_dir_all(&tmp.0).map_err(|e| Error::io(&tmp.0, e))?;
+        Ok(tmp)
+    }
+
+    /// The directory.
+    pub(crate) fn path(&self) -> &Path {
+        &self.0
+    }
+}
 
 impl Drop for Staging {
     fn drop(&mut self) {

@@ -38,6 +38,11 @@ use crate::stats::{StatsBuilder, StoreStats};
 use crate::writer::{DatasetMeta, PartOutput, StoreWriter, WriteMode, WriterOptions};
 use crate::{Error, Result, Store};
 
+#[cfg(feature = "object-store")]
+mod remote;
+#[cfg(feature = "object-store")]
+pub use remote::REMOTE_STAGING;
+
 /// Format name of `shard.json`.
 pub const SHARD_FORMAT: &str = "ptpdata.store-shard";
 /// The record a finished shard leaves, written last.
@@ -150,6 +155,8 @@ pub struct ShardRecord {
 }
 
 /// What [`ShardWriter::start`] found.
+// One per shard run, never in a collection: the writer's size does not matter.
+#[allow(clippy::large_enum_variant)]
 pub enum ShardStart {
     /// Write the shard.
     Write(ShardWriter),
@@ -168,6 +175,9 @@ pub struct ShardWriter {
     shard: ShardSpec,
     features: Vec<Feature>,
     options: WriterOptions,
+    /// For a store on object storage: where the finished shard is uploaded.
+    #[cfg(feature = "object-store")]
+    upload: Option<remote::Upload>,
 }
 
 fn shard_err(staging: &Path, why: impl Into<String>) -> Error {
@@ -187,6 +197,27 @@ impl ShardWriter {
         options: WriterOptions,
     ) -> Result<ShardStart> {
         crate::writer::check_features(&features)?;
+        if crate::is_remote(store) {
+            #[cfg(feature = "object-store")]
+            return remote::start(store, plan, shard, features, options);
+            #[cfg(not(feature = "object-store"))]
+            return Err(Error::Remote {
+                url: store.display().to_string(),
+                what: "this build of ptpdata has no object-store support (feature `object-store`)"
+                    .into(),
+            });
+        }
+        Self::start_local(store, plan, shard, features, options)
+    }
+
+    /// [`ShardWriter::start`] for a store on a file system.
+    fn start_local(
+        store: &Path,
+        plan: &str,
+        shard: ShardSpec,
+        features: Vec<Feature>,
+        options: WriterOptions,
+    ) -> Result<ShardStart> {
         let plan_dir = staging_dir(store).join(plan);
         if committed(store, &plan_dir)? {
             return Ok(ShardStart::Committed);
@@ -206,6 +237,8 @@ impl ShardWriter {
             shard,
             features,
             options,
+            #[cfg(feature = "object-store")]
+            upload: None,
         }))
     }
 
@@ -216,7 +249,22 @@ impl ShardWriter {
 
     /// Records the shard (parts synced, `shard.json` last) and moves it into place. A second
     /// writer of the same shard that finished first wins; this one's copy is dropped.
-    pub fn finish(self, mut parts: Vec<PartOutput>, meta: DatasetMeta) -> Result<ShardRecord> {
+    pub fn finish(
+        #[allow(unused_mut)] mut self,
+        parts: Vec<PartOutput>,
+        meta: DatasetMeta,
+    ) -> Result<ShardRecord> {
+        #[cfg(feature = "object-store")]
+        if let Some(up) = self.upload.take() {
+            let dir = self.final_dir.clone();
+            let rec = self.finish_local(parts, meta)?;
+            up.upload(&dir, &rec)?;
+            return Ok(rec);
+        }
+        self.finish_local(parts, meta)
+    }
+
+    fn finish_local(self, mut parts: Vec<PartOutput>, meta: DatasetMeta) -> Result<ShardRecord> {
         parts.sort_by_key(|p| p.index);
         let mut stats = StatsBuilder::new(&self.features);
         let mut out = Vec::new();
@@ -354,16 +402,28 @@ fn staged(plan_dir: PathBuf) -> Result<(PathBuf, Vec<ShardRecord>, ShardStatus)>
     for d in dirs {
         recs.push(read_record(&d)?);
     }
-    let count = recs.first().map_or(0, |r| r.shard.count);
     let plan = plan_dir
         .file_name()
         .unwrap_or_default()
         .to_string_lossy()
         .into_owned();
+    let (recs, status) = set_status(&plan_dir, &plan, recs)?;
+    Ok((plan_dir, recs, status))
+}
+
+/// Checks that the finished shards `recs` of plan `plan` (staged at `staging`) belong to it and
+/// to one shard count; sorts them and says which are missing.
+fn set_status(
+    staging: &Path,
+    plan: &str,
+    mut recs: Vec<ShardRecord>,
+) -> Result<(Vec<ShardRecord>, ShardStatus)> {
+    let plan_dir = staging;
+    let count = recs.first().map_or(0, |r| r.shard.count);
     for r in &recs {
         if r.plan != plan || r.shard.count != count {
             return Err(shard_err(
-                &plan_dir,
+                plan_dir,
                 format!(
                     "shard {} belongs to plan {} of {} shards, not {plan} of {count}",
                     r.shard, r.plan, r.shard.count
@@ -375,21 +435,29 @@ fn staged(plan_dir: PathBuf) -> Result<(PathBuf, Vec<ShardRecord>, ShardStatus)>
     let done: Vec<usize> = recs.iter().map(|r| r.shard.index).collect();
     let missing = (0..count).filter(|i| !done.contains(i)).collect();
     let status = ShardStatus {
-        staging: plan_dir.clone(),
+        staging: plan_dir.to_path_buf(),
         count,
         done,
         missing,
     };
-    Ok((plan_dir, recs, status))
+    Ok((recs, status))
 }
 
 /// The staged shards of `store`'s single plan (`ptpdata commit --status`).
 pub fn shard_status(store: &Path) -> Result<ShardStatus> {
+    #[cfg(feature = "object-store")]
+    if crate::is_remote(store) {
+        return remote::status(store, None);
+    }
     staged(only_plan(store)?).map(|(_, _, s)| s)
 }
 
 /// The staged shards of plan `plan` of `store` (a shard's own set, whatever else is staged).
 pub fn plan_status(store: &Path, plan: &str) -> Result<ShardStatus> {
+    #[cfg(feature = "object-store")]
+    if crate::is_remote(store) {
+        return remote::status(store, Some(plan));
+    }
     staged(staging_dir(store).join(plan)).map(|(_, _, s)| s)
 }
 
@@ -407,36 +475,30 @@ pub struct CommitReport {
 /// Merges the staged shards of `store` into one new store version (a new store: sharded
 /// appends are not supported), in episode order; refuses a partial set, naming what is missing.
 pub fn commit_shards(store: &Path, options: WriterOptions) -> Result<CommitReport> {
+    #[cfg(feature = "object-store")]
     if crate::is_remote(store) {
-        return Err(Error::Remote {
-            url: store.display().to_string(),
-            what: "sharded writes to object storage are not supported yet (their staging is local)"
-                .into(),
-        });
+        return remote::commit(store, None, options);
     }
     commit_staged(store, only_plan(store)?, options)
 }
 
 /// [`commit_shards`] of plan `plan` (the shard that completes its set commits it).
 pub fn commit_plan(store: &Path, plan: &str, options: WriterOptions) -> Result<CommitReport> {
+    #[cfg(feature = "object-store")]
+    if crate::is_remote(store) {
+        return remote::commit(store, Some(plan), options);
+    }
     commit_staged(store, staging_dir(store).join(plan), options)
 }
 
-fn commit_staged(store: &Path, plan_dir: PathBuf, options: WriterOptions) -> Result<CommitReport> {
-    let (plan_dir, recs, status) = staged(plan_dir)?;
-    if committed(store, &plan_dir)? {
-        return Ok(CommitReport {
-            manifest: Store::open(store)?.manifest().clone(),
-            shards: 0,
-            committed_now: false,
-        });
-    }
+/// Refuses a partial or inconsistent set of shards, naming what is missing or differs.
+fn check_complete(plan_dir: &Path, recs: &[ShardRecord], status: &ShardStatus) -> Result<()> {
     if recs.is_empty() {
-        return Err(shard_err(&plan_dir, "no shard has finished yet"));
+        return Err(shard_err(plan_dir, "no shard has finished yet"));
     }
     if !status.missing.is_empty() {
         return Err(shard_err(
-            &plan_dir,
+            plan_dir,
             format!(
                 "{} of {} shards are staged; missing shard(s) {} — run them (`--shard I/{}`), \
                  then commit again",
@@ -451,13 +513,13 @@ fn commit_staged(store: &Path, plan_dir: PathBuf, options: WriterOptions) -> Res
     for r in &recs[1..] {
         if r.features != first.features {
             return Err(shard_err(
-                &plan_dir,
+                plan_dir,
                 format!("shard {} has other features than shard 0", r.shard),
             ));
         }
         if r.meta.sources != first.meta.sources {
             return Err(shard_err(
-                &plan_dir,
+                plan_dir,
                 format!(
                     "shard {} read other source files (or the same files with other contents) \
                      than shard 0: the source changed while the shards ran; remove {} and run \
@@ -468,22 +530,41 @@ fn commit_staged(store: &Path, plan_dir: PathBuf, options: WriterOptions) -> Res
             ));
         }
     }
+    Ok(())
+}
+
+/// Whether the store `manifest` holds exactly the frame parts `files` (an earlier commit of
+/// these shards).
+fn same_frames(manifest: &Manifest, files: &[FileEntry]) -> bool {
+    let mut have: Vec<&FileEntry> = manifest
+        .files
+        .iter()
+        .filter(|f| f.path.starts_with(FRAMES_DIR))
+        .collect();
+    have.sort_by(|a, b| a.path.cmp(&b.path));
+    let mut want: Vec<&FileEntry> = files.iter().collect();
+    want.sort_by(|a, b| a.path.cmp(&b.path));
+    have == want
+}
+
+fn commit_staged(store: &Path, plan_dir: PathBuf, options: WriterOptions) -> Result<CommitReport> {
+    let (plan_dir, recs, status) = staged(plan_dir)?;
+    if committed(store, &plan_dir)? {
+        return Ok(CommitReport {
+            manifest: Store::open(store)?.manifest().clone(),
+            shards: 0,
+            committed_now: false,
+        });
+    }
+    check_complete(&plan_dir, &recs, &status)?;
+    let first = &recs[0];
     let files: Vec<FileEntry> = recs
         .iter()
         .flat_map(|r| r.parts.iter().map(|p| p.file.clone()))
         .collect();
     // An earlier commit of these shards that was killed before it cleaned up.
     if let Ok(s) = Store::open(store) {
-        let mut have: Vec<&FileEntry> = s
-            .manifest()
-            .files
-            .iter()
-            .filter(|f| f.path.starts_with(FRAMES_DIR))
-            .collect();
-        have.sort_by(|a, b| a.path.cmp(&b.path));
-        let mut want: Vec<&FileEntry> = files.iter().collect();
-        want.sort_by(|a, b| a.path.cmp(&b.path));
-        if have == want {
+        if same_frames(s.manifest(), &files) {
             let manifest = s.manifest().clone();
             finish_commit(&plan_dir, &manifest)?;
             return Ok(CommitReport {

@@ -3,7 +3,8 @@
 //! ingest to `s3://` reads back as the local store does (info, stats, validate, windows, through
 //! ranged reads); version records are created with put-if-absent, so of two writers of one
 //! version exactly one commits; a writer killed at any point leaves nothing visible, and `gc`
-//! removes what it left once the grace period has passed.
+//! removes what it left once the grace period has passed; a store ingested by shards that share
+//! no disk (staging on the server) is the store one process writes.
 
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
@@ -224,17 +225,6 @@ fn an_s3_store_reads_back_as_the_local_one() {
         assert!(keys.iter().any(|k| k.ends_with(f)), "{f} in {keys:?}");
     }
 
-    // sharded ingest straight to object storage is refused by name, nothing written
-    let sh = ingest_s3(
-        &m,
-        &staging,
-        &src,
-        &url.replace("demo", "sharded"),
-        &["--shard", "0/2"],
-    );
-    assert_ne!(sh.code, 0);
-    assert!(sh.stderr.contains("not supported yet"), "{}", sh.stderr);
-    assert!(m.keys("stores/sharded").is_empty());
     assert!(!Path::new("s3:").exists());
 
     // a second create is refused by name; --append makes version 2 with both sets
@@ -532,4 +522,180 @@ fn a_killed_writer_leaves_nothing_visible_and_gc_removes_it_after_the_grace_peri
         .map(|e| e.path())
         .collect();
     assert!(left.is_empty(), "{left:?}");
+}
+
+#[test]
+fn a_store_ingested_to_s3_by_two_shards_is_the_one_process_store() {
+    let m = Moto::start();
+    let t = tmp();
+    let staging = t.path().join("staging");
+    let src = demo_hdf5(t.path(), 24);
+    let local = t.path().join("local");
+    ingest(&src, &local, &["--part-mib", "1"]).ok();
+    let want = manifest(&local);
+    let url = format!("s3://{BUCKET}/sharded");
+    let shard = |spec: &str, extra: &[&str]| {
+        let mut a = vec!["--part-mib", "1", "--shard", spec];
+        a.extend_from_slice(extra);
+        ingest_s3(&m, &staging, &src, &url, &a)
+    };
+
+    // the second half first: staged on the server, nothing visible, the set refused as partial
+    let s1 = json(&shard("1/2", &[]).ok());
+    assert_eq!(s1["outcome"], "written", "{s1}");
+    assert_eq!(s1["missing_shards"], serde_json::json!([0]), "{s1}");
+    assert_eq!(s1["committed"], false);
+    let keys = m.keys("sharded/_ptpdata/shards/");
+    assert!(
+        keys.iter()
+            .any(|k| k.ends_with("shard-00001-of-00002/shard.json")),
+        "{keys:?}"
+    );
+    assert!(m.keys("sharded/_ptpdata/versions/").is_empty());
+    let st = m.run(&staging, &["commit", &url, "--status"]);
+    assert_eq!(st.code, 1, "{}", st.stderr);
+    assert!(st.stderr.contains("missing 0"), "{}", st.stderr);
+    let c = m.run(&staging, &["commit", &url]);
+    assert_ne!(c.code, 0);
+    assert!(c.stderr.contains("missing shard(s) 0"), "{}", c.stderr);
+    assert_ne!(m.run(&staging, &["info", &url]).code, 0);
+    // re-running a finished shard is a no-op
+    assert_eq!(json(&shard("1/2", &[]).ok())["outcome"], "already staged");
+
+    // shard 0 killed at points through its run leaves no version; run whole, it completes the
+    // set and commits: the store one process writes, file for file
+    let full = {
+        let other = format!("s3://{BUCKET}/timing");
+        let t0 = Instant::now();
+        ingest_s3(
+            &m,
+            &staging,
+            &src,
+            &other,
+            &["--part-mib", "1", "--shard", "0/2"],
+        )
+        .ok();
+        t0.elapsed()
+    };
+    for frac in [0.3, 0.6, 0.9] {
+        let mut c = m.cmd(&staging);
+        let mut child = c
+            .args(["ingest".as_ref(), src.as_os_str(), "--out".as_ref()])
+            .arg(&url)
+            .args(["-q", "--part-mib", "1", "--shard", "0/2", "--no-commit"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(full.mul_f64(frac));
+        let _ = child.kill();
+        child.wait().unwrap();
+        assert!(m.keys("sharded/_ptpdata/versions/").is_empty(), "{frac}");
+    }
+    let s0 = json(&shard("0/2", &[]).ok());
+    assert!(
+        ["written", "already staged"].contains(&s0["outcome"].as_str().unwrap()),
+        "{s0}"
+    );
+    assert_eq!(s0["committed"], true, "{s0}");
+    assert_eq!(s0["content_hash"], want["content_hash"], "{s0}");
+    let info = |s: &str| {
+        let mut v = json(&m.run(&staging, &["info", s, "--json"]).ok());
+        for k in ["store", "size_on_disk", "created_at"] {
+            v.as_object_mut().unwrap().remove(k);
+        }
+        v
+    };
+    assert_eq!(info(&url), info(local.to_str().unwrap()));
+    // statistics equal to rounding (the commit merges per-episode moments in another order)
+    let stats = |s: &str| json(&m.run(&staging, &["stats", s, "--json"]).ok());
+    crate::shard::close(&stats(&url), &stats(local.to_str().unwrap()), "stats");
+    // every object of the version hashes to the manifest (the parts were copied on the server)
+    let v = m.run(&staging, &["validate", &url, "--json"]);
+    assert_eq!(v.code, 0, "{}\n{}", v.stdout, v.stderr);
+    // the staging is cleaned up: only the plan's COMMITTED remains; one version directory
+    let left = m.keys("sharded/_ptpdata/shards/");
+    assert!(
+        left.len() == 1 && left[0].ends_with("/COMMITTED"),
+        "{left:?}"
+    );
+    assert_eq!(version_dirs(&m, "sharded").len(), 1);
+    // any shard re-run after the commit is a no-op; the local staging is gone
+    assert_eq!(
+        json(&shard("1/2", &[]).ok())["outcome"],
+        "already committed"
+    );
+    assert_eq!(std::fs::read_dir(&staging).unwrap().count(), 0);
+
+    // embedded by two cache shards on two "machines" (cache homes of their own, no shared
+    // disk): the second takes the first's row groups from the server, finalises and publishes
+    // the entry one process builds over the local store; a third machine finds it
+    let cache = |home: &str, extra: &[&str], store: &str| {
+        let mut a = vec![
+            "cache",
+            "--encoder",
+            "identity",
+            "--lowdim-keys",
+            "obs.robot0_eef_pos,obs.robot0_gripper_qpos",
+            "--json",
+        ];
+        a.extend_from_slice(extra);
+        a.push(store);
+        let mut c = m.cmd(&staging);
+        c.env("PTPDATA_CACHE_HOME", t.path().join(home)).args(&a);
+        json(&run(&mut c).ok())
+    };
+    let one = cache("home-local", &[], local.to_str().unwrap());
+    let a = cache("home-a", &["--shard", "0/2"], &url);
+    assert_eq!(a["outcome"], "staged", "{a}");
+    let b = cache("home-b", &["--shard", "1/2"], &url);
+    assert_eq!(b["outcome"], "built", "{b}");
+    assert_eq!(b["key"], one["key"]);
+    let entry_shards = |r: &Value| {
+        let p = Path::new(r["dir"].as_str().unwrap()).join("manifest.json");
+        let v: Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+        v["shards"].clone()
+    };
+    assert_eq!(entry_shards(&b), entry_shards(&one));
+    assert!(m.keys("sharded/_ptpdata/cache-shards/").is_empty());
+    let key = one["key"].as_str().unwrap();
+    assert!(m
+        .keys(&format!("sharded/cache/{key}/"))
+        .iter()
+        .any(|k| k.ends_with("/manifest.json")));
+    assert_eq!(cache("home-c", &["--shard", "0/2"], &url)["outcome"], "hit");
+
+    // two commits of one staged set at once (both shards --no-commit): one version, both
+    // succeed, one of them finding the other's
+    let url2 = format!("s3://{BUCKET}/sharded2");
+    for spec in ["0/2", "1/2"] {
+        ingest_s3(
+            &m,
+            &staging,
+            &src,
+            &url2,
+            &["--part-mib", "1", "--shard", spec, "--no-commit"],
+        )
+        .ok();
+    }
+    let spawn = || {
+        m.cmd(&staging)
+            .args(["commit", &url2, "--json"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (a, b) = (spawn(), spawn());
+    let outs: Vec<_> = [a, b]
+        .into_iter()
+        .map(|c| c.wait_with_output().unwrap())
+        .collect();
+    for o in &outs {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let j: Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(j["content_hash"], want["content_hash"], "{j}");
+    }
+    assert_eq!(version_dirs(&m, "sharded2").len(), 1);
+    assert_eq!(info(&url2), info(local.to_str().unwrap()));
 }

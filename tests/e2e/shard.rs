@@ -39,7 +39,7 @@ fn stats(store: &Path) -> Value {
 
 /// Every number of `a` within 1e-9 (relative) of `b`'s: the commit merges per-episode moments
 /// in another order than a single process does.
-fn close(a: &Value, b: &Value, at: &str) {
+pub(crate) fn close(a: &Value, b: &Value, at: &str) {
     match (a, b) {
         (Value::Number(x), Value::Number(y)) => {
             let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());

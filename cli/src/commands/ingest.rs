@@ -89,7 +89,9 @@ pub struct Args {
     #[arg(long)]
     pub json: bool,
     /// Ingest only shard I of N (from 0): a deterministic, episode-aligned 1/N of the store's
-    /// frame parts, staged in OUT.shards/; the shard that completes the set commits the store
+    /// frame parts, staged in OUT.shards/ (for an s3:// store beside its versions, in
+    /// OUT/_ptpdata/shards/, so shards on machines that share no disk can stage and commit
+    /// together); the shard that completes the set commits the store
     /// (or run `ptpdata commit OUT`). Re-running a finished shard does nothing; a failed one can
     /// be re-run alone. For a Slurm array: `--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT`.
     #[arg(long, value_name = "I/N", conflicts_with_all = ["append", "overwrite"])]
