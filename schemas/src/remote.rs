@@ -105,6 +105,13 @@ pub struct GcReport {
     pub removed_objects: usize,
     /// Bytes removed.
     pub removed_bytes: u64,
+    /// Staging of sharded writes (`_ptpdata/shards/PLAN`) and sharded cache builds
+    /// (`_ptpdata/cache-shards/KEY`) whose newest object is older than the grace period: an
+    /// abandoned set, or a committed plan's marker. Removed only when asked (`gc --staging`): a
+    /// shard set may be waiting for its last shards, and removing it loses their work.
+    pub stale_staging: Vec<String>,
+    /// Whether `stale_staging` was removed.
+    pub staging_removed: bool,
 }
 
 impl Remote {
@@ -480,6 +487,12 @@ impl Remote {
     /// `grace` (by their newest object), so that a write still uploading is never touched.
     /// With `dry_run`, only reports.
     pub fn gc(&self, grace: Duration, dry_run: bool) -> Result<GcReport> {
+        self.gc_with(grace, dry_run, false)
+    }
+
+    /// [`Remote::gc`], also removing stale staging when `staging` (see
+    /// [`GcReport::stale_staging`]).
+    pub fn gc_with(&self, grace: Duration, dry_run: bool, staging: bool) -> Result<GcReport> {
         let mut live = std::collections::BTreeSet::new();
         for v in self.versions()? {
             live.insert(self.record(v)?.dir);
@@ -487,7 +500,17 @@ impl Remote {
         // Newest modification time per top-level directory.
         let mut dirs: std::collections::BTreeMap<String, chrono::DateTime<chrono::Utc>> =
             Default::default();
+        let mut stage: std::collections::BTreeMap<String, chrono::DateTime<chrono::Utc>> =
+            Default::default();
         for (rel, m) in self.list("")? {
+            for root in ["_ptpdata/shards/", "_ptpdata/cache-shards/"] {
+                if let Some((unit, _)) = rel.strip_prefix(root).and_then(|r| r.split_once('/')) {
+                    let t = stage
+                        .entry(format!("{root}{unit}"))
+                        .or_insert(m.last_modified);
+                    *t = (*t).max(m.last_modified);
+                }
+            }
             let Some((top, _)) = rel.split_once('/') else {
                 continue;
             };
@@ -513,6 +536,17 @@ impl Remote {
                 r.young_dirs.push(d);
             }
         }
+        for (d, t) in stage {
+            if now.signed_duration_since(t).to_std().unwrap_or_default() >= grace {
+                if staging && !dry_run {
+                    let (n, b) = self.remove_dir(&d)?;
+                    r.removed_objects += n;
+                    r.removed_bytes += b;
+                }
+                r.stale_staging.push(d);
+            }
+        }
+        r.staging_removed = staging && !dry_run && !r.stale_staging.is_empty();
         Ok(r)
     }
 }

@@ -346,6 +346,24 @@ fn an_s3_store_reads_back_as_the_local_one() {
     assert_eq!(tr["last_loss"], tl["last_loss"], "{tr} vs {tl}");
     assert_eq!(tr["last_val_loss"], tl["last_val_loss"], "{tr} vs {tl}");
 
+    // export reads the remote store as the local one: the two robomimic files ingest back to
+    // the same store
+    let exported = |s: &str, name: &str| {
+        let h5 = t.path().join(format!("{name}.hdf5"));
+        m.run(
+            &staging,
+            &["export", s, "--to", "robomimic", h5.to_str().unwrap()],
+        )
+        .ok();
+        let back = t.path().join(format!("{name}-back"));
+        ingest(&h5, &back, &[]).ok();
+        manifest(&back)["content_hash"].clone()
+    };
+    assert_eq!(
+        exported(&url, "from-s3"),
+        exported(lv2.to_str().unwrap(), "from-local")
+    );
+
     // a damaged object is found by validate, named, and the exit code says so
     let dirs = version_dirs(&m, "stores/demo");
     let live = dirs
@@ -698,4 +716,20 @@ fn a_store_ingested_to_s3_by_two_shards_is_the_one_process_store() {
     }
     assert_eq!(version_dirs(&m, "sharded2").len(), 1);
     assert_eq!(info(&url2), info(local.to_str().unwrap()));
+
+    // an abandoned shard set (the timing run's shard 0 of 2): gc lists its staging and keeps
+    // it, unless asked with --staging
+    let timing = format!("s3://{BUCKET}/timing");
+    let gc = |extra: &[&str]| {
+        let mut a = vec!["gc", timing.as_str(), "--grace", "0", "--json"];
+        a.extend_from_slice(extra);
+        json(&m.run(&staging, &a).ok())
+    };
+    let g = gc(&[]);
+    assert_eq!(g["stale_staging"].as_array().unwrap().len(), 1, "{g}");
+    assert_eq!(g["staging_removed"], false);
+    assert!(!m.keys("timing/_ptpdata/shards/").is_empty());
+    let g = gc(&["--staging"]);
+    assert_eq!(g["staging_removed"], true, "{g}");
+    assert!(m.keys("timing/_ptpdata/shards/").is_empty());
 }

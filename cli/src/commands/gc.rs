@@ -17,6 +17,11 @@ pub struct Args {
     /// uploading into one (its record comes last).
     #[arg(long, default_value_t = 3600.0, value_name = "SECONDS")]
     pub grace: f64,
+    /// Also remove the stale staging of sharded ingests and sharded cache builds (older than
+    /// the grace period; listed in the report either way). Off by default: a shard set may still
+    /// be waiting for its last shards, and removing it loses the finished shards' work.
+    #[arg(long)]
+    pub staging: bool,
     /// Only report what would be removed.
     #[arg(long)]
     pub dry_run: bool,
@@ -38,7 +43,7 @@ impl Args {
         let grace = std::time::Duration::from_secs_f64(self.grace.clamp(0.0, 1e12));
         let remote = ptpdata_schemas::remote::Remote::connect(url)?;
         let r = remote
-            .gc(grace, self.dry_run)
+            .gc_with(grace, self.dry_run, self.staging)
             .with_context(|| format!("gc of {url} failed part way; run it again"))?;
         if self.json {
             print_json(&r)?;
@@ -54,6 +59,23 @@ impl Args {
                 r.young_dirs.len(),
                 self.grace
             );
+            if !r.stale_staging.is_empty() {
+                eprintln!(
+                    "{} stale shard staging director{} ({}){}",
+                    r.stale_staging.len(),
+                    if r.stale_staging.len() == 1 {
+                        "y"
+                    } else {
+                        "ies"
+                    },
+                    r.stale_staging.join(", "),
+                    if r.staging_removed {
+                        " removed"
+                    } else {
+                        ": kept (remove with --staging)"
+                    }
+                );
+            }
         }
         Ok(0)
     }
