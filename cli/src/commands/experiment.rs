@@ -1171,8 +1171,9 @@ pub fn results_md(r: &Value) -> String {
     }
     let d = &r["decision"];
     s += &format!(
-        "\nDecision points: {} of {} held-out demonstrations; there the demonstrations' own next actions head for their target {} of the time (the measure's ceiling), and the robot's state alone finds it by 1-NN {} of the time (chance {}).\n",
+        "\nDecision points: {} of {} held-out demonstrations; there the demonstrations' own next actions head for their target {} of the time (the measure's ceiling), and {} alone finds it by 1-NN {} of the time (chance {}).\n",
         d["held_out_episodes_with_a_decision"], d["held_out_episodes"], pct(&d["demonstration_ceiling"]),
+        if r["obs"] == "lowdim-object" { "the observation (the robot's state and the object's pose)" } else { "the robot's state" },
         pct(&d["memory_nn_at_decision"]), pct(&d["memory_chance"])
     );
     s += "\nFailures (closed loop, per outcome):\n\n";
