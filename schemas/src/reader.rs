@@ -643,32 +643,16 @@ impl Store {
         features: &[usize],
         f: &mut impl FnMut(usize, &Values),
     ) -> Result<()> {
-        use futures::StreamExt;
-        use parquet::arrow::async_reader::ParquetRecordBatchStreamBuilder;
-        let (size, reader, corrupt) = self.remote_part(d, part)?;
-        let all = &self.manifest.features;
-        d.remote.block_on(async {
-            let b = ParquetRecordBatchStreamBuilder::new(reader)
-                .await
-                .map_err(|e| corrupt(e.to_string()))?;
-            crate::pq::check_metadata(b.metadata(), size).map_err(&corrupt)?;
-            let mask = ProjectionMask::roots(b.parquet_schema(), features.iter().map(|&i| 3 + i));
-            let mut stream = b
-                .with_projection(mask)
-                .build()
-                .map_err(|e| corrupt(e.to_string()))?;
-            while let Some(batch) = stream.next().await {
-                let batch = batch.map_err(|e| corrupt(e.to_string()))?;
-                for &i in features {
-                    let feat = &all[i];
-                    let col = batch
-                        .column_by_name(&feat.name)
-                        .ok_or_else(|| corrupt(format!("no column {:?}", feat.name)))?;
-                    f(i, &values_from_arrow(feat, col)?);
-                }
-            }
-            Ok(())
-        })
+        let rel = part_path(part as usize);
+        let size = listed(&self.manifest, &rel)?.bytes;
+        part_column_values_remote(
+            &d.remote,
+            &d.rel(&rel),
+            size,
+            &self.manifest.features,
+            features,
+            f,
+        )
     }
 }
 
@@ -710,7 +694,7 @@ pub(crate) fn part_column_values(
 
 /// [`part_column_values`] of a remote part (`rel`: the object relative to the store prefix, of
 /// `size` bytes): parquet's async reader on ranged GETs, so only the footer and the selected
-/// columns' chunks are fetched.
+/// columns' chunks are fetched. A store's own parts and a sharded commit's staged ones.
 #[cfg(feature = "object-store")]
 pub(crate) fn part_column_values_remote(
     remote: &crate::remote::Remote,
@@ -720,7 +704,7 @@ pub(crate) fn part_column_values_remote(
     features: &[usize],
     f: &mut impl FnMut(usize, &Values),
 ) -> Result<()> {
-    use futures::TryStreamExt;
+    use futures::StreamExt;
     use parquet::arrow::async_reader::ParquetRecordBatchStreamBuilder;
     let file = format!("{}/{rel}", remote.url());
     let corrupt = |what: String| Error::Corrupt {
@@ -733,29 +717,28 @@ pub(crate) fn part_column_values_remote(
         size,
         remote.fetched.clone(),
     );
-    let batches: Vec<RecordBatch> = remote.block_on(async {
+    remote.block_on(async {
         let b = ParquetRecordBatchStreamBuilder::new(reader)
             .await
             .map_err(|e| corrupt(e.to_string()))?;
         crate::pq::check_metadata(b.metadata(), size).map_err(&corrupt)?;
         let mask = ProjectionMask::roots(b.parquet_schema(), features.iter().map(|&i| 3 + i));
-        b.with_projection(mask)
+        let mut stream = b
+            .with_projection(mask)
             .build()
-            .map_err(|e| corrupt(e.to_string()))?
-            .try_collect::<Vec<_>>()
-            .await
-            .map_err(|e| corrupt(e.to_string()))
-    })?;
-    for batch in batches {
-        for &i in features {
-            let feat = &all[i];
-            let col = batch
-                .column_by_name(&feat.name)
-                .ok_or_else(|| corrupt(format!("no column {:?}", feat.name)))?;
-            f(i, &values_from_arrow(feat, col)?);
+            .map_err(|e| corrupt(e.to_string()))?;
+        while let Some(batch) = stream.next().await {
+            let batch = batch.map_err(|e| corrupt(e.to_string()))?;
+            for &i in features {
+                let feat = &all[i];
+                let col = batch
+                    .column_by_name(&feat.name)
+                    .ok_or_else(|| corrupt(format!("no column {:?}", feat.name)))?;
+                f(i, &values_from_arrow(feat, col)?);
+            }
         }
-    }
-    Ok(())
+        Ok(())
+    })
 }
 
 /// The manifest's entry for `rel`, or [`Error::Corrupt`].

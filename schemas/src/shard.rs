@@ -576,47 +576,21 @@ fn commit_staged(store: &Path, plan_dir: PathBuf, options: WriterOptions) -> Res
     }
 
     let writer = StoreWriter::create(store, first.features.clone(), WriteMode::CreateNew, options)?;
-    let lowdim: Vec<usize> = (0..first.features.len())
-        .filter(|&i| !first.features[i].is_image())
-        .collect();
-    let mut stats = StatsBuilder::new(&first.features);
-    let mut outputs = Vec::new();
-    for r in &recs {
-        stats.seed_from(&r.stats);
-        let dir = plan_dir.join(r.shard.dir_name());
-        for p in &r.parts {
-            let rel = part_path(p.index);
-            let src = dir.join(&rel);
-            let len = fs::metadata(&src).map_err(|e| Error::io(&src, e))?.len();
-            if len != p.file.bytes {
-                return Err(Error::Corrupt {
-                    file: src.display().to_string(),
-                    what: format!("{len} bytes, shard.json says {}", p.file.bytes),
-                });
-            }
-            // quantile samples of the low-dim features (the per-episode moments and image
-            // histograms came with seed_from)
-            crate::reader::part_column_values(
-                &src,
-                &rel,
-                &first.features,
-                &lowdim,
-                &mut |i, v| stats.feed_values(i, v),
-            )?;
-            writer.adopt_part(&src, p.index)?;
-            outputs.push(PartOutput {
-                index: p.index,
-                file: p.file.clone(),
-                episodes: p.episodes.clone(),
-                stats: StatsBuilder::new(&first.features),
+    let outputs = merged_outputs(&plan_dir, &recs, |r, p, lowdim, stats| {
+        let rel = part_path(p.index);
+        let src = plan_dir.join(r.shard.dir_name()).join(&rel);
+        let len = fs::metadata(&src).map_err(|e| Error::io(&src, e))?.len();
+        if len != p.file.bytes {
+            return Err(Error::Corrupt {
+                file: src.display().to_string(),
+                what: format!("{len} bytes, shard.json says {}", p.file.bytes),
             });
         }
-    }
-    // the merged statistics go in once (commit merges every part's builder)
-    match outputs.first_mut() {
-        Some(o) => o.stats = stats,
-        None => return Err(shard_err(&plan_dir, "the shards hold no episodes")),
-    }
+        crate::reader::part_column_values(&src, &rel, &first.features, lowdim, &mut |i, v| {
+            stats.feed_values(i, v)
+        })?;
+        writer.adopt_part(&src, p.index)
+    })?;
     let manifest = writer.commit(outputs, first.meta.clone())?;
     finish_commit(&plan_dir, &manifest)?;
     Ok(CommitReport {
@@ -624,6 +598,41 @@ fn commit_staged(store: &Path, plan_dir: PathBuf, options: WriterOptions) -> Res
         shards: recs.len(),
         committed_now: true,
     })
+}
+
+/// The parts of `recs` as the store writer's outputs, in order, with every shard's statistics
+/// merged into the first: `visit(record, part, low-dim features, stats)` checks a part, feeds
+/// the quantile samples of its low-dim columns (the per-episode moments and image histograms
+/// come with the records) and, for a local commit, adopts it.
+fn merged_outputs(
+    plan_dir: &Path,
+    recs: &[ShardRecord],
+    mut visit: impl FnMut(&ShardRecord, &ShardPart, &[usize], &mut StatsBuilder) -> Result<()>,
+) -> Result<Vec<PartOutput>> {
+    let features = &recs[0].features;
+    let lowdim: Vec<usize> = (0..features.len())
+        .filter(|&i| !features[i].is_image())
+        .collect();
+    let mut stats = StatsBuilder::new(features);
+    let mut outputs = Vec::new();
+    for r in recs {
+        stats.seed_from(&r.stats);
+        for p in &r.parts {
+            visit(r, p, &lowdim, &mut stats)?;
+            outputs.push(PartOutput {
+                index: p.index,
+                file: p.file.clone(),
+                episodes: p.episodes.clone(),
+                stats: StatsBuilder::new(features),
+            });
+        }
+    }
+    // the merged statistics go in once (commit merges every part's builder)
+    match outputs.first_mut() {
+        Some(o) => o.stats = stats,
+        None => return Err(shard_err(plan_dir, "the shards hold no episodes")),
+    }
+    Ok(outputs)
 }
 
 /// Marks the plan committed, then removes its shard directories.

@@ -141,6 +141,15 @@ fn ingest_s3(m: &Moto, staging: &Path, src: &Path, url: &str, extra: &[&str]) ->
     m.run(staging, &a)
 }
 
+/// `info --json` of store `s`, without what names its place or time.
+fn info_here(m: &Moto, staging: &Path, s: &str) -> Value {
+    let mut v = json(&m.run(staging, &["info", s, "--json"]).ok());
+    for k in ["store", "size_on_disk", "created_at"] {
+        v.as_object_mut().unwrap().remove(k);
+    }
+    v
+}
+
 /// Directories `v-*` under the store prefix.
 fn version_dirs(m: &Moto, prefix: &str) -> Vec<String> {
     let mut d: Vec<String> = m
@@ -173,13 +182,7 @@ fn an_s3_store_reads_back_as_the_local_one() {
     assert_eq!(std::fs::read_dir(&staging).unwrap().count(), 0);
 
     // info and stats: the same as the local store's
-    let info = |s: &str| {
-        let mut v = json(&m.run(&staging, &["info", s, "--json"]).ok());
-        for k in ["store", "size_on_disk", "created_at"] {
-            v.as_object_mut().unwrap().remove(k);
-        }
-        v
-    };
+    let info = |s: &str| info_here(&m, &staging, s);
     let (li, ri) = (info(local.to_str().unwrap()), info(&url));
     assert_eq!(li, ri);
     let stats = |s: &str| m.run(&staging, &["stats", s, "--json"]).ok().stdout;
@@ -617,13 +620,7 @@ fn a_store_ingested_to_s3_by_two_shards_is_the_one_process_store() {
     );
     assert_eq!(s0["committed"], true, "{s0}");
     assert_eq!(s0["content_hash"], want["content_hash"], "{s0}");
-    let info = |s: &str| {
-        let mut v = json(&m.run(&staging, &["info", s, "--json"]).ok());
-        for k in ["store", "size_on_disk", "created_at"] {
-            v.as_object_mut().unwrap().remove(k);
-        }
-        v
-    };
+    let info = |s: &str| info_here(&m, &staging, s);
     assert_eq!(info(&url), info(local.to_str().unwrap()));
     // statistics equal to rounding (the commit merges per-episode moments in another order)
     let stats = |s: &str| json(&m.run(&staging, &["stats", s, "--json"]).ok());

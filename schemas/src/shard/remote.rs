@@ -24,14 +24,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use super::{
-    check_complete, same_frames, set_status, shard_err, CommitReport, ShardRecord, ShardSpec,
-    ShardStart, ShardStatus, ShardWriter, COMMITTED_FILE, SHARD_FILE, SHARD_FORMAT,
+    check_complete, merged_outputs, same_frames, set_status, shard_err, CommitReport, ShardRecord,
+    ShardSpec, ShardStart, ShardStatus, ShardWriter, COMMITTED_FILE, SHARD_FILE, SHARD_FORMAT,
 };
 use crate::feature::Feature;
 use crate::manifest::{part_path, FileEntry, Manifest};
 use crate::remote::{staging_root, Remote, Staging};
-use crate::stats::StatsBuilder;
-use crate::writer::{PartOutput, StoreWriter, WriteMode, WriterOptions};
+use crate::writer::{StoreWriter, WriteMode, WriterOptions};
 use crate::{Error, Result};
 
 /// Where a remote store's shards are staged, relative to its prefix.
@@ -329,48 +328,31 @@ fn build(
         WriteMode::CreateNew,
         options,
     )?;
-    let lowdim: Vec<usize> = (0..first.features.len())
-        .filter(|&i| !first.features[i].is_image())
-        .collect();
-    let mut stats = StatsBuilder::new(&first.features);
-    let mut outputs = Vec::new();
     let mut copies = Vec::new();
-    for r in recs {
-        stats.seed_from(&r.stats);
-        for p in &r.parts {
-            let rel = part_path(p.index);
-            let obj = format!("{}/{}/{rel}", plan_prefix(plan), r.shard.dir_name());
-            let size = sizes.iter().find(|(o, _)| *o == obj).map(|(_, n)| *n);
-            if size != Some(p.file.bytes) {
-                return Err(Error::Corrupt {
-                    file: format!("{}/{obj}", remote.url()),
-                    what: match size {
-                        Some(n) => format!("{n} bytes, shard.json says {}", p.file.bytes),
-                        None => "missing, though shard.json lists it".into(),
-                    },
-                });
-            }
-            crate::reader::part_column_values_remote(
-                remote,
-                &obj,
-                p.file.bytes,
-                &first.features,
-                &lowdim,
-                &mut |i, v| stats.feed_values(i, v),
-            )?;
-            copies.push((rel, obj));
-            outputs.push(PartOutput {
-                index: p.index,
-                file: p.file.clone(),
-                episodes: p.episodes.clone(),
-                stats: StatsBuilder::new(&first.features),
+    let outputs = merged_outputs(plan_dir, recs, |r, p, lowdim, stats| {
+        let rel = part_path(p.index);
+        let obj = format!("{}/{}/{rel}", plan_prefix(plan), r.shard.dir_name());
+        let size = sizes.iter().find(|(o, _)| *o == obj).map(|(_, n)| *n);
+        if size != Some(p.file.bytes) {
+            return Err(Error::Corrupt {
+                file: format!("{}/{obj}", remote.url()),
+                what: match size {
+                    Some(n) => format!("{n} bytes, shard.json says {}", p.file.bytes),
+                    None => "missing, though shard.json lists it".into(),
+                },
             });
         }
-    }
-    match outputs.first_mut() {
-        Some(o) => o.stats = stats,
-        None => return Err(shard_err(plan_dir, "the shards hold no episodes")),
-    }
+        crate::reader::part_column_values_remote(
+            remote,
+            &obj,
+            p.file.bytes,
+            &first.features,
+            lowdim,
+            &mut |i, v| stats.feed_values(i, v),
+        )?;
+        copies.push((rel, obj));
+        Ok(())
+    })?;
     writer.commit(outputs, first.meta.clone())?;
     remote.publish_with(&local, 1, &copies, &|_| {})
 }
