@@ -102,6 +102,34 @@ impl LiveEncoder {
         })
     }
 
+    /// An encoder exported beside a policy that was trained with it in the loop (the end-to-end
+    /// baseline's `encoder_ema.pt` and its spec), with no cache entry between them: its output
+    /// is used as it comes (`f32`), as the policy saw it during training.
+    pub fn from_export(path: &Path, device: Device) -> Result<LiveEncoder> {
+        let encoder = open_encoder(&path_str(path)?, None, device, &[])?;
+        let spec = encoder.spec().clone();
+        let dim = spec.output_dim.ok_or_else(|| Error::Spec {
+            file: Some(path.to_path_buf()),
+            why: "the export's spec has no output_dim".into(),
+        })?;
+        if !spec.append.is_empty() {
+            return Err(Error::Spec {
+                file: Some(path.to_path_buf()),
+                why: format!(
+                    "an exported policy encoder appends no features, this spec appends {:?}",
+                    spec.append
+                ),
+            });
+        }
+        Ok(LiveEncoder {
+            preps: vec![None; spec.images.len()],
+            encoder,
+            spec,
+            dtype: EmbeddingDtype::F32,
+            dim,
+        })
+    }
+
     /// Width of an embedding.
     pub fn dim(&self) -> usize {
         self.dim

@@ -292,7 +292,13 @@ pub fn results_plot(r: &serde_json::Value, out: &Path) -> anyhow::Result<()> {
             }
         }
         let name = row["name"].as_str().unwrap_or("");
-        c.text(gx as i64, (y1 + 10.0) as i64, name, ink);
+        // every other name a line lower, so that long neighbours do not overlap
+        c.text(
+            gx as i64,
+            (y1 + 10.0) as i64 + (i % 2) as i64 * 14,
+            name,
+            ink,
+        );
     }
     for (m, (label, col)) in measures.iter().enumerate() {
         let lx = 60 + m as i64 * 170;
@@ -313,6 +319,8 @@ pub fn results_plot(r: &serde_json::Value, out: &Path) -> anyhow::Result<()> {
         let Some(text) = metrics.and_then(|m| std::fs::read_to_string(m).ok()) else {
             continue;
         };
+        // cached image variants start after stage 1 and the cache
+        let t0 = row["time_offset_seconds"].as_f64().unwrap_or(0.0);
         let mut pts = Vec::new();
         for line in text.lines().skip(1) {
             let f: Vec<&str> = line.split(',').collect();
@@ -321,7 +329,7 @@ pub fn results_plot(r: &serde_json::Value, out: &Path) -> anyhow::Result<()> {
             let sps = f.get(5).and_then(|s| s.parse::<f64>().ok());
             if let (Some(st), Some(v), Some(sps)) = (step, val, sps) {
                 if v > 0.0 && sps > 0.0 {
-                    pts.push((st / sps, v.log10()));
+                    pts.push((t0 + st / sps, v.log10()));
                 }
             }
         }
@@ -384,7 +392,17 @@ pub fn results_plot(r: &serde_json::Value, out: &Path) -> anyhow::Result<()> {
         for p in pts.windows(2) {
             c.line(xy(p[0].0, p[0].1), xy(p[1].0, p[1].1), col);
         }
-        c.text(px0 as i64 + 90 + i as i64 * 90, 12, name, col);
+        if let [p] = pts.as_slice() {
+            // a run validated once (the end-to-end baseline stopped by its time limit early)
+            let (x, y) = xy(p.0, p.1);
+            c.rect(x - 3.0, y - 3.0, x + 3.0, y + 3.0, col);
+        }
+        // three names a row, so that four or more runs stay on the canvas
+        let (lx, ly) = (
+            px0 as i64 + 90 + (i % 3) as i64 * 90,
+            12 + (i / 3) as i64 * 14,
+        );
+        c.text(lx, ly, name, col);
     }
     write_png(out, &c)
 }

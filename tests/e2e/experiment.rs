@@ -1,5 +1,6 @@
 //! `ptpdata experiment`: the whole comparison on a tiny square-long set — every variant gets a
 //! decision accuracy, closed-loop successes with intervals and outcomes; a rerun redoes nothing.
+//! With `--obs image`, the end-to-end baseline gets the wall time of stage 1 + cache + stage 2.
 
 use crate::util::*;
 
@@ -103,6 +104,25 @@ fn bad_arguments_are_refused_before_anything_is_collected_or_written() {
         "a refused experiment wrote {}",
         out.display()
     );
+    // the end-to-end baseline is an image policy, and its budget is h16-ptp's wall time
+    for (obs, variants, why) in [
+        ("lowdim", "h16-ptp,h16-e2e", "needs --obs image"),
+        ("image", "h2,h16-e2e", "needs h16-ptp too"),
+    ] {
+        let o = ptpdata(&[
+            "experiment".as_ref(),
+            "square-long".as_ref(),
+            "--obs".as_ref(),
+            obs.as_ref(),
+            "--variants".as_ref(),
+            variants.as_ref(),
+            "--out".as_ref(),
+            out.as_os_str(),
+        ]);
+        assert_eq!(o.code, 2, "{}", o.stderr);
+        assert!(o.stderr.contains(why), "{}", o.stderr);
+        assert!(!out.exists());
+    }
     // a store that is not a square-long collection (a robomimic ingest) is named and refused
     let store = d.path().join("store");
     ingest(&demo_hdf5(d.path(), 2), &store, &[]).ok();
@@ -121,4 +141,88 @@ fn bad_arguments_are_refused_before_anything_is_collected_or_written() {
         o.stderr
     );
     assert!(!out.exists());
+}
+
+#[test]
+fn an_image_experiment_trains_the_end_to_end_baseline_for_the_cached_runs_wall_time() {
+    let d = tmp();
+    let out = d.path().join("exp");
+    let args: Vec<std::ffi::OsString> = [
+        "experiment",
+        "square-long",
+        "--obs",
+        "image",
+        "--quick",
+        "--episodes",
+        "4",
+        "--test-episodes",
+        "3",
+        "--steps",
+        "12",
+        "--stage1-steps",
+        "4",
+        "--layers",
+        "1",
+        "--width",
+        "32",
+        "--variants",
+        "h16-ptp,h16-e2e",
+        "--offline-only",
+        "--json",
+        "--out",
+    ]
+    .iter()
+    .map(Into::into)
+    .chain([out.clone().into_os_string()])
+    .collect();
+    let o = ptpdata(&args).ok();
+    let r: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let names: Vec<&str> = r["variants"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["h16-ptp", "h16-ptp-quarter", "h16-e2e"]);
+    let e2e = &r["variants"][2];
+    assert!(
+        e2e["offline"]["decision_accuracy"].as_f64().is_some(),
+        "{e2e}"
+    );
+    assert!(e2e["offline"]["train_loss_future"].is_null(), "{e2e}");
+    assert_eq!(e2e["subsample"], r["variants"][0]["subsample"]);
+    // its budget is what stage 1, the training store's cache and h16 PTP's stage 2 took …
+    let info = &r["end_to_end"];
+    let secs = |k: &str| info[k].as_f64().unwrap();
+    let budget = secs("budget_seconds");
+    assert!(
+        (budget - secs("stage1_seconds") - secs("cache_seconds") - secs("stage2_seconds")).abs()
+            < 1e-6,
+        "{info}"
+    );
+    assert!(secs("probe_steps_per_s") > 0.0, "{info}");
+    // … and it trained no longer than that (one step past the limit at most)
+    let steps = info["steps"].as_u64().unwrap();
+    assert!(steps >= 1 && steps <= info["planned_steps"].as_u64().unwrap());
+    assert_eq!(e2e["steps"].as_u64().unwrap(), steps);
+    let cfg: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(out.join("runs/h16-e2e/checkpoint/config.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(cfg["cache_key"].is_null() && cfg["image"].is_object());
+    assert_eq!(cfg["ptp"], "full");
+    let cached = r["variants"][0]["time_offset_seconds"].as_f64().unwrap();
+    assert!(cached > 0.0 && e2e["time_offset_seconds"] == 0.0);
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(md.contains("end to end"), "{md}");
+    // the rerun runs nothing again
+    let commands = std::fs::read_to_string(out.join("commands.txt")).unwrap();
+    let again = ptpdata(&args).ok();
+    assert_eq!(
+        std::fs::read_to_string(out.join("commands.txt")).unwrap(),
+        commands
+    );
+    let r2: serde_json::Value = serde_json::from_str(&again.stdout).unwrap();
+    assert_eq!(r2["variants"], r["variants"]);
+    assert_eq!(r2["end_to_end"], r["end_to_end"]);
 }

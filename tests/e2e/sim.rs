@@ -402,6 +402,64 @@ fn collect_validate_and_evaluate_square_long() {
     ])
     .ok();
     assert!(o.stdout.contains("success 0/1"), "{}", o.stdout);
+    // The end-to-end baseline acts through its own encoder (its EMA export), no cache between.
+    let e2e = d.path().join("run-e2e");
+    ptpdata(&[
+        "train".as_ref(),
+        "policy".as_ref(),
+        store.as_os_str(),
+        "--end-to-end".as_ref(),
+        "--n-obs".as_ref(),
+        "4".as_ref(),
+        "--horizon".as_ref(),
+        "8".as_ref(),
+        "--subsample".as_ref(),
+        "2".as_ref(),
+        "--steps".as_ref(),
+        "2".as_ref(),
+        "--batch".as_ref(),
+        "2".as_ref(),
+        "--layers".as_ref(),
+        "1".as_ref(),
+        "--width".as_ref(),
+        "32".as_ref(),
+        "--backbone".as_ref(),
+        "small-cnn".as_ref(),
+        "--threads".as_ref(),
+        "1".as_ref(),
+        "--out".as_ref(),
+        e2e.as_os_str(),
+    ])
+    .ok();
+    let ev4 = d.path().join("eval-e2e");
+    let o = ptpdata(&[
+        "eval".as_ref(),
+        "--task".as_ref(),
+        "square-long".as_ref(),
+        "--policy".as_ref(),
+        e2e.as_os_str(),
+        "--store".as_ref(),
+        store.as_os_str(),
+        "--episodes".as_ref(),
+        "1".as_ref(),
+        "--max-steps".as_ref(),
+        "5".as_ref(),
+        "--denoise-steps".as_ref(),
+        "2".as_ref(),
+        "--samples".as_ref(),
+        "2".as_ref(),
+        "--json".as_ref(),
+        "--out".as_ref(),
+        ev4.as_os_str(),
+    ])
+    .ok();
+    let r: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    assert_eq!(r["episodes"], 1, "{r}");
+    let line = std::fs::read_to_string(ev4.join("episodes.jsonl")).unwrap();
+    let e: serde_json::Value = serde_json::from_str(line.lines().next().unwrap()).unwrap();
+    assert_eq!(e["steps"], 5, "{e}");
+    // at stride 2 the first executed action enters the history at step 2: steps 2–4 verify
+    assert_eq!(e["verified_plans"], 3, "{e}");
 
     let o = trained("square-long", &[]);
     assert_eq!(o.code, 2);

@@ -2,7 +2,8 @@
 //! REFERENCE §3).
 //!
 //! Each step the live frame is embedded by the encoder of the cache entry the policy was trained
-//! on ([`LiveEncoder`]: same checkpoint, preprocessing and dtype) and kept in a [`History`], which
+//! on ([`LiveEncoder`]: same checkpoint, preprocessing and dtype) — or, for the end-to-end
+//! baseline, by the policy's own encoder (its EMA export) — and kept in a [`History`], which
 //! hands the policy exactly what a training window held at this step: `n_obs` embeddings
 //! `subsample` steps apart ending now (the first frame repeated before the episode began, as the
 //! sampler pads windows at an episode's start) and the executed actions at the past positions.
@@ -40,22 +41,25 @@ pub struct Agent {
 
 impl Agent {
     /// Loads the policy in `run` (a run directory of `ptpdata train decoder` or its checkpoint)
-    /// and the encoder of its cache entry in `store`.
+    /// and the encoder of its cache entry in `store` — or, for a policy trained with its encoder
+    /// in the loop (`ptpdata train policy --end-to-end`), that encoder's EMA export beside it
+    /// (see [`policy_encoder`]; `store` is then not read).
     pub fn open(run: &Path, store: &Path, opts: SampleOptions, device: Device) -> Result<Agent> {
         let policy = Policy::load(run, device)?;
-        let key = policy.config.cache_key.clone().ok_or_else(|| {
-            Error::Input(format!(
-                "{}: this policy was trained with its encoder in the loop; closed-loop inference runs stage-2 policies (ptpdata train decoder), whose cache entry names the encoder",
-                run.display()
-            ))
-        })?;
-        let store = Store::open(store)?;
-        let entry = CacheEntry::open(&store, &key)?;
-        let encoder = LiveEncoder::open(&entry, device, &[&Stage1Loader])?;
+        let encoder = match policy.config.cache_key.clone() {
+            Some(key) => {
+                let store = Store::open(store)?;
+                let entry = CacheEntry::open(&store, &key)?;
+                let e = LiveEncoder::open(&entry, device, &[&Stage1Loader])?;
+                (e, format!("cache entry {key}"))
+            }
+            None => policy_encoder(run, &policy, device)?,
+        };
+        let (encoder, what) = encoder;
         let c = &policy.config.decoder;
         if encoder.dim() != c.obs_dim {
             return Err(Error::Input(format!(
-                "cache entry {key} makes {}-d embeddings, the policy takes {}",
+                "{what} makes {}-d embeddings, the policy takes {}",
                 encoder.dim(),
                 c.obs_dim
             )));
@@ -111,6 +115,39 @@ impl Agent {
         self.history.push_action(a.clone());
         Ok(a)
     }
+}
+
+/// The encoder of a policy trained with it in the loop: the EMA export
+/// (`checkpoint/encoder_ema.pt` + `encoder_ema.json`) that the trainer writes beside the EMA
+/// decoder weights, so that inference runs the averaged model as a whole, as Diffusion Policy
+/// evaluates its EMA model. Returns it with a description for error messages.
+pub fn policy_encoder(
+    run: &Path,
+    policy: &Policy,
+    device: Device,
+) -> Result<(LiveEncoder, String)> {
+    if policy.config.image.is_none() {
+        return Err(Error::Input(format!(
+            "{}: the policy names neither a cache entry nor an encoder of its own",
+            run.display()
+        )));
+    }
+    let inner = run.join(crate::train::CHECKPOINT_DIR);
+    let dir = if inner.is_dir() {
+        inner
+    } else {
+        run.to_path_buf()
+    };
+    let pt = dir.join("encoder_ema.pt");
+    if !pt.is_file() {
+        return Err(Error::Input(format!(
+            "{}: this policy was trained with its encoder in the loop, but its checkpoint has no {} (written by every checkpoint of ptpdata train policy --end-to-end)",
+            run.display(),
+            pt.display()
+        )));
+    }
+    let e = LiveEncoder::from_export(&pt, device)?;
+    Ok((e, format!("the policy's encoder {}", pt.display())))
 }
 
 /// The episode so far as a policy trained on windows of `n_obs` observations `stride` steps apart

@@ -287,7 +287,7 @@ impl Policy {
         let decoder = Decoder::new(&(vs.root() / "decoder"), config.decoder.clone());
         if let Some(im) = &config.image {
             // present so that the weights file loads; inference from images goes through the
-            // exported encoder.pt and the cache
+            // exported encoder (encoder_ema.pt, agent::policy_encoder) or a cache built with it
             let _ = crate::models::ObsEncoder::new(&(vs.root() / "encoder"), im.encoder.clone());
         }
         let wp = dir.join(WEIGHTS);

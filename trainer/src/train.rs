@@ -67,6 +67,12 @@ pub struct TrainOptions {
     /// under-trained policy of the same run, same schedule).
     #[serde(default)]
     pub keep_at: Vec<u64>,
+    /// Stop once the run's training time, summed over resumes (each checkpoint records it),
+    /// reaches this many seconds, with a checkpoint there: the end-to-end baseline trained for
+    /// the wall time of stage 1 + cache + stage 2. The learning-rate schedule still spans
+    /// `steps`, so set `steps` to what fits (a stop by time is reported).
+    #[serde(default)]
+    pub time_limit: Option<f64>,
 }
 
 impl Default for TrainOptions {
@@ -89,6 +95,7 @@ impl Default for TrainOptions {
             ckpt_every: 500,
             seed: 42,
             keep_at: Vec::new(),
+            time_limit: None,
         }
     }
 }
@@ -125,6 +132,11 @@ pub struct TrainReport {
     pub last_val_loss: Option<f64>,
     /// Wall seconds.
     pub seconds: f64,
+    /// Training seconds summed over the run's resumes (up to the last checkpoint before this
+    /// process, plus this process's).
+    pub train_seconds: f64,
+    /// Whether the run stopped at `time_limit` before `steps`.
+    pub stopped_by_time_limit: bool,
     /// The checkpoint directory.
     pub out: PathBuf,
 }
@@ -205,6 +217,8 @@ pub struct DecoderTrainer {
     device: Device,
     /// Normaliser of cached observation embeddings.
     pub obs_normalizer: Option<Normalizer>,
+    /// Training seconds so far, summed over resumes (saved in `train.json`).
+    pub train_seconds: f64,
 }
 
 fn tensor(v: &[f32], shape: &[i64], device: Device) -> Tensor {
@@ -284,6 +298,7 @@ impl DecoderTrainer {
             step: 0,
             device,
             obs_normalizer: None,
+            train_seconds: 0.0,
         })
     }
 
@@ -517,7 +532,11 @@ impl DecoderTrainer {
         write_json(&t.join(CONFIG), &cfg)?;
         write_json(
             &t.join("train.json"),
-            &serde_json::json!({"options": self.opts, "step": self.step}),
+            &serde_json::json!({
+                "options": self.opts,
+                "step": self.step,
+                "train_seconds": self.train_seconds,
+            }),
         )?;
         self.export_encoder(t)?;
         for f in ["train.safetensors", WEIGHTS, "optimizer.safetensors"] {
@@ -561,6 +580,13 @@ impl DecoderTrainer {
             tch::no_grad(|| s.copy_(src));
         }
         self.step = self.opt.step;
+        // runs checkpointed before the time was recorded resume from 0 s
+        let jp = dir.join("train.json");
+        self.train_seconds = std::fs::read(&jp)
+            .ok()
+            .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+            .and_then(|v| v["train_seconds"].as_f64())
+            .unwrap_or(0.0);
         Ok(())
     }
 }
@@ -675,6 +701,8 @@ pub fn train_model(
         tr.resume(&ckpt)?;
     }
     let resumed_from = tr.step;
+    let seconds_before = tr.train_seconds;
+    let out_of_time = |tr: &DecoderTrainer| opts.time_limit.is_some_and(|l| tr.train_seconds >= l);
     let order = Order {
         batch_size: opts.batch,
         seed: Some(opts.seed),
@@ -697,7 +725,7 @@ pub fn train_model(
         writeln!(metrics, "step,lr,loss,grad_norm,val_loss,steps_per_s").ok();
     }
     let (mut last_loss, mut last_val) = (f64::NAN, None);
-    while tr.step < opts.steps {
+    while tr.step < opts.steps && !out_of_time(&tr) {
         let e = tr.step / per_epoch;
         if e != epoch {
             epoch = e;
@@ -718,11 +746,10 @@ pub fn train_model(
             });
         }
         last_loss = loss;
+        tr.train_seconds = seconds_before + started.elapsed().as_secs_f64();
+        let last = tr.step == opts.steps || out_of_time(&tr);
         let val_loss = match data.val {
-            Some(v)
-                if opts.val_every > 0
-                    && (tr.step % opts.val_every == 0 || tr.step == opts.steps) =>
-            {
+            Some(v) if opts.val_every > 0 && (tr.step % opts.val_every == 0 || last) => {
                 Some(tr.val_loss(v, &data.normalizer, opts.val_batches))
             }
             _ => None,
@@ -752,7 +779,7 @@ pub fn train_model(
         .ok();
         log(&sl);
         let keep = opts.keep_at.contains(&tr.step);
-        if tr.step % opts.ckpt_every.max(1) == 0 || tr.step == opts.steps || keep {
+        if tr.step % opts.ckpt_every.max(1) == 0 || last || keep {
             metrics.flush().ok();
             tr.save(&ckpt, data)?;
             if keep {
@@ -766,6 +793,8 @@ pub fn train_model(
         last_loss,
         last_val_loss: last_val,
         seconds: started.elapsed().as_secs_f64(),
+        train_seconds: tr.train_seconds,
+        stopped_by_time_limit: tr.step < opts.steps && out_of_time(&tr),
         out: out.to_path_buf(),
     })
 }

@@ -492,20 +492,31 @@ fn image_store(dir: &Path) -> Store {
     .unwrap()
 }
 
+/// The columns an image model's sampler reads: the camera `obs.cam`, then `lowdim`, then the
+/// actions.
+fn image_frames(store: &Store, lowdim: &[&str]) -> std::sync::Arc<ptpdata_sampler::StackedFrames> {
+    use ptpdata_sampler::{Frames, ImageFrames, InMemoryFrames, StackedFrames};
+    use std::sync::Arc;
+    let mut cols: Vec<Arc<dyn Frames>> = vec![Arc::new(
+        ImageFrames::load(store, &["obs.cam".into()]).unwrap(),
+    )];
+    for k in lowdim.iter().chain(&["actions"]) {
+        cols.push(Arc::new(
+            InMemoryFrames::load(store, &[k.to_string()]).unwrap(),
+        ));
+    }
+    Arc::new(StackedFrames::new(cols))
+}
+
 #[test]
 fn stage1_loss_falls_and_its_encoder_builds_a_cache() {
-    use ptpdata_sampler::{ImageFrames, InMemoryFrames, StackedFrames};
     use ptpdata_trainer::models::{Backbone, EncoderConfig};
     use ptpdata_trainer::train::{train_model, ImageModel};
     let _lock = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
     tch::set_num_threads(1);
     let tmp = tempfile::tempdir().unwrap();
     let store = image_store(&tmp.path().join("store"));
-    let cams: std::sync::Arc<dyn ptpdata_sampler::Frames> =
-        std::sync::Arc::new(ImageFrames::load(&store, &["obs.cam".into()]).unwrap());
-    let act: std::sync::Arc<dyn ptpdata_sampler::Frames> =
-        std::sync::Arc::new(InMemoryFrames::load(&store, &["actions".into()]).unwrap());
-    let frames = std::sync::Arc::new(StackedFrames::new(vec![cams, act]));
+    let frames = image_frames(&store, &[]);
     let spec = WindowSpec {
         n_obs: 2,
         horizon: 8,
@@ -657,4 +668,234 @@ fn gradients_are_not_clipped_unless_asked() {
         clipped < 0.1 * free,
         "clipping had no effect: {free} vs {clipped}"
     );
+}
+
+#[test]
+fn a_time_limit_stops_with_a_checkpoint_and_resume_keeps_it() {
+    let f = fixture();
+    let train = sampler(&f, Selection::All);
+    let d = data(&f, &train, None);
+    let out = f.store.root().join("timed");
+    let timed = TrainOptions {
+        time_limit: Some(1e-9),
+        ..opts(50)
+    };
+    let r = train_decoder(
+        &d,
+        cfg(),
+        timed.clone(),
+        Device::Cpu,
+        &out,
+        false,
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_eq!(r.step, 1, "one step is over any positive limit");
+    assert!(r.stopped_by_time_limit && r.train_seconds > 0.0);
+    assert_eq!(Policy::load(&out, Device::Cpu).unwrap().config.step, 1);
+    // resumed under the same limit: the time is spent, nothing more is trained
+    let again = train_decoder(&d, cfg(), timed, Device::Cpu, &out, true, &mut |_| {}).unwrap();
+    assert_eq!((again.step, again.resumed_from), (1, 1));
+    assert!(again.stopped_by_time_limit);
+    assert!(
+        again.train_seconds >= r.train_seconds,
+        "the time is summed over resumes"
+    );
+    // without it the run goes on to its steps, and the time keeps adding up
+    let done = train_decoder(&d, cfg(), opts(50), Device::Cpu, &out, true, &mut |_| {}).unwrap();
+    assert_eq!((done.step, done.resumed_from), (50, 1));
+    assert!(!done.stopped_by_time_limit && done.train_seconds > r.train_seconds);
+}
+
+#[test]
+fn an_end_to_end_policy_acts_through_its_own_encoder_as_it_was_trained() {
+    use ptpdata_trainer::agent::policy_encoder;
+    use ptpdata_trainer::models::{Backbone, EncoderConfig};
+    use ptpdata_trainer::train::{train_model, ImageModel};
+    let _lock = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let store = textured_store(&tmp.path().join("store"));
+    let frames = image_frames(&store, &["obs.state"]);
+    let spec = WindowSpec {
+        n_obs: 3,
+        horizon: 8,
+        subsample: 2,
+        pad_before: 5,
+        pad_after: 5,
+    };
+    let eps = ptpdata_sampler::select_episodes(&store, &Selection::All).unwrap();
+    let train = Sampler::new(spec, eps, frames, vec![0, 1], 2).unwrap();
+    let image = ImageModel {
+        encoder: EncoderConfig {
+            backbone: Backbone::SmallCnn,
+            cameras: 1,
+            image: [3, 10, 10],
+            keypoints: 4,
+            feature_dim: 8,
+            lowdim_dim: 2,
+            lowdim_scale: vec![2.0, 0.5],
+            lowdim_offset: vec![-1.0, 0.0],
+            signed_images: true,
+        },
+        store_image: [12, 12, 3],
+        image_keys: vec!["obs.cam".into()],
+        lowdim_keys: vec!["obs.state".into()],
+        lowdim_dims: vec![2],
+    };
+    let d = DecoderData {
+        train: &train,
+        val: None,
+        normalizer: normalizer(&store),
+        obs_normalizer: None,
+        action_key: "actions".into(),
+        cache_key: None,
+        store_content_hash: store.manifest().content_hash.clone(),
+    };
+    let cfg = DecoderConfig {
+        layers: 1,
+        heads: 2,
+        width: 32,
+        dropout: 0.0,
+        ..DecoderConfig::paper(2, 10, spec.n_obs, spec.horizon)
+    };
+    let out = tmp.path().join("e2e");
+    let o = TrainOptions {
+        ptp: Ptp::Full,
+        ..opts(30)
+    };
+    train_model(
+        &d,
+        cfg.clone(),
+        Some(image.clone()),
+        o.clone(),
+        Device::Cpu,
+        &out,
+        false,
+        &mut |_| {},
+    )
+    .unwrap();
+    // the trainer's own view of a window (EMA weights, evaluation mode: centre crop) …
+    let mut tr = DecoderTrainer::with_encoder(cfg, Some(image), o, Device::Cpu).unwrap();
+    tr.vs
+        .load(out.join("checkpoint/weights.safetensors"))
+        .unwrap();
+    let policy = Policy::load(&out, Device::Cpu).unwrap();
+    let (mut enc, _) = policy_encoder(&out, &policy, Device::Cpu).unwrap();
+    let (cam, _) = store.feature("obs.cam").unwrap();
+    let (st, _) = store.feature("obs.state").unwrap();
+    let mut b = Batch::default();
+    for i in [7, train.len() / 2, train.len() - 1] {
+        train.fill_batch(&[i], &mut b);
+        let tokens = tch::no_grad(|| tr.obs_tokens(&b, false));
+        let want = Vec::<f32>::try_from(tokens.get(0).get(2).contiguous()).unwrap();
+        // … is what the agent's encoder makes of the same frame, given as a live render
+        let w = train.window_info(i);
+        let k = store
+            .episodes()
+            .iter()
+            .position(|e| e.episode_index == w.episode_index)
+            .unwrap();
+        let vals = store.read_episode_values(k, &[cam, st]).unwrap();
+        let t = w.t as usize;
+        let (Values::Uint8(px), Values::Float32(sv)) = (&vals[0], &vals[1]) else {
+            panic!("types")
+        };
+        let px = &px[t * 12 * 12 * 3..][..12 * 12 * 3];
+        let images = [("obs.cam", px, [12usize, 12, 3])];
+        let lowdim = [("obs.state", &sv[t * 2..t * 2 + 2])];
+        let got = enc
+            .encode(&LiveFrame {
+                images: &images,
+                lowdim: &lowdim,
+            })
+            .unwrap();
+        assert_eq!(got.len(), 10);
+        let diff = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(diff < 1e-5, "window {i}: live {got:?} vs trained {want:?}");
+    }
+    // and the agent opens it without a cache entry and acts in the store's units
+    let opts = SampleOptions {
+        samples: 2,
+        steps: 3,
+        ..SampleOptions::default()
+    };
+    let mut agent = Agent::open(&out, store.root(), opts, Device::Cpu).unwrap();
+    let px = vec![128u8; 12 * 12 * 3];
+    let images = [("obs.cam", px.as_slice(), [12usize, 12, 3])];
+    let lowdim = [("obs.state", &[0.5f32, -0.5][..])];
+    for _ in 0..3 {
+        let a = agent
+            .act(&LiveFrame {
+                images: &images,
+                lowdim: &lowdim,
+            })
+            .unwrap();
+        assert_eq!(a.len(), 2);
+    }
+    // a checkpoint without the export is refused by name
+    std::fs::remove_file(out.join("checkpoint/encoder_ema.pt")).unwrap();
+    let e = Agent::open(&out, store.root(), opts, Device::Cpu)
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("encoder_ema.pt"), "{e}");
+}
+
+/// Camera frames with structure (every pixel differs, so a crop off by one shows) and a 2-d state.
+fn textured_store(dir: &Path) -> Store {
+    let (h, w) = (12usize, 12usize);
+    let f = vec![
+        Feature {
+            name: "obs.cam".into(),
+            dtype: DType::Uint8,
+            shape: vec![h, w, 3],
+            kind: FeatureKind::Image,
+        },
+        Feature {
+            name: "obs.state".into(),
+            dtype: DType::Float32,
+            shape: vec![2],
+            kind: FeatureKind::State,
+        },
+        Feature {
+            name: "actions".into(),
+            dtype: DType::Float32,
+            shape: vec![2],
+            kind: FeatureKind::Action,
+        },
+    ];
+    let episodes = (0..6usize).map(|e| {
+        let len = 24;
+        let (mut img, mut st, mut a) = (Vec::new(), Vec::new(), Vec::new());
+        for t in 0..len {
+            for y in 0..h {
+                for x in 0..w {
+                    for c in 0..3 {
+                        img.push(((y * 37 + x * 11 + c * 71 + t * 5 + e * 13) % 256) as u8);
+                    }
+                }
+            }
+            let p = t as f32 / len as f32;
+            st.extend([p, (p * 4.0 + e as f32).cos()]);
+            a.extend([(p * 6.0 + e as f32).sin(), p]);
+        }
+        let data = EpisodeData {
+            len,
+            columns: vec![Values::Uint8(img), Values::Float32(st), Values::Float32(a)],
+            timestamps: None,
+        };
+        (e as u64, data)
+    });
+    write_store(
+        dir,
+        f,
+        WriteMode::CreateNew,
+        WriterOptions::default(),
+        episodes,
+    )
+    .unwrap()
 }

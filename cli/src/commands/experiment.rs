@@ -10,6 +10,15 @@
 //! from its last checkpoint with the trainer's exact resume. The offline decision accuracy and
 //! the tables are computed in this process from the runs' checkpoints.
 //!
+//! With `--obs image` the end-to-end baseline (`h16-e2e`: the h16 PTP policy with its encoder in
+//! the loop, `train policy --end-to-end`) gets the wall time that the cached pipeline took for
+//! the same policy — stage 1 + the training store's cache + h16 PTP's stage 2 — which is the
+//! paper's comparison of the two at equal cost. A 10-step probe measures its speed so that its
+//! step count (and so its learning-rate schedule) fits that budget, and `--time-limit` stops it
+//! there regardless; it trains alone on every core, as the cached pipeline had the machine for
+//! that time. It acts and is measured through its own encoder (the EMA export beside its
+//! checkpoint), not through a cache.
+//!
 //! Seeds are disjoint by construction: the training demonstrations are collection seeds
 //! `0..episodes`, the held-out demonstrations of the offline measure `100000..`, the closed-loop
 //! episodes `200000..`; nothing is tuned on either of the latter.
@@ -37,6 +46,10 @@ use crate::util::print_json;
 const TEST_SEED: u64 = 100_000;
 /// Seed of the closed-loop episodes.
 const EVAL_SEED: u64 = 200_000;
+/// The end-to-end baseline's variant name (`--obs image`).
+const E2E: &str = "h16-e2e";
+/// Steps of the probe run that measures the end-to-end policy's speed.
+const E2E_PROBE_STEPS: u64 = 10;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -114,7 +127,9 @@ pub struct Args {
     /// (say 300000) and report on the default one, so that nothing is tuned on what is reported.
     #[arg(long, default_value_t = TEST_SEED)]
     pub held_out_seed: u64,
-    /// Only some variants (comma-separated: h2, h16-noptp, h16-ptp).
+    /// Only some variants (comma-separated: h2, h16-noptp, h16-ptp, and with --obs image
+    /// h16-e2e — the end-to-end baseline, trained after the others for the wall time that stage
+    /// 1, the cache and h16-ptp's stage 2 took; it is run by default with --obs image).
     #[arg(long, value_delimiter = ',')]
     pub variants: Option<Vec<String>>,
     /// Skip the closed-loop evaluations (the offline measure and the tables only).
@@ -177,6 +192,26 @@ struct Job {
     args: Vec<String>,
 }
 
+impl Plan {
+    /// The optimiser and model options every trained variant shares.
+    fn recipe_args(&self) -> Vec<String> {
+        strs(&[
+            "--lr",
+            &self.lr.to_string(),
+            "--dropout",
+            &self.dropout.to_string(),
+            "--batch",
+            &self.batch.to_string(),
+            "--layers",
+            &self.layers.to_string(),
+            "--width",
+            &self.width.to_string(),
+            "--seed",
+            &self.seed.to_string(),
+        ])
+    }
+}
+
 impl Args {
     fn plan(&self) -> Plan {
         let q = self.quick;
@@ -210,8 +245,15 @@ impl Args {
         let plan = self.plan();
         // refuse bad arguments before anything is collected or written
         for o in self.variants.iter().flatten() {
-            if !variants(1).iter().any(|v| v.name == o) {
-                bail!("--variants: unknown variant {o:?}; expected h2, h16-noptp or h16-ptp");
+            if o == E2E {
+                if self.obs != "image" {
+                    bail!("--variants: {E2E} (the end-to-end baseline) needs --obs image");
+                }
+                if !self.variants.iter().flatten().any(|v| v == "h16-ptp") {
+                    bail!("--variants: {E2E} gets the wall time of stage 1 + cache + h16-ptp's training, so it needs h16-ptp too");
+                }
+            } else if !variants(1).iter().any(|v| v.name == o) {
+                bail!("--variants: unknown variant {o:?}; expected h2, h16-noptp, h16-ptp or (with --obs image) {E2E}");
             }
         }
         if let Some(st) = &self.store {
@@ -365,18 +407,6 @@ impl Args {
                 v.ptp,
                 "--steps",
                 &plan.steps.to_string(),
-                "--lr",
-                &plan.lr.to_string(),
-                "--dropout",
-                &plan.dropout.to_string(),
-                "--batch",
-                &plan.batch.to_string(),
-                "--layers",
-                &plan.layers.to_string(),
-                "--width",
-                &plan.width.to_string(),
-                "--seed",
-                &plan.seed.to_string(),
                 "--ckpt-every",
                 &(plan.steps / 10).max(100).to_string(),
                 "--threads",
@@ -385,6 +415,7 @@ impl Args {
                 "--json",
                 "--quiet",
             ]);
+            a.extend(plan.recipe_args());
             if v.name == "h16-ptp" {
                 a.push("--keep-checkpoint-at".into());
                 a.push((plan.steps / 4).to_string());
@@ -416,74 +447,85 @@ impl Args {
             });
         }
 
-        // 4b. closed loop, on seeds neither training nor the offline measure saw
-        let mut evals = Vec::new();
-        for c in &checkpoints {
-            let samples: &[usize] = if c.variant == "h16-ptp" {
-                &[1, 8]
-            } else {
-                &[1]
-            };
-            for &n in samples {
-                evals.push(Job {
-                    name: format!("eval-{}-s{n}", c.name),
-                    args: strs(&[
-                        "eval",
-                        "--task",
-                        &self.task,
-                        "--policy",
-                        &path(&c.dir),
-                        "--store",
-                        &path(&store),
-                        "--episodes",
-                        &plan.eval_episodes.to_string(),
-                        "--seed",
-                        &EVAL_SEED.to_string(),
-                        "--samples",
-                        &n.to_string(),
-                        "--sampler",
-                        &plan.eval_sampler,
-                        "--denoise-steps",
-                        &plan.denoise_steps.to_string(),
-                        "--action-steps",
-                        &plan.action_steps.to_string(),
-                        "--threads",
-                        "1",
-                        "--out",
-                        &path(&dir.join("eval").join(format!("{}-s{n}", c.name))),
-                        "--json",
-                    ]),
-                });
-            }
-        }
-
         // 4a. offline, on the held-out demonstrations (in this process, before the long evals)
         ptpdata_trainer::tch::set_num_threads(plan.jobs as i32);
         let off = Offline::new(&self.task, &store, &test_store, &lowdim)?;
         let mut offline = BTreeMap::new();
         for c in &checkpoints {
-            let p = dir.join("done").join(format!("offline-{}.json", c.name));
-            let r: Value = if p.is_file() {
-                serde_json::from_slice(&std::fs::read(&p)?)?
-            } else {
-                eprintln!("experiment: offline decision accuracy of {} …", c.name);
-                let r = serde_json::to_value(off.measure(
-                    &c.dir,
-                    &test_key,
-                    &key,
-                    plan.offline_draws,
-                )?)?;
-                write_json(&p, &r)?;
-                r
-            };
+            let r = self.offline(&off, c, &test_key, Some(&key), &plan)?;
             offline.insert(c.name.clone(), r);
         }
+        // 3b. the end-to-end baseline (--obs image): alone, on the cores the cached pipeline had,
+        // for the wall time it took
+        let e2e = self.obs == "image"
+            && variants.iter().any(|v| v.name == "h16-ptp")
+            && self
+                .variants
+                .as_ref()
+                .is_none_or(|o| o.iter().any(|v| v == E2E));
+        let mut end_to_end = Value::Null;
+        if e2e {
+            let (job, info) = self.end_to_end_job(&plan, &runner, &store, stride)?;
+            end_to_end = info;
+            runner.run_all(vec![job], 1)?;
+            let run = dir.join("runs").join(E2E);
+            let report = &runner.done(&format!("train-{E2E}"))?["report"];
+            let c = Checkpoint {
+                name: E2E.into(),
+                variant: E2E,
+                dir: run.join("checkpoint"),
+                steps: report["step"].as_u64().unwrap_or(0),
+            };
+            end_to_end["steps"] = report["step"].clone();
+            end_to_end["train_seconds"] = report["train_seconds"].clone();
+            end_to_end["stopped_by_time_limit"] = report["stopped_by_time_limit"].clone();
+            // its own embeddings of the held-out demonstrations, for the offline measure
+            runner.run_all(
+                vec![Job {
+                    name: format!("cache-test-{E2E}"),
+                    args: strs(&[
+                        "cache",
+                        "--encoder",
+                        &path(&c.dir.join("encoder_ema.pt")),
+                        &path(&test_store),
+                        "--json",
+                    ]),
+                }],
+                1,
+            )?;
+            let k = runner.key(&format!("cache-test-{E2E}"))?;
+            let r = self.offline(&off, &c, &k, None, &plan)?;
+            offline.insert(c.name.clone(), r);
+            variants.push(Variant {
+                name: E2E,
+                label: "h16, PTP, end to end (same wall time)",
+                n_obs: 16,
+                horizon: 32,
+                subsample: stride,
+                ptp: "full",
+            });
+            checkpoints.push(c);
+        } else if self.obs == "image" {
+            end_to_end =
+                json!("not run: --variants left it (or h16-ptp, whose wall time it gets) out");
+        }
+
+        // 4b. closed loop, on seeds neither training nor the offline measure saw
         if !self.offline_only {
-            runner.run_all(evals, plan.jobs)?;
+            runner.run_all(self.eval_jobs(&plan, &checkpoints, &store), plan.jobs)?;
         }
 
         // 5. results
-        let results = self.results(&plan, &runner, &variants, &checkpoints, &offline, &off, &s)?;
+        let results = self.results(
+            &plan,
+            &runner,
+            &variants,
+            &checkpoints,
+            &offline,
+            &off,
+            &s,
+            end_to_end,
+        )?;
         write_json(&dir.join("results.json"), &results)?;
         std::fs::write(dir.join("results.md"), results_md(&results))?;
         crate::plot::results_plot(&results, &dir.join("results.png"))?;
@@ -501,6 +543,173 @@ impl Args {
             print!("{}", results_md(&results));
         }
         Ok(0)
+    }
+
+    /// The offline measure of `c` (kept in `done/offline-NAME.json`; a rerun reads it back).
+    fn offline(
+        &self,
+        off: &Offline,
+        c: &Checkpoint,
+        test_key: &str,
+        train_key: Option<&str>,
+        plan: &Plan,
+    ) -> anyhow::Result<Value> {
+        let p = self
+            .out
+            .join("done")
+            .join(format!("offline-{}.json", c.name));
+        if p.is_file() {
+            return Ok(serde_json::from_slice(&std::fs::read(&p)?)?);
+        }
+        eprintln!("experiment: offline decision accuracy of {} …", c.name);
+        let r =
+            serde_json::to_value(off.measure(&c.dir, test_key, train_key, plan.offline_draws)?)?;
+        write_json(&p, &r)?;
+        Ok(r)
+    }
+
+    /// The closed-loop evaluations of `checkpoints`: one sample per plan, and for the h16 PTP
+    /// run's checkpoints also 8 (self-verification).
+    fn eval_jobs(&self, plan: &Plan, checkpoints: &[Checkpoint], store: &Path) -> Vec<Job> {
+        let mut evals = Vec::new();
+        for c in checkpoints {
+            let samples: &[usize] = if c.variant == "h16-ptp" {
+                &[1, 8]
+            } else {
+                &[1]
+            };
+            for &n in samples {
+                evals.push(Job {
+                    name: format!("eval-{}-s{n}", c.name),
+                    args: strs(&[
+                        "eval",
+                        "--task",
+                        &self.task,
+                        "--policy",
+                        &path(&c.dir),
+                        "--store",
+                        &path(store),
+                        "--episodes",
+                        &plan.eval_episodes.to_string(),
+                        "--seed",
+                        &EVAL_SEED.to_string(),
+                        "--samples",
+                        &n.to_string(),
+                        "--sampler",
+                        &plan.eval_sampler,
+                        "--denoise-steps",
+                        &plan.denoise_steps.to_string(),
+                        "--action-steps",
+                        &plan.action_steps.to_string(),
+                        "--threads",
+                        "1",
+                        "--out",
+                        &path(&self.out.join("eval").join(format!("{}-s{n}", c.name))),
+                        "--json",
+                    ]),
+                });
+            }
+        }
+        evals
+    }
+
+    /// The end-to-end h16 PTP policy's training (the baseline caching replaces), given the wall
+    /// time that stage 1, the cache of the training store and h16 PTP's stage 2 took. It runs
+    /// alone with `--jobs` threads, as the cached pipeline had the whole machine for that time
+    /// (stage 1 and the cache on every core, stage 2 one core per variant side by side). A short
+    /// probe run measures its speed the same way, so that its step count — and with it the
+    /// learning-rate schedule — fits that budget; `--time-limit` stops it there regardless.
+    fn end_to_end_job(
+        &self,
+        plan: &Plan,
+        runner: &Runner,
+        store: &Path,
+        stride: usize,
+    ) -> anyhow::Result<(Job, Value)> {
+        let secs = |name: &str| -> anyhow::Result<f64> {
+            let d = runner.done(name)?;
+            // a training resumed over several processes: its summed training time
+            Ok(d["report"]["train_seconds"]
+                .as_f64()
+                .or_else(|| d["seconds"].as_f64())
+                .unwrap_or(0.0))
+        };
+        let (s1, c1, s2) = (secs("stage1")?, secs("cache")?, secs("train-h16-ptp")?);
+        let budget = s1 + c1 + s2;
+        let runs = self.out.join("runs");
+        let args = |out: &Path, steps: u64| {
+            let mut a = strs(&[
+                "train",
+                "policy",
+                &path(store),
+                "--end-to-end",
+                "--out",
+                &path(out),
+                "--n-obs",
+                "16",
+                "--horizon",
+                "32",
+                "--subsample",
+                &stride.to_string(),
+                "--ptp",
+                "full",
+                "--backbone",
+                &plan.backbone,
+                "--steps",
+                &steps.to_string(),
+                "--ckpt-every",
+                &(steps / 10).max(10).to_string(),
+                "--threads",
+                &plan.jobs.to_string(),
+                "--resume",
+                "--json",
+                "--quiet",
+            ]);
+            a.extend(plan.recipe_args());
+            a
+        };
+        let probe = runs.join(format!("{E2E}-probe"));
+        runner.run_all(
+            vec![Job {
+                name: format!("probe-{E2E}"),
+                args: args(&probe, E2E_PROBE_STEPS),
+            }],
+            1,
+        )?;
+        let metrics = probe.join(ptpdata_trainer::train::METRICS);
+        let rate = std::fs::read_to_string(&metrics)
+            .ok()
+            .and_then(|t| {
+                t.lines()
+                    .last()
+                    .and_then(|l| l.split(',').nth(5).and_then(|v| v.parse::<f64>().ok()))
+            })
+            .filter(|r| *r > 0.0)
+            .with_context(|| format!("{}: no step rate in its last row", metrics.display()))?;
+        let steps = ((budget * rate).floor() as u64).max(1);
+        let mut a = args(&runs.join(E2E), steps);
+        // its validation loss about 20 times over the run, for the loss-against-time plot
+        a.extend(strs(&[
+            "--time-limit",
+            &format!("{budget:.1}"),
+            "--val-every",
+            &(steps / 20).max(1).to_string(),
+        ]));
+        let info = json!({
+            "budget_seconds": budget,
+            "stage1_seconds": s1,
+            "cache_seconds": c1,
+            "stage2_seconds": s2,
+            "probe_steps_per_s": rate,
+            "planned_steps": steps,
+        });
+        Ok((
+            Job {
+                name: format!("train-{E2E}"),
+                args: a,
+            },
+            info,
+        ))
     }
 
     fn collect_job(&self, name: &str, out: &Path, episodes: usize, seed: u64) -> Job {
@@ -573,8 +782,18 @@ impl Args {
         offline: &BTreeMap<String, Value>,
         off: &Offline,
         store: &Store,
+        end_to_end: Value,
     ) -> anyhow::Result<Value> {
         let train_frames = store.manifest().num_frames as f64 * 0.9;
+        // the wall time before a cached image variant's first step: stage 1 and the cache
+        let offset = if self.obs == "image" {
+            ["stage1", "cache"]
+                .iter()
+                .filter_map(|n| runner.done(n).ok()?["seconds"].as_f64())
+                .sum::<f64>()
+        } else {
+            0.0
+        };
         let mut rows = Vec::new();
         for c in checkpoints {
             let v = variants
@@ -614,11 +833,12 @@ impl Args {
                 "steps": c.steps,
                 "epochs": c.steps as f64 * plan.batch as f64 / train_frames,
                 "train_seconds": train["seconds"],
+                "time_offset_seconds": if v.name == E2E { 0.0 } else { offset },
                 "train_resumed_from": train["report"]["resumed_from"],
                 "peak_rss_mib": train["peak_rss_mib"],
                 // the run's last validation loss: not the kept quarter checkpoint's (its held-out
                 // losses are in `offline`)
-                "final_val_loss": if c.steps == plan.steps { train["report"]["last_val_loss"].clone() } else { Value::Null },
+                "final_val_loss": if c.name.ends_with("quarter") { Value::Null } else { train["report"]["last_val_loss"].clone() },
                 "checkpoint": path(&c.dir),
                 "recipe": cfg["recipe"],
                 "offline": offline.get(&c.name),
@@ -644,9 +864,7 @@ impl Args {
                 "held_out_episodes": off.test_episodes,
             },
             "collection": runner.done("collect").ok().map(|d| d["report"].clone()),
-            "end_to_end": if self.obs == "image" {
-                json!("not run: the closed-loop agent and the offline measure run policies on a cache (stage 2); an end-to-end policy's encoder-in-the-loop inference is not wired into them yet")
-            } else { Value::Null },
+            "end_to_end": end_to_end,
             "variants": rows,
         }))
     }
@@ -863,10 +1081,12 @@ struct OfflineReport {
     draws: usize,
     /// Denoising loss of the past tokens (before the current action) and of the current +
     /// future ones, on held-out windows and on training-store windows.
+    /// (The training-store losses are not measured for the end-to-end policy: they would need
+    /// its encoder run over the whole training store.)
     val_loss_past: Option<f64>,
     val_loss_future: f64,
     train_loss_past: Option<f64>,
-    train_loss_future: f64,
+    train_loss_future: Option<f64>,
     per_episode: Vec<Value>,
 }
 
@@ -988,7 +1208,7 @@ impl Offline {
         &self,
         ckpt: &Path,
         test_key: &str,
-        train_key: &str,
+        train_key: Option<&str>,
         draws: usize,
     ) -> anyhow::Result<OfflineReport> {
         let policy = Policy::load(ckpt, ptpdata_trainer::tch::Device::Cpu)
@@ -1042,16 +1262,22 @@ impl Offline {
             per_episode.push(json!({"episode": p.episode, "t": p.t, "target": p.target, "draws_correct": k, "draws": draws}));
         }
         let (vp, vf) = token_losses(&policy, &sampler)?;
-        let train_entry = CacheEntry::open(&self.store, train_key)?;
-        let train_sampler = cached_sampler(
-            &self.store,
-            &train_entry,
-            spec,
-            &c.action_key,
-            &Selection::All,
-            Access::Mmap,
-        )?;
-        let (tp, tf) = token_losses(&policy, &train_sampler)?;
+        let (tp, tf) = match train_key {
+            Some(k) => {
+                let train_entry = CacheEntry::open(&self.store, k)?;
+                let train_sampler = cached_sampler(
+                    &self.store,
+                    &train_entry,
+                    spec,
+                    &c.action_key,
+                    &Selection::All,
+                    Access::Mmap,
+                )?;
+                let (p, f) = token_losses(&policy, &train_sampler)?;
+                (p, Some(f))
+            }
+            None => (None, None),
+        };
         Ok(OfflineReport {
             decision_accuracy: hits as f64 / n.max(1) as f64,
             episodes_correct: ep_ok,

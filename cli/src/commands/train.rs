@@ -85,6 +85,11 @@ pub struct Common {
     /// under-trained policy of this very run; comma-separated).
     #[arg(long, value_delimiter = ',')]
     pub keep_checkpoint_at: Vec<u64>,
+    /// Stop once the run has trained this many seconds (summed over resumes), checkpointing
+    /// there: a budget in wall time, as the end-to-end baseline gets the time that stage 1, the
+    /// cache and stage 2 took. The learning-rate schedule still spans --steps.
+    #[arg(long)]
+    pub time_limit: Option<f64>,
     /// Seed of initialisation, windows, noise and dropout.
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
@@ -233,6 +238,7 @@ impl Common {
             seed: self.seed,
             grad_clip: self.clip_grad,
             keep_at: self.keep_checkpoint_at.clone(),
+            time_limit: self.time_limit,
             ..TrainOptions::default()
         }
     }
@@ -316,9 +322,17 @@ impl Common {
             print_json(&report)?;
         } else {
             println!(
-                "{what}: {} steps ({} resumed) in {:.1} s, loss {:.4}{}; checkpoint {}, metrics {}, plot {}",
+                "{what}: {} steps ({} resumed{}) in {:.1} s, loss {:.4}{}; checkpoint {}, metrics {}, plot {}",
                 report.step,
                 report.resumed_from,
+                if report.stopped_by_time_limit {
+                    format!(
+                        ", stopped at the time limit after {:.0} s of training",
+                        report.train_seconds
+                    )
+                } else {
+                    String::new()
+                },
                 report.seconds,
                 report.last_loss,
                 report
