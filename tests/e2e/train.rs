@@ -240,6 +240,30 @@ fn pipeline_resume_after_kill_and_bad_input() {
         o.stderr
     );
 
+    // --keep-best: the checkpoint at the lowest validation loss, named in the report
+    let best = d.path().join("best");
+    let o = ptpdata(&train_args(
+        &store,
+        &key,
+        &best,
+        &[
+            "--steps",
+            "30",
+            "--val-every",
+            "10",
+            "--keep-best",
+            "--json",
+        ],
+    ))
+    .ok();
+    let r: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let at = r["best_val"][1].as_u64().unwrap();
+    assert!([10, 20, 30].contains(&at), "{r}");
+    let cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(best.join("checkpoint-best/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(cfg["step"].as_u64(), Some(at));
+
     // the end-to-end baseline (encoder in the loop at n_obs 8) and caching a stage-1 run by its
     // directory
     let e2e = d.path().join("e2e");

@@ -73,6 +73,11 @@ pub struct TrainOptions {
     /// `steps`, so set `steps` to what fits (a stop by time is reported).
     #[serde(default)]
     pub time_limit: Option<f64>,
+    /// Keep a copy of the checkpoint at the lowest validation loss so far as
+    /// `RUN/checkpoint-best/` (chosen on the run's held-out episodes, never on evaluation seeds):
+    /// for a run whose validation loss turns up before its last step.
+    #[serde(default)]
+    pub keep_best: bool,
 }
 
 impl Default for TrainOptions {
@@ -96,6 +101,7 @@ impl Default for TrainOptions {
             seed: 42,
             keep_at: Vec::new(),
             time_limit: None,
+            keep_best: false,
         }
     }
 }
@@ -137,6 +143,8 @@ pub struct TrainReport {
     pub train_seconds: f64,
     /// Whether the run stopped at `time_limit` before `steps`.
     pub stopped_by_time_limit: bool,
+    /// The lowest validation loss and its step (with `keep_best`: `RUN/checkpoint-best/`).
+    pub best_val: Option<(f64, u64)>,
     /// The checkpoint directory.
     pub out: PathBuf,
 }
@@ -219,6 +227,8 @@ pub struct DecoderTrainer {
     pub obs_normalizer: Option<Normalizer>,
     /// Training seconds so far, summed over resumes (saved in `train.json`).
     pub train_seconds: f64,
+    /// The lowest validation loss so far and its step (saved in `train.json`).
+    pub best_val: Option<(f64, u64)>,
 }
 
 fn tensor(v: &[f32], shape: &[i64], device: Device) -> Tensor {
@@ -299,6 +309,7 @@ impl DecoderTrainer {
             device,
             obs_normalizer: None,
             train_seconds: 0.0,
+            best_val: None,
         })
     }
 
@@ -536,6 +547,7 @@ impl DecoderTrainer {
                 "options": self.opts,
                 "step": self.step,
                 "train_seconds": self.train_seconds,
+                "best_val": self.best_val,
             }),
         )?;
         self.export_encoder(t)?;
@@ -582,11 +594,12 @@ impl DecoderTrainer {
         self.step = self.opt.step;
         // runs checkpointed before the time was recorded resume from 0 s
         let jp = dir.join("train.json");
-        self.train_seconds = std::fs::read(&jp)
+        let j = std::fs::read(&jp)
             .ok()
             .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
-            .and_then(|v| v["train_seconds"].as_f64())
-            .unwrap_or(0.0);
+            .unwrap_or_default();
+        self.train_seconds = j["train_seconds"].as_f64().unwrap_or(0.0);
+        self.best_val = serde_json::from_value(j["best_val"].clone()).unwrap_or(None);
         Ok(())
     }
 }
@@ -757,6 +770,11 @@ pub fn train_model(
         if val_loss.is_some() {
             last_val = val_loss;
         }
+        let best = opts.keep_best
+            && val_loss.is_some_and(|v| v.is_finite() && tr.best_val.is_none_or(|b| v < b.0));
+        if best {
+            tr.best_val = val_loss.map(|v| (v, tr.step));
+        }
         let sl = StepLog {
             step: tr.step,
             total: opts.steps,
@@ -779,11 +797,14 @@ pub fn train_model(
         .ok();
         log(&sl);
         let keep = opts.keep_at.contains(&tr.step);
-        if tr.step % opts.ckpt_every.max(1) == 0 || last || keep {
+        if tr.step % opts.ckpt_every.max(1) == 0 || last || keep || best {
             metrics.flush().ok();
             tr.save(&ckpt, data)?;
             if keep {
                 keep_copy(&ckpt, &out.join(format!("{CHECKPOINT_DIR}-{}", tr.step)))?;
+            }
+            if best {
+                keep_copy(&ckpt, &out.join(format!("{CHECKPOINT_DIR}-best")))?;
             }
         }
     }
@@ -795,6 +816,7 @@ pub fn train_model(
         seconds: started.elapsed().as_secs_f64(),
         train_seconds: tr.train_seconds,
         stopped_by_time_limit: tr.step < opts.steps && out_of_time(&tr),
+        best_val: tr.best_val,
         out: out.to_path_buf(),
     })
 }

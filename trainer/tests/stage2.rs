@@ -899,3 +899,49 @@ fn textured_store(dir: &Path) -> Store {
     )
     .unwrap()
 }
+
+#[test]
+fn keep_best_copies_the_checkpoint_at_the_lowest_validation_loss() {
+    let f = fixture();
+    let (tr, va) = (
+        Selection::Train {
+            val_ratio: 0.2,
+            seed: 1,
+        },
+        Selection::Val {
+            val_ratio: 0.2,
+            seed: 1,
+        },
+    );
+    let (train, val) = (sampler(&f, tr), sampler(&f, va));
+    let d = data(&f, &train, Some(&val));
+    let out = f.store.root().join("best");
+    let o = TrainOptions {
+        keep_best: true,
+        // a high learning rate, so that the validation loss is not monotone
+        lr: 3e-2,
+        ckpt_every: 1000,
+        ..opts(60)
+    };
+    let mut vals = Vec::new();
+    let r = train_decoder(&d, cfg(), o.clone(), Device::Cpu, &out, false, &mut |s| {
+        if let Some(v) = s.val_loss {
+            vals.push((v, s.step));
+        }
+    })
+    .unwrap();
+    let min = vals
+        .iter()
+        .copied()
+        .fold((f64::MAX, 0), |a, b| if b.0 < a.0 { b } else { a });
+    assert_eq!(r.best_val, Some(min), "{vals:?}");
+    let best = Policy::load(&out.join("checkpoint-best"), Device::Cpu).unwrap();
+    assert_eq!(best.config.step, min.1);
+    // a resumed run remembers the best so far: a longer run keeps or improves on it
+    let more = TrainOptions { steps: 80, ..o };
+    let r2 = train_decoder(&d, cfg(), more, Device::Cpu, &out, true, &mut |_| {}).unwrap();
+    let (b2, s2) = r2.best_val.unwrap();
+    assert!(b2 <= min.0 && s2 >= min.1, "{:?} vs {min:?}", r2.best_val);
+    let best = Policy::load(&out.join("checkpoint-best"), Device::Cpu).unwrap();
+    assert_eq!(best.config.step, s2);
+}

@@ -90,6 +90,11 @@ pub struct Common {
     /// cache and stage 2 took. The learning-rate schedule still spans --steps.
     #[arg(long)]
     pub time_limit: Option<f64>,
+    /// Keep a copy of the checkpoint at the lowest validation loss so far as
+    /// RUN/checkpoint-best/ (chosen on the --val-ratio held-out episodes, never on evaluation
+    /// seeds), for a run whose validation loss turns up before its last step.
+    #[arg(long)]
+    pub keep_best: bool,
     /// Seed of initialisation, windows, noise and dropout.
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
@@ -239,6 +244,7 @@ impl Common {
             grad_clip: self.clip_grad,
             keep_at: self.keep_checkpoint_at.clone(),
             time_limit: self.time_limit,
+            keep_best: self.keep_best,
             ..TrainOptions::default()
         }
     }
