@@ -150,6 +150,10 @@ mod tests {
 
     #[test]
     fn hsv_round_trip_and_hue_turns() {
+        // libtorch's generator is process-global: tests that draw from it take turns
+        let _lock = crate::TEST_TORCH_RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         tch::manual_seed(3);
         let x = Tensor::rand([2, 3, 5, 7], (Kind::Float, tch::Device::Cpu));
         assert!(close(&hsv_to_rgb(&rgb_to_hsv(&x)), &x) < 1e-5);
@@ -162,6 +166,10 @@ mod tests {
 
     #[test]
     fn factors_of_one_are_the_identity_and_each_op_does_what_torchvision_does() {
+        // libtorch's generator is process-global: tests that draw from it take turns
+        let _lock = crate::TEST_TORCH_RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         tch::manual_seed(4);
         let x = Tensor::rand([2, 3, 6, 6], (Kind::Float, tch::Device::Cpu));
         let id = jitter_frames(&x, [1.0, 1.0, 1.0, 0.0], [3, 2, 1, 0]);

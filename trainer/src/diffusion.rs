@@ -150,6 +150,10 @@ mod tests {
 
     #[test]
     fn exact_noise_prediction_recovers_the_sample() {
+        // libtorch's generator is process-global: tests that draw from it take turns
+        let _lock = crate::TEST_TORCH_RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         // with the true noise as the prediction, DDIM from pure x_t lands on x0
         let s = Schedule::squaredcos_cap_v2(100);
         tch::manual_seed(1);

@@ -349,6 +349,10 @@ mod tests {
 
     #[test]
     fn shapes_and_traced_module_agree() {
+        // libtorch's generator is process-global: tests that draw from it take turns
+        let _lock = crate::TEST_TORCH_RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         tch::set_num_threads(1);
         tch::manual_seed(0);
         for backbone in [Backbone::SmallCnn, Backbone::Resnet18] {
@@ -393,6 +397,10 @@ mod tests {
 
     #[test]
     fn signed_images_are_the_unsigned_encoder_on_2x_minus_1() {
+        // libtorch's generator is process-global: tests that draw from it take turns
+        let _lock = crate::TEST_TORCH_RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         tch::manual_seed(1);
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let cfg = EncoderConfig {

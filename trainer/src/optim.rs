@@ -242,6 +242,10 @@ mod tests {
 
     #[test]
     fn adamw_minimises_a_quadratic_like_pytorch() {
+        // libtorch's generator is process-global: tests that draw from it take turns
+        let _lock = crate::TEST_TORCH_RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         // one parameter, f = (p - 3)^2, lr 0.1: PyTorch's AdamW(lr=0.1, betas=(0.9, 0.95),
         // weight_decay=0) moves p by ~lr per step at first
         let vs = nn::VarStore::new(tch::Device::Cpu);
@@ -267,6 +271,10 @@ mod tests {
 
     #[test]
     fn ema_decay_ramps_up() {
+        // libtorch's generator is process-global: tests that draw from it take turns
+        let _lock = crate::TEST_TORCH_RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let e = Ema::new(&vs, 0.75, 0.9999);
         assert_eq!(e.decay(0), 0.0);
