@@ -46,7 +46,7 @@ impl Agent {
     /// (see [`policy_encoder`]; `store` is then not read).
     pub fn open(run: &Path, store: &Path, opts: SampleOptions, device: Device) -> Result<Agent> {
         let policy = Policy::load(run, device)?;
-        let encoder = match policy.config.cache_key.clone() {
+        let (encoder, what) = match policy.config.cache_key.clone() {
             Some(key) => {
                 let store = Store::open(store)?;
                 let entry = CacheEntry::open(&store, &key)?;
@@ -55,7 +55,6 @@ impl Agent {
             }
             None => policy_encoder(run, &policy, device)?,
         };
-        let (encoder, what) = encoder;
         let c = &policy.config.decoder;
         if encoder.dim() != c.obs_dim {
             return Err(Error::Input(format!(

@@ -492,6 +492,30 @@ fn image_store(dir: &Path) -> Store {
     .unwrap()
 }
 
+/// The data of an image model trained with its encoder in the loop on `train` (no validation).
+fn image_data<'a>(store: &Store, train: &'a Sampler) -> DecoderData<'a> {
+    DecoderData {
+        train,
+        val: None,
+        normalizer: normalizer(store),
+        obs_normalizer: None,
+        action_key: "actions".into(),
+        cache_key: None,
+        store_content_hash: store.manifest().content_hash.clone(),
+    }
+}
+
+/// A one-layer decoder of 2-d actions over `obs_dim`-d tokens, no dropout.
+fn tiny_cfg(obs_dim: usize, spec: WindowSpec) -> DecoderConfig {
+    DecoderConfig {
+        layers: 1,
+        heads: 2,
+        width: 32,
+        dropout: 0.0,
+        ..DecoderConfig::paper(2, obs_dim, spec.n_obs, spec.horizon)
+    }
+}
+
 /// The columns an image model's sampler reads: the camera `obs.cam`, then `lowdim`, then the
 /// actions.
 fn image_frames(store: &Store, lowdim: &[&str]) -> std::sync::Arc<ptpdata_sampler::StackedFrames> {
@@ -544,22 +568,8 @@ fn stage1_loss_falls_and_its_encoder_builds_a_cache() {
         lowdim_keys: vec![],
         lowdim_dims: vec![],
     };
-    let d = DecoderData {
-        train: &train,
-        val: None,
-        normalizer: normalizer(&store),
-        obs_normalizer: None,
-        action_key: "actions".into(),
-        cache_key: None,
-        store_content_hash: store.manifest().content_hash.clone(),
-    };
-    let cfg = DecoderConfig {
-        layers: 1,
-        heads: 2,
-        width: 32,
-        dropout: 0.0,
-        ..DecoderConfig::paper(2, encoder.output_dim(), spec.n_obs, spec.horizon)
-    };
+    let d = image_data(&store, &train);
+    let cfg = tiny_cfg(encoder.output_dim(), spec);
     let out = tmp.path().join("stage1");
     let mut losses = Vec::new();
     train_model(
@@ -743,22 +753,8 @@ fn an_end_to_end_policy_acts_through_its_own_encoder_as_it_was_trained() {
         lowdim_keys: vec!["obs.state".into()],
         lowdim_dims: vec![2],
     };
-    let d = DecoderData {
-        train: &train,
-        val: None,
-        normalizer: normalizer(&store),
-        obs_normalizer: None,
-        action_key: "actions".into(),
-        cache_key: None,
-        store_content_hash: store.manifest().content_hash.clone(),
-    };
-    let cfg = DecoderConfig {
-        layers: 1,
-        heads: 2,
-        width: 32,
-        dropout: 0.0,
-        ..DecoderConfig::paper(2, 10, spec.n_obs, spec.horizon)
-    };
+    let d = image_data(&store, &train);
+    let cfg = tiny_cfg(10, spec);
     let out = tmp.path().join("e2e");
     let o = TrainOptions {
         ptp: Ptp::Full,
