@@ -309,7 +309,11 @@ pub fn results_plot(r: &serde_json::Value, out: &Path) -> anyhow::Result<()> {
     let (px0, px1) = (640.0, 980.0);
     let mut curves = Vec::new();
     for row in &rows {
-        if row["name"].as_str().is_some_and(|n| n.ends_with("quarter")) {
+        if row["name"]
+            .as_str()
+            .is_some_and(|n| n.ends_with("quarter") || n.ends_with("-best"))
+        {
+            // kept copies of h16-ptp's run: the same curve
             continue;
         }
         let Some(ck) = row["checkpoint"].as_str() else {

@@ -57,6 +57,12 @@ fn a_tiny_experiment_reports_every_variant_and_a_rerun_redoes_nothing() {
         assert_eq!(v["recipe"]["action_norm"], "dp-abs-pose");
     }
     assert_eq!(r["variants"][3]["steps"], 6, "the quarter checkpoint");
+    // validated only at its last step, the best checkpoint is the final one: no extra row
+    assert_eq!(r["best_checkpoint"]["step"], 24, "{}", r["best_checkpoint"]);
+    assert_eq!(r["best_checkpoint"]["evaluated"], false);
+    assert!(out
+        .join("runs/h16-ptp/checkpoint-best/config.json")
+        .is_file());
     assert_eq!(r["variants"][1]["subsample"], 8);
     // per-episode outcome and target in the closed-loop records
     let ep = std::fs::read_to_string(out.join("eval/h16-ptp-s8/episodes.jsonl")).unwrap();
@@ -79,6 +85,31 @@ fn a_tiny_experiment_reports_every_variant_and_a_rerun_redoes_nothing() {
     );
     let r2: serde_json::Value = serde_json::from_str(&again.stdout).unwrap();
     assert_eq!(r2["variants"], r["variants"]);
+    // h16 PTP's training step run again (its marker gone): what was made from it — its offline measures and
+    // evaluations, the quarter checkpoint's too — is redone, the old results kept aside; h2's
+    // and no-PTP's are not
+    std::fs::remove_file(out.join("done/train-h16-ptp.json")).unwrap();
+    ptpdata(&args).ok();
+    let now = std::fs::read_to_string(out.join("commands.txt")).unwrap();
+    let redone: Vec<&str> = now[commands.len()..]
+        .lines()
+        .map(|l| l.split_whitespace().nth(1).unwrap())
+        .collect();
+    assert_eq!(redone, ["train", "eval", "eval", "eval", "eval"], "{now}");
+    assert!(!now[commands.len()..].contains("runs/h2"));
+    let stale: Vec<String> = std::fs::read_dir(out.join("stale"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .collect();
+    for s in [
+        "h16-ptp-s1-",
+        "h16-ptp-quarter-s8-",
+        "eval-h16-ptp-s8-",
+        "offline-h16-ptp-",
+    ] {
+        assert!(stale.iter().any(|n| n.starts_with(s)), "{s} in {stale:?}");
+    }
+    assert!(!stale.iter().any(|n| n.contains("h2")), "{stale:?}");
 }
 
 #[test]

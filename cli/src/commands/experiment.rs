@@ -190,6 +190,34 @@ struct Checkpoint {
 struct Job {
     name: String,
     args: Vec<String>,
+    /// The steps whose results this one is made from: when one of them has been redone since
+    /// this one finished, this one is redone too (a retrained policy is evaluated again).
+    after: Vec<String>,
+    /// What the step writes and a rerun would build on (a training's run directory, which
+    /// `--resume` continues; an evaluation's folder): moved aside to `DIR/stale/`, never
+    /// deleted, when the step is redone.
+    output: Option<PathBuf>,
+}
+
+impl Job {
+    fn new(name: impl Into<String>, args: Vec<String>) -> Job {
+        Job {
+            name: name.into(),
+            args,
+            after: Vec::new(),
+            output: None,
+        }
+    }
+
+    fn after<S: AsRef<str>>(mut self, steps: &[S]) -> Job {
+        self.after = steps.iter().map(|s| s.as_ref().to_string()).collect();
+        self
+    }
+
+    fn output(mut self, p: PathBuf) -> Job {
+        self.output = Some(p);
+        self
+    }
 }
 
 impl Plan {
@@ -321,14 +349,8 @@ impl Args {
             b.push(path(&test_store));
             runner.run_all(
                 vec![
-                    Job {
-                        name: "cache".into(),
-                        args: a,
-                    },
-                    Job {
-                        name: "cache-test".into(),
-                        args: b,
-                    },
+                    Job::new("cache", a).after(&["collect"]),
+                    Job::new("cache-test", b).after(&["collect-test"]),
                 ],
                 1,
             )?;
@@ -336,9 +358,9 @@ impl Args {
         } else {
             let stage1 = dir.join("runs/stage1");
             runner.run_all(
-                vec![Job {
-                    name: "stage1".into(),
-                    args: strs(&[
+                vec![Job::new(
+                    "stage1",
+                    strs(&[
                         "train",
                         "encoder",
                         &path(&store),
@@ -360,21 +382,17 @@ impl Args {
                         "--json",
                         "--quiet",
                     ]),
-                }],
+                )
+                .after(&["collect"])
+                .output(stage1.clone())],
                 1,
             )?;
             let enc =
                 |st: &Path| strs(&["cache", "--encoder", &path(&stage1), &path(st), "--json"]);
             runner.run_all(
                 vec![
-                    Job {
-                        name: "cache".into(),
-                        args: enc(&store),
-                    },
-                    Job {
-                        name: "cache-test".into(),
-                        args: enc(&test_store),
-                    },
+                    Job::new("cache", enc(&store)).after(&["collect", "stage1"]),
+                    Job::new("cache-test", enc(&test_store)).after(&["collect-test", "stage1"]),
                 ],
                 1,
             )?;
@@ -419,11 +437,16 @@ impl Args {
             if v.name == "h16-ptp" {
                 a.push("--keep-checkpoint-at".into());
                 a.push((plan.steps / 4).to_string());
+                // the checkpoint at its lowest validation loss (the collection's --val-ratio
+                // episodes, never the evaluation seeds): PTP can overfit (aloha-return with the
+                // cube's pose), and this is the row that shows what stopping early would give
+                a.push("--keep-best".into());
             }
-            train.push(Job {
-                name: format!("train-{}", v.name),
-                args: a,
-            });
+            train.push(
+                Job::new(format!("train-{}", v.name), a)
+                    .after(&["cache"])
+                    .output(run),
+            );
         }
         runner.run_all(train, plan.jobs)?;
         let mut checkpoints: Vec<Checkpoint> = variants
@@ -438,7 +461,7 @@ impl Args {
         let quarter = plan.steps / 4;
         if variants.iter().any(|v| v.name == "h16-ptp") {
             checkpoints.push(Checkpoint {
-                name: "h16-ptp-quarter".into(),
+                name: format!("h16-ptp{QUARTER}"),
                 variant: "h16-ptp",
                 dir: dir
                     .join("runs/h16-ptp")
@@ -446,13 +469,19 @@ impl Args {
                 steps: quarter,
             });
         }
+        let mut best_checkpoint = Value::Null;
+        if variants.iter().any(|v| v.name == "h16-ptp") {
+            let (c, note) = best_checkpoint_of(&dir.join("runs/h16-ptp"), plan.steps)?;
+            best_checkpoint = note;
+            checkpoints.extend(c);
+        }
 
         // 4a. offline, on the held-out demonstrations (in this process, before the long evals)
         ptpdata_trainer::tch::set_num_threads(plan.jobs as i32);
         let off = Offline::new(&self.task, &store, &test_store, &lowdim)?;
         let mut offline = BTreeMap::new();
         for c in &checkpoints {
-            let r = self.offline(&off, c, &test_key, Some(&key), &plan)?;
+            let r = self.offline(&runner, &off, c, &test_key, Some(&key), &plan)?;
             offline.insert(c.name.clone(), r);
         }
         // 3b. the end-to-end baseline (--obs image): alone, on the cores the cached pipeline had,
@@ -481,20 +510,21 @@ impl Args {
             end_to_end["stopped_by_time_limit"] = report["stopped_by_time_limit"].clone();
             // its own embeddings of the held-out demonstrations, for the offline measure
             runner.run_all(
-                vec![Job {
-                    name: format!("cache-test-{E2E}"),
-                    args: strs(&[
+                vec![Job::new(
+                    format!("cache-test-{E2E}"),
+                    strs(&[
                         "cache",
                         "--encoder",
                         &path(&c.dir.join("encoder_ema.pt")),
                         &path(&test_store),
                         "--json",
                     ]),
-                }],
+                )
+                .after(&["collect-test".to_string(), format!("train-{E2E}")])],
                 1,
             )?;
             let k = runner.key(&format!("cache-test-{E2E}"))?;
-            let r = self.offline(&off, &c, &k, None, &plan)?;
+            let r = self.offline(&runner, &off, &c, &k, None, &plan)?;
             offline.insert(c.name.clone(), r);
             variants.push(Variant {
                 name: E2E,
@@ -525,6 +555,7 @@ impl Args {
             &off,
             &s,
             end_to_end,
+            best_checkpoint,
         )?;
         write_json(&dir.join("results.json"), &results)?;
         std::fs::write(dir.join("results.md"), results_md(&results))?;
@@ -545,26 +576,37 @@ impl Args {
         Ok(0)
     }
 
-    /// The offline measure of `c` (kept in `done/offline-NAME.json`; a rerun reads it back).
+    /// The offline measure of `c` (kept in `done/offline-NAME.json`; a rerun reads it back
+    /// unless the policy or the held-out embeddings were made again since).
     fn offline(
         &self,
+        runner: &Runner,
         off: &Offline,
         c: &Checkpoint,
         test_key: &str,
         train_key: Option<&str>,
         plan: &Plan,
     ) -> anyhow::Result<Value> {
-        let p = self
-            .out
-            .join("done")
-            .join(format!("offline-{}.json", c.name));
-        if p.is_file() {
-            return Ok(serde_json::from_slice(&std::fs::read(&p)?)?);
+        let name = format!("offline-{}", c.name);
+        let mut after = vec![format!("train-{}", c.variant)];
+        after.push(if c.variant == E2E {
+            format!("cache-test-{E2E}")
+        } else {
+            "cache-test".into()
+        });
+        if runner.is_done(&Job::new(name.as_str(), Vec::new()).after(&after))? {
+            let mut r = runner.done(&name)?;
+            if let Some(o) = r.as_object_mut() {
+                o.remove("inputs");
+            }
+            return Ok(r);
         }
         eprintln!("experiment: offline decision accuracy of {} …", c.name);
         let r =
             serde_json::to_value(off.measure(&c.dir, test_key, train_key, plan.offline_draws)?)?;
-        write_json(&p, &r)?;
+        let mut rec = r.clone();
+        rec["inputs"] = runner.inputs(&after)?;
+        write_json(&runner.marker(&name), &rec)?;
         Ok(r)
     }
 
@@ -579,35 +621,40 @@ impl Args {
                 &[1]
             };
             for &n in samples {
-                evals.push(Job {
-                    name: format!("eval-{}-s{n}", c.name),
-                    args: strs(&[
-                        "eval",
-                        "--task",
-                        &self.task,
-                        "--policy",
-                        &path(&c.dir),
-                        "--store",
-                        &path(store),
-                        "--episodes",
-                        &plan.eval_episodes.to_string(),
-                        "--seed",
-                        &EVAL_SEED.to_string(),
-                        "--samples",
-                        &n.to_string(),
-                        "--sampler",
-                        &plan.eval_sampler,
-                        "--denoise-steps",
-                        &plan.denoise_steps.to_string(),
-                        "--action-steps",
-                        &plan.action_steps.to_string(),
-                        "--threads",
-                        "1",
-                        "--out",
-                        &path(&self.out.join("eval").join(format!("{}-s{n}", c.name))),
-                        "--json",
-                    ]),
-                });
+                let out = self.out.join("eval").join(format!("{}-s{n}", c.name));
+                evals.push(
+                    Job::new(
+                        format!("eval-{}-s{n}", c.name),
+                        strs(&[
+                            "eval",
+                            "--task",
+                            &self.task,
+                            "--policy",
+                            &path(&c.dir),
+                            "--store",
+                            &path(store),
+                            "--episodes",
+                            &plan.eval_episodes.to_string(),
+                            "--seed",
+                            &EVAL_SEED.to_string(),
+                            "--samples",
+                            &n.to_string(),
+                            "--sampler",
+                            &plan.eval_sampler,
+                            "--denoise-steps",
+                            &plan.denoise_steps.to_string(),
+                            "--action-steps",
+                            &plan.action_steps.to_string(),
+                            "--threads",
+                            "1",
+                            "--out",
+                            &path(&out),
+                            "--json",
+                        ]),
+                    )
+                    .after(&[format!("train-{}", c.variant)])
+                    .output(out),
+                );
             }
         }
         evals
@@ -670,10 +717,11 @@ impl Args {
         };
         let probe = runs.join(format!("{E2E}-probe"));
         runner.run_all(
-            vec![Job {
-                name: format!("probe-{E2E}"),
-                args: args(&probe, E2E_PROBE_STEPS),
-            }],
+            vec![
+                Job::new(format!("probe-{E2E}"), args(&probe, E2E_PROBE_STEPS))
+                    .after(&["collect"])
+                    .output(probe.clone()),
+            ],
             1,
         )?;
         let metrics = probe.join(ptpdata_trainer::train::METRICS);
@@ -703,19 +751,22 @@ impl Args {
             "probe_steps_per_s": rate,
             "planned_steps": steps,
         });
-        Ok((
-            Job {
-                name: format!("train-{E2E}"),
-                args: a,
-            },
-            info,
-        ))
+        // redone (from scratch) when its budget's parts or its speed were measured again
+        let job = Job::new(format!("train-{E2E}"), a)
+            .after(&[
+                "stage1".to_string(),
+                "cache".into(),
+                "train-h16-ptp".into(),
+                format!("probe-{E2E}"),
+            ])
+            .output(runs.join(E2E));
+        Ok((job, info))
     }
 
     fn collect_job(&self, name: &str, out: &Path, episodes: usize, seed: u64) -> Job {
-        Job {
-            name: name.into(),
-            args: strs(&[
+        Job::new(
+            name,
+            strs(&[
                 "collect",
                 &self.task,
                 "--episodes",
@@ -730,7 +781,7 @@ impl Args {
                 "--json",
                 "--quiet",
             ]),
-        }
+        )
     }
 
     /// The robot's own state, and with `--obs lowdim-object` the object's pose after it.
@@ -783,6 +834,7 @@ impl Args {
         off: &Offline,
         store: &Store,
         end_to_end: Value,
+        best_checkpoint: Value,
     ) -> anyhow::Result<Value> {
         let train_frames = store.manifest().num_frames as f64 * 0.9;
         // the wall time before a cached image variant's first step: stage 1 and the cache
@@ -825,7 +877,7 @@ impl Args {
             )?;
             rows.push(json!({
                 "name": c.name,
-                "label": if c.name.ends_with("quarter") { "h16 PTP, ¼ of the steps" } else { v.label },
+                "label": c.label(v),
                 "n_obs": v.n_obs,
                 "horizon": v.horizon,
                 "subsample": v.subsample,
@@ -836,9 +888,9 @@ impl Args {
                 "time_offset_seconds": if v.name == E2E { 0.0 } else { offset },
                 "train_resumed_from": train["report"]["resumed_from"],
                 "peak_rss_mib": train["peak_rss_mib"],
-                // the run's last validation loss: not the kept quarter checkpoint's (its held-out
-                // losses are in `offline`)
-                "final_val_loss": if c.name.ends_with("quarter") { Value::Null } else { train["report"]["last_val_loss"].clone() },
+                // the run's last validation loss: not a kept checkpoint's (its held-out losses
+                // are in `offline`)
+                "final_val_loss": if c.kept() { Value::Null } else { train["report"]["last_val_loss"].clone() },
                 "checkpoint": path(&c.dir),
                 "recipe": cfg["recipe"],
                 "offline": offline.get(&c.name),
@@ -865,9 +917,71 @@ impl Args {
             },
             "collection": runner.done("collect").ok().map(|d| d["report"].clone()),
             "end_to_end": end_to_end,
+            "best_checkpoint": best_checkpoint,
             "variants": rows,
         }))
     }
+}
+
+impl Checkpoint {
+    /// A copy the run kept on the way (¼ of the steps, lowest validation loss), not its end.
+    fn kept(&self) -> bool {
+        self.name.ends_with(QUARTER) || self.name.ends_with(BEST)
+    }
+
+    fn label(&self, v: &Variant) -> String {
+        if self.name.ends_with(QUARTER) {
+            "h16 PTP, ¼ of the steps".into()
+        } else if self.name.ends_with(BEST) {
+            format!("h16 PTP, best validation (step {})", self.steps)
+        } else {
+            v.label.into()
+        }
+    }
+}
+
+/// Suffix of the checkpoint kept at ¼ of the steps.
+const QUARTER: &str = "-quarter";
+/// Suffix of the checkpoint kept at the lowest validation loss.
+const BEST: &str = "-best";
+
+/// The h16 PTP run's best-validation checkpoint (`train --keep-best`) as a policy to evaluate,
+/// unless it is the final one (nothing new to measure) or the run was trained without it; the
+/// second value says which, for `results.json`.
+fn best_checkpoint_of(run: &Path, steps: u64) -> anyhow::Result<(Option<Checkpoint>, Value)> {
+    let best = run.join(format!("{}-best", ptpdata_trainer::train::CHECKPOINT_DIR));
+    let info = run
+        .join(ptpdata_trainer::train::CHECKPOINT_DIR)
+        .join("train.json");
+    let j: Value = serde_json::from_slice(
+        &std::fs::read(&info).with_context(|| format!("cannot read {}", info.display()))?,
+    )
+    .with_context(|| format!("{}: not JSON", info.display()))?;
+    let (loss, step) = match (j["best_val"][0].as_f64(), j["best_val"][1].as_u64()) {
+        (Some(l), Some(s)) if best.join("config.json").is_file() => (l, s),
+        _ => {
+            let why = format!(
+                "not kept: {} was trained without --keep-best (or without validation); remove it and done/train-h16-ptp.json to train it again with it",
+                run.display()
+            );
+            eprintln!("experiment: {why}");
+            return Ok((None, json!({ "evaluated": false, "note": why })));
+        }
+    };
+    let note =
+        json!({ "step": step, "val_loss": loss, "evaluated": step != steps, "dir": path(&best) });
+    if step == steps {
+        return Ok((None, note));
+    }
+    Ok((
+        Some(Checkpoint {
+            name: format!("h16-ptp{BEST}"),
+            variant: "h16-ptp",
+            dir: best,
+            steps: step,
+        }),
+        note,
+    ))
 }
 
 /// Opens `store` and checks that it holds `task`'s episodes (its `env.sim.task`).
@@ -956,12 +1070,81 @@ impl Runner {
             .with_context(|| format!("{name}: the cache report names no key"))
     }
 
+    /// What `steps` are now, for a marker: each one's marker digest (null while it has none).
+    fn inputs(&self, steps: &[String]) -> anyhow::Result<Value> {
+        let mut m = serde_json::Map::new();
+        for s in steps {
+            let p = self.marker(s);
+            let v = match std::fs::read(&p) {
+                Ok(b) => json!(blake3::hash(&b).to_hex().to_string()),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => Value::Null,
+                Err(e) => return Err(e).with_context(|| format!("cannot read {}", p.display())),
+            };
+            m.insert(s.clone(), v);
+        }
+        Ok(Value::Object(m))
+    }
+
+    /// Whether `j` has finished and nothing it was made from has been redone since. A step that
+    /// is stale is made ready to run again: its marker and its output go to `DIR/stale/`
+    /// (kept, not deleted). Markers written before steps recorded their inputs count as done.
+    fn is_done(&self, j: &Job) -> anyhow::Result<bool> {
+        let p = self.marker(&j.name);
+        if !p.is_file() {
+            return Ok(false);
+        }
+        let rec = self.done(&j.name)?;
+        let Some(then) = rec.get("inputs").and_then(Value::as_object) else {
+            return Ok(true);
+        };
+        let now = self.inputs(&j.after)?;
+        let changed: Vec<&String> = j
+            .after
+            .iter()
+            .filter(|s| then.get(*s).is_some_and(|t| *t != now[s.as_str()]))
+            .collect();
+        if changed.is_empty() {
+            return Ok(true);
+        }
+        let stale = self.dir.join("stale");
+        std::fs::create_dir_all(&stale)
+            .with_context(|| format!("cannot create {}", stale.display()))?;
+        let stamp = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        let aside = |from: &Path, name: String| -> anyhow::Result<()> {
+            let to = stale.join(name);
+            std::fs::rename(from, &to).with_context(|| {
+                format!("cannot move {} aside to {}", from.display(), to.display())
+            })
+        };
+        eprintln!(
+            "experiment: {} is redone: {} {} redone since it finished (the old result is kept under {})",
+            j.name,
+            changed.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
+            if changed.len() == 1 { "was" } else { "were" },
+            stale.display()
+        );
+        if let Some(out) = j.output.as_ref().filter(|o| o.exists()) {
+            let base = out.file_name().map(|f| f.to_string_lossy().to_string());
+            aside(
+                out,
+                format!("{}-{stamp}", base.unwrap_or_else(|| j.name.clone())),
+            )?;
+        }
+        aside(&p, format!("{}-{stamp}.json", j.name))?;
+        Ok(false)
+    }
+
     /// Runs the unfinished ones of `jobs`, `n` at a time.
     fn run_all(&self, jobs: Vec<Job>, n: usize) -> anyhow::Result<()> {
-        let todo: Vec<Job> = jobs
-            .into_iter()
-            .filter(|j| !self.marker(&j.name).is_file())
-            .collect();
+        let mut todo = Vec::new();
+        for j in jobs {
+            if !self.is_done(&j)? {
+                todo.push(j);
+            }
+        }
         if todo.is_empty() {
             return Ok(());
         }
@@ -1025,6 +1208,7 @@ impl Runner {
             &self.marker(&j.name),
             &json!({
                 "command": format!("ptpdata {}", shell_words(&j.args)),
+                "inputs": self.inputs(&j.after)?,
                 "seconds": run.seconds,
                 "peak_rss_mib": run.peak_rss_bytes as f64 / (1024.0 * 1024.0),
                 "report": report,
@@ -1417,4 +1601,112 @@ pub fn results_md(r: &Value) -> String {
         }
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run_with(best_val: Value, best_dir: bool) -> tempfile::TempDir {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(d.path().join("checkpoint")).unwrap();
+        std::fs::write(
+            d.path().join("checkpoint/train.json"),
+            json!({ "step": 40, "best_val": best_val }).to_string(),
+        )
+        .unwrap();
+        if best_dir {
+            std::fs::create_dir_all(d.path().join("checkpoint-best")).unwrap();
+            std::fs::write(d.path().join("checkpoint-best/config.json"), "{}").unwrap();
+        }
+        d
+    }
+
+    #[test]
+    fn a_step_is_redone_when_what_it_was_made_from_was_redone_and_its_old_output_is_kept() {
+        let d = tempfile::tempdir().unwrap();
+        let runner = Runner {
+            exe: PathBuf::from("ptpdata"),
+            dir: d.path().to_path_buf(),
+            jobs: 1,
+        };
+        std::fs::create_dir_all(d.path().join("done")).unwrap();
+        std::fs::write(runner.marker("train"), r#"{"seconds": 1}"#).unwrap();
+        let out = d.path().join("eval/x");
+        std::fs::create_dir_all(&out).unwrap();
+        std::fs::write(out.join("episodes.jsonl"), "{}\n").unwrap();
+        let job = || {
+            Job::new("eval", Vec::new())
+                .after(&["train", "other"])
+                .output(out.clone())
+        };
+        let rec = json!({ "inputs": runner.inputs(&job().after).unwrap() });
+        assert_eq!(rec["inputs"]["other"], Value::Null, "not run: null");
+        std::fs::write(runner.marker("eval"), rec.to_string()).unwrap();
+        assert!(runner.is_done(&job()).unwrap());
+        // the training is redone: the evaluation is stale, its marker and folder moved aside
+        std::fs::write(runner.marker("train"), r#"{"seconds": 2}"#).unwrap();
+        assert!(!runner.is_done(&job()).unwrap());
+        assert!(!runner.marker("eval").exists() && !out.exists());
+        let stale: Vec<String> = std::fs::read_dir(d.path().join("stale"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .collect();
+        assert_eq!(stale.len(), 2, "{stale:?}");
+        let kept = stale.iter().find(|n| n.starts_with("x-")).unwrap();
+        assert!(d
+            .path()
+            .join("stale")
+            .join(kept)
+            .join("episodes.jsonl")
+            .is_file());
+        assert!(stale
+            .iter()
+            .any(|n| n.starts_with("eval-") && n.ends_with(".json")));
+        assert!(!runner.is_done(&job()).unwrap(), "not run again yet");
+        // a marker from before steps recorded their inputs: done as it was
+        std::fs::write(runner.marker("eval"), r#"{"seconds": 3}"#).unwrap();
+        assert!(runner.is_done(&job()).unwrap());
+        // a dependency added to the code since: not a reason to redo
+        std::fs::write(
+            runner.marker("eval"),
+            json!({ "inputs": runner.inputs(&["train".to_string()]).unwrap() }).to_string(),
+        )
+        .unwrap();
+        assert!(runner.is_done(&job()).unwrap());
+    }
+
+    #[test]
+    fn the_best_validation_checkpoint_is_evaluated_only_when_it_is_not_the_last() {
+        // lowest validation loss at step 10 of 40: a row of its own
+        let d = run_with(json!([0.25, 10]), true);
+        let (c, note) = best_checkpoint_of(d.path(), 40).unwrap();
+        let c = c.expect("a checkpoint to evaluate");
+        assert_eq!(
+            (c.name.as_str(), c.variant, c.steps),
+            ("h16-ptp-best", "h16-ptp", 10)
+        );
+        assert_eq!(c.dir, d.path().join("checkpoint-best"));
+        assert!(c.kept());
+        assert_eq!(
+            (note["step"].clone(), note["evaluated"].clone()),
+            (json!(10), json!(true))
+        );
+        // at the last step it is the final checkpoint: nothing new to measure
+        let d = run_with(json!([0.25, 40]), true);
+        let (c, note) = best_checkpoint_of(d.path(), 40).unwrap();
+        assert!(c.is_none());
+        assert_eq!(note["evaluated"], false);
+        assert_eq!(note["step"], 40);
+        // a run trained without --keep-best: said, not guessed
+        for (bv, dir) in [(Value::Null, false), (json!([0.25, 10]), false)] {
+            let d = run_with(bv, dir);
+            let (c, note) = best_checkpoint_of(d.path(), 40).unwrap();
+            assert!(c.is_none());
+            assert!(
+                note["note"].as_str().unwrap().contains("--keep-best"),
+                "{note}"
+            );
+        }
+    }
 }
