@@ -460,6 +460,50 @@ fn collect_validate_and_evaluate_square_long() {
     assert_eq!(e["steps"], 5, "{e}");
     // at stride 2 the first executed action enters the history at step 2: steps 2–4 verify
     assert_eq!(e["verified_plans"], 3, "{e}");
+    // `predict` reads an end-to-end policy's observations from the store's cache of its own
+    // encoder export, and says how to build it while there is none
+    let predict = || {
+        ptpdata(&[
+            "predict".as_ref(),
+            e2e.as_os_str(),
+            "--store".as_ref(),
+            store.as_os_str(),
+            "--t".as_ref(),
+            "6".as_ref(),
+            "--samples".as_ref(),
+            "2".as_ref(),
+            "--steps".as_ref(),
+            "2".as_ref(),
+            "--json".as_ref(),
+        ])
+    };
+    let o = predict();
+    assert_ne!(o.code, 0);
+    let export = e2e.join("checkpoint/encoder_ema.pt");
+    assert!(
+        o.stderr
+            .contains(&format!("ptpdata cache --encoder {}", export.display())),
+        "{}",
+        o.stderr
+    );
+    ptpdata(&[
+        "cache".as_ref(),
+        "--encoder".as_ref(),
+        export.as_os_str(),
+        store.as_os_str(),
+    ])
+    .ok();
+    let o = predict().ok();
+    let p: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    assert_eq!(
+        (p["t"].clone(), p["samples"].clone()),
+        (6.into(), 2.into()),
+        "{p}"
+    );
+    assert_eq!(
+        p["recorded"][0].as_array().unwrap().len(),
+        p["actions"][0].as_array().unwrap().len()
+    );
 
     let o = trained("square-long", &[]);
     assert_eq!(o.code, 2);

@@ -1,6 +1,11 @@
 //! `ptpdata predict RUN --store STORE --episode E --t T`: self-verified inference at one step of a
 //! recorded episode — the observation history from the policy's cache, the executed past from
 //! the store's actions — next to the action that was really taken.
+//!
+//! A policy trained with its encoder in the loop (`train policy --end-to-end`) has no cache of
+//! its own; it reads the store's cache of the encoder it acts through (the EMA export beside its
+//! checkpoint, `ptpdata cache --encoder RUN/checkpoint/encoder_ema.pt STORE`), which embeds
+//! frames exactly as the trained policy saw them in evaluation.
 
 use crate::choices::choices;
 use std::path::PathBuf;
@@ -18,11 +23,17 @@ use crate::util::print_json;
 /// Arguments of `ptpdata predict`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Run directory (or its checkpoint/) of `ptpdata train decoder`.
+    /// Run directory (or its checkpoint/) of `ptpdata train decoder` (or of `train policy
+    /// --end-to-end`, whose observations come from the store's cache of its own encoder export).
     pub run: PathBuf,
     /// The store the policy's cache belongs to.
     #[arg(long)]
     pub store: PathBuf,
+    /// Read the observations from this cache entry of STORE instead (default: the policy's own
+    /// cache key; for an end-to-end policy, the entry built from its encoder_ema.pt). Its
+    /// embedding width must be the policy's observation width.
+    #[arg(long, value_name = "KEY")]
+    pub cache: Option<String>,
     /// Episode index.
     #[arg(long, default_value_t = 0)]
     pub episode: u64,
@@ -86,17 +97,61 @@ struct Out {
 }
 
 impl Args {
+    /// The complete cache entry of `store` built from the end-to-end policy's own encoder
+    /// export (the same file, by its blake3), or an error that says how to build it.
+    fn own_encoder_entry(&self, store: &Store) -> anyhow::Result<String> {
+        let inner = self.run.join(ptpdata_trainer::train::CHECKPOINT_DIR);
+        let dir = if inner.is_dir() {
+            inner
+        } else {
+            self.run.clone()
+        };
+        let pt = dir.join("encoder_ema.pt");
+        if !pt.is_file() {
+            anyhow::bail!(
+                "{}: the policy names no cache entry and has no {} (an end-to-end policy's encoder export); pass --cache KEY",
+                self.run.display(),
+                pt.display()
+            );
+        }
+        let hash = ptpdata_cache_store::encoder::hash_checkpoint(&pt)?;
+        let root = ptpdata_cache_store::cache_root(store)?;
+        let found = ptpdata_cache_store::entry::complete_entries(&root)?
+            .into_iter()
+            .find(|e| e.manifest.encoder.checkpoint_blake3 == hash);
+        match found {
+            Some(e) => Ok(e.manifest.key),
+            None => anyhow::bail!(
+                "{}: no cache of this end-to-end policy's encoder in {}; build it with `ptpdata cache --encoder {} {}` (or pass --cache KEY)",
+                self.run.display(),
+                self.store.display(),
+                pt.display(),
+                self.store.display()
+            ),
+        }
+    }
+
     pub fn run(&self) -> anyhow::Result<i32> {
         ptpdata_trainer::tch::set_num_threads(
             std::thread::available_parallelism().map_or(1, |n| n.get()) as i32,
         );
         let policy = Policy::load(&self.run, ptpdata_trainer::tch::Device::Cpu)?;
         let c = &policy.config;
-        let key = c.cache_key.as_deref().context(
-            "this policy was trained with its encoder in the loop; predict runs stage-2 policies (train decoder)",
-        )?;
         let store = Store::open(&self.store)?;
-        let entry = CacheEntry::open(&store, key)?;
+        let key = match (&self.cache, &c.cache_key) {
+            (Some(k), _) => k.clone(),
+            (None, Some(k)) => k.clone(),
+            (None, None) => self.own_encoder_entry(&store)?,
+        };
+        let entry = CacheEntry::open(&store, &key)?;
+        if entry.manifest.embedding_dim != c.decoder.obs_dim {
+            anyhow::bail!(
+                "cache {key} of {} has {}-wide embeddings, the policy takes {}-wide observations (another encoder's cache?)",
+                self.store.display(),
+                entry.manifest.embedding_dim,
+                c.decoder.obs_dim
+            );
+        }
         let d = &c.decoder;
         let spec = c.window_spec();
         let sampler = cached_sampler(
