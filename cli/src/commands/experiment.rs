@@ -67,8 +67,9 @@ pub struct Args {
     #[arg(long)]
     pub out: PathBuf,
     /// The same comparison sized to finish in under half an hour on a 2-core machine: 4000 steps
-    /// instead of 40000, 20 held-out demonstrations and 10 closed-loop episodes per variant instead
-    /// of 50 — the smoke test of the pipeline and the decision signal. Both use a 2 x 64 decoder at
+    /// instead of 40000 and 10 closed-loop episodes per variant instead of 50, with the full run's
+    /// 50 held-out demonstrations (the offline measure is cheap, and 20 left its intervals
+    /// overlapping) — the smoke test of the pipeline and the decision signal. Both use a 2 x 64 decoder at
     /// lr 1e-3 (chosen on held-out seeds, docs/results.md) and DDIM 10 with 4 actions per plan,
     /// so that the full run fits in a 3-hour session here (the machine's state does not outlive
     /// one); 4 x 128 at the paper's lr 1e-4 is `--layers 4 --width 128 --lr 1e-4`.
@@ -104,7 +105,8 @@ pub struct Args {
     /// Training demonstrations to collect (default 100, as the paper's datasets).
     #[arg(long)]
     pub episodes: Option<usize>,
-    /// Held-out demonstrations for the offline measure (default: 20 quick, 50 full).
+    /// Held-out demonstrations for the offline measure (default 50; 20 for --obs image --quick,
+    /// whose held-out demonstrations are rendered and embedded twice).
     #[arg(long)]
     pub test_episodes: Option<usize>,
     /// Decoder layers (default 2).
@@ -248,7 +250,11 @@ impl Args {
             obs: self.obs.clone(),
             quick: q,
             episodes: self.episodes.unwrap_or(100),
-            test_episodes: self.test_episodes.unwrap_or(if q { 20 } else { 50 }),
+            test_episodes: self.test_episodes.unwrap_or(if q && self.obs == "image" {
+                20
+            } else {
+                50
+            }),
             steps: self.steps.unwrap_or(if q { 4000 } else { 40_000 }),
             batch: 64,
             layers: self.layers.unwrap_or(2),
