@@ -444,8 +444,9 @@ impl Args {
                 a.push("--keep-checkpoint-at".into());
                 a.push((plan.steps / 4).to_string());
                 // the checkpoint at its lowest validation loss (the collection's --val-ratio
-                // episodes, never the evaluation seeds): PTP can overfit (aloha-return with the
-                // cube's pose), and this is the row that shows what stopping early would give
+                // episodes, never the evaluation seeds): PTP's eval-mode loss can turn up long
+                // before the last step (aloha-return with the cube's pose, docs/results.md), and
+                // this is the row that shows what stopping there would give
                 a.push("--keep-best".into());
             }
             train.push(
