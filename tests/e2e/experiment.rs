@@ -8,39 +8,30 @@ use crate::util::*;
 fn a_tiny_experiment_reports_every_variant_and_a_rerun_redoes_nothing() {
     let d = tmp();
     let out = d.path().join("exp");
-    let args: Vec<std::ffi::OsString> = [
-        "experiment",
-        "square-long",
-        "--obs",
-        "lowdim",
-        "--quick",
-        "--episodes",
-        "6",
-        "--test-episodes",
-        "4",
-        "--steps",
-        "24",
-        "--eval-episodes",
-        "1",
-        "--layers",
-        "1",
-        "--width",
-        "32",
-        "--json",
-        "--out",
-    ]
-    .iter()
-    .map(Into::into)
-    .chain([out.clone().into_os_string()])
-    .collect();
+    let args = experiment_args(
+        &[
+            "square-long",
+            "--obs",
+            "lowdim",
+            "--quick",
+            "--episodes",
+            "6",
+            "--test-episodes",
+            "4",
+            "--steps",
+            "24",
+            "--eval-episodes",
+            "1",
+            "--layers",
+            "1",
+            "--width",
+            "32",
+        ],
+        &out,
+    );
     let o = ptpdata(&args).ok();
     let r: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
-    let names: Vec<&str> = r["variants"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v["name"].as_str().unwrap())
-        .collect();
+    let names = variant_names(&r);
     assert_eq!(names, ["h2", "h16-noptp", "h16-ptp", "h16-ptp-quarter"]);
     for v in r["variants"].as_array().unwrap() {
         let off = &v["offline"];
@@ -178,42 +169,33 @@ fn bad_arguments_are_refused_before_anything_is_collected_or_written() {
 fn an_image_experiment_trains_the_end_to_end_baseline_for_the_cached_runs_wall_time() {
     let d = tmp();
     let out = d.path().join("exp");
-    let args: Vec<std::ffi::OsString> = [
-        "experiment",
-        "square-long",
-        "--obs",
-        "image",
-        "--quick",
-        "--episodes",
-        "4",
-        "--test-episodes",
-        "3",
-        "--steps",
-        "12",
-        "--stage1-steps",
-        "4",
-        "--layers",
-        "1",
-        "--width",
-        "32",
-        "--variants",
-        "h16-ptp,h16-e2e",
-        "--offline-only",
-        "--json",
-        "--out",
-    ]
-    .iter()
-    .map(Into::into)
-    .chain([out.clone().into_os_string()])
-    .collect();
+    let args = experiment_args(
+        &[
+            "square-long",
+            "--obs",
+            "image",
+            "--quick",
+            "--episodes",
+            "4",
+            "--test-episodes",
+            "3",
+            "--steps",
+            "12",
+            "--stage1-steps",
+            "4",
+            "--layers",
+            "1",
+            "--width",
+            "32",
+            "--variants",
+            "h16-ptp,h16-e2e",
+            "--offline-only",
+        ],
+        &out,
+    );
     let o = ptpdata(&args).ok();
     let r: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
-    let names: Vec<&str> = r["variants"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v["name"].as_str().unwrap())
-        .collect();
+    let names = variant_names(&r);
     assert_eq!(names, ["h16-ptp", "h16-ptp-quarter", "h16-e2e"]);
     let e2e = &r["variants"][2];
     assert!(
@@ -256,4 +238,24 @@ fn an_image_experiment_trains_the_end_to_end_baseline_for_the_cached_runs_wall_t
     let r2: serde_json::Value = serde_json::from_str(&again.stdout).unwrap();
     assert_eq!(r2["variants"], r["variants"]);
     assert_eq!(r2["end_to_end"], r["end_to_end"]);
+}
+
+/// `experiment FLAGS --json --out OUT`.
+fn experiment_args(flags: &[&str], out: &std::path::Path) -> Vec<std::ffi::OsString> {
+    std::iter::once("experiment")
+        .chain(flags.iter().copied())
+        .chain(["--json", "--out"])
+        .map(Into::into)
+        .chain([out.as_os_str().to_owned()])
+        .collect()
+}
+
+/// The rows of results.json, in order.
+fn variant_names(r: &serde_json::Value) -> Vec<&str> {
+    r["variants"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v["name"].as_str().unwrap())
+        .collect()
 }
