@@ -904,6 +904,7 @@ impl Args {
                 "closed_loop": evals,
             }));
         }
+        let paired = paired_comparisons(&rows)?;
         Ok(json!({
             "task": self.task,
             "obs": self.obs,
@@ -926,8 +927,117 @@ impl Args {
             "end_to_end": end_to_end,
             "best_checkpoint": best_checkpoint,
             "variants": rows,
+            "paired": paired,
         }))
     }
+}
+
+/// Exact two-sided sign test: the probability, were winning and losing equally likely, of a
+/// split at least as uneven as `won` : `lost` (ties — episodes both got right or both wrong —
+/// carry no information and are left out).
+fn sign_test(won: usize, lost: usize) -> f64 {
+    let n = won + lost;
+    if n == 0 {
+        return 1.0;
+    }
+    // ln C(n, i) - n ln 2, summed over the tail i >= max(won, lost)
+    let ln_choose = |i: usize| -> f64 {
+        (0..i)
+            .map(|j| ((n - j) as f64).ln() - ((j + 1) as f64).ln())
+            .sum()
+    };
+    let tail: f64 = (won.max(lost)..=n)
+        .map(|i| (ln_choose(i) - n as f64 * std::f64::consts::LN_2).exp())
+        .sum();
+    (2.0 * tail).min(1.0)
+}
+
+/// `a` against `b` on the same units (held-out episodes, closed-loop seeds): where exactly one
+/// of them is right, how often it is `a`.
+fn paired(a: &BTreeMap<u64, bool>, b: &BTreeMap<u64, bool>) -> Value {
+    let (mut won, mut lost, mut n) = (0, 0, 0);
+    for (k, &x) in a {
+        if let Some(&y) = b.get(k) {
+            n += 1;
+            won += usize::from(x && !y);
+            lost += usize::from(!x && y);
+        }
+    }
+    json!({ "units": n, "won": won, "lost": lost, "sign_test_p": sign_test(won, lost) })
+}
+
+/// Per held-out episode: do the row's draws mostly head for the target?
+fn offline_units(row: &Value) -> Option<BTreeMap<u64, bool>> {
+    let eps = row["offline"]["per_episode"].as_array()?;
+    eps.iter()
+        .map(|e| {
+            let (k, n) = (e["draws_correct"].as_u64()?, e["draws"].as_u64()?);
+            Some((e["episode"].as_u64()?, 2 * k > n))
+        })
+        .collect()
+}
+
+/// Per closed-loop seed: did the episode succeed?
+fn closed_loop_units(row: &Value, samples: &str) -> anyhow::Result<Option<BTreeMap<u64, bool>>> {
+    let Some(p) = row["closed_loop"][samples]["episodes_jsonl"].as_str() else {
+        return Ok(None);
+    };
+    let text = std::fs::read_to_string(p).with_context(|| format!("{p}: cannot read"))?;
+    let mut m = BTreeMap::new();
+    for (i, line) in text.lines().filter(|l| !l.trim().is_empty()).enumerate() {
+        let e: Value =
+            serde_json::from_str(line).with_context(|| format!("{p}: line {}", i + 1))?;
+        let (Some(seed), Some(ok)) = (e["seed"].as_u64(), e["success"].as_bool()) else {
+            bail!("{p}: line {}: expected \"seed\" and \"success\"", i + 1);
+        };
+        m.insert(seed, ok);
+    }
+    Ok(Some(m))
+}
+
+/// The paired comparisons behind "above h2" and "verification helps": each row's memory
+/// decision against h2's (and a PTP row's against h16 no-PTP's) on the same held-out episodes,
+/// and each row's 8 verified samples against its 1 sample on the same closed-loop seeds. A
+/// paired test sees what two overlapping intervals cannot: whether the same episodes move.
+fn paired_comparisons(rows: &[Value]) -> anyhow::Result<Value> {
+    let units = |name: &str| {
+        rows.iter()
+            .find(|r| r["name"] == name)
+            .and_then(offline_units)
+    };
+    let mut decision = Vec::new();
+    for r in rows {
+        let (Some(name), Some(a)) = (r["name"].as_str(), offline_units(r)) else {
+            continue;
+        };
+        let mut against = vec!["h2"];
+        if r["ptp"] != "none" {
+            against.push("h16-noptp");
+        }
+        for o in against.into_iter().filter(|o| *o != name) {
+            if let Some(b) = units(o) {
+                let mut c = paired(&a, &b);
+                c["row"] = json!(name);
+                c["against"] = json!(o);
+                decision.push(c);
+            }
+        }
+    }
+    let mut verification = Vec::new();
+    for r in rows {
+        if let (Some(s8), Some(s1)) = (
+            closed_loop_units(r, "samples_8")?,
+            closed_loop_units(r, "samples_1")?,
+        ) {
+            let mut c = paired(&s8, &s1);
+            c["row"] = r["name"].clone();
+            verification.push(c);
+        }
+    }
+    Ok(json!({
+        "decision_accuracy": decision,
+        "verification": verification,
+    }))
 }
 
 impl Checkpoint {
@@ -1593,6 +1703,35 @@ pub fn results_md(r: &Value) -> String {
         if r["obs"] == "lowdim-object" { "the observation (the robot's state and the object's pose)" } else { "the robot's state" },
         pct(&d["memory_nn_at_decision"]), pct(&d["memory_chance"])
     );
+    let p = &r["paired"];
+    if p["decision_accuracy"]
+        .as_array()
+        .is_some_and(|a| !a.is_empty())
+        || p["verification"].as_array().is_some_and(|a| !a.is_empty())
+    {
+        s += "\nPaired on the same units (won / lost: where exactly one of the two is right; exact two-sided sign test):\n\n";
+    }
+    for c in p["decision_accuracy"].as_array().into_iter().flatten() {
+        s += &format!(
+            "- memory decision, {} vs {}: {} won / {} lost of {} held-out episodes, p = {:.3}\n",
+            c["row"].as_str().unwrap_or(""),
+            c["against"].as_str().unwrap_or(""),
+            c["won"],
+            c["lost"],
+            c["units"],
+            c["sign_test_p"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    for c in p["verification"].as_array().into_iter().flatten() {
+        s += &format!(
+            "- verification, {} with 8 samples vs 1: {} won / {} lost of {} closed-loop seeds, p = {:.3}\n",
+            c["row"].as_str().unwrap_or(""),
+            c["won"],
+            c["lost"],
+            c["units"],
+            c["sign_test_p"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
     s += "\nFailures (closed loop, per outcome):\n\n";
     for v in r["variants"].as_array().into_iter().flatten() {
         for k in ["samples_1", "samples_8"] {
@@ -1681,6 +1820,62 @@ mod tests {
         )
         .unwrap();
         assert!(runner.is_done(&job()).unwrap());
+    }
+
+    #[test]
+    fn paired_comparisons_count_the_units_where_exactly_one_is_right() {
+        // exact values: 5 : 0 -> 2 / 32; 16 : 10 -> 0.327; 3 : 3 -> 1; nothing -> 1
+        assert!((sign_test(5, 0) - 0.0625).abs() < 1e-12);
+        assert!((sign_test(0, 5) - 0.0625).abs() < 1e-12);
+        assert!((sign_test(16, 10) - 0.32694).abs() < 1e-4);
+        assert_eq!(sign_test(3, 3), 1.0);
+        assert_eq!(sign_test(0, 0), 1.0);
+        let ep = |k: &[(u64, u64)]| {
+            Value::Array(
+                k.iter()
+                    .map(|(e, c)| json!({"episode": e, "draws_correct": c, "draws": 8}))
+                    .collect(),
+            )
+        };
+        let d = tempfile::tempdir().unwrap();
+        let s1 = d.path().join("s1.jsonl");
+        let s8 = d.path().join("s8.jsonl");
+        std::fs::write(&s1, "{\"seed\":7,\"success\":false}\n{\"seed\":8,\"success\":true}\n{\"seed\":9,\"success\":false}\n").unwrap();
+        std::fs::write(&s8, "{\"seed\":7,\"success\":true}\n{\"seed\":8,\"success\":true}\n{\"seed\":9,\"success\":true}\n").unwrap();
+        let rows = vec![
+            json!({"name": "h2", "ptp": "none", "offline": {"per_episode": ep(&[(0, 0), (1, 8), (2, 3), (3, 4)])}}),
+            json!({"name": "h16-noptp", "ptp": "none", "offline": {"per_episode": ep(&[(0, 0), (1, 0), (2, 3), (3, 8)])}}),
+            json!({"name": "h16-ptp", "ptp": "full",
+                   "offline": {"per_episode": ep(&[(0, 5), (1, 8), (2, 7), (3, 0)])},
+                   "closed_loop": {"samples_1": {"episodes_jsonl": s1}, "samples_8": {"episodes_jsonl": s8}}}),
+        ];
+        let p = paired_comparisons(&rows).unwrap();
+        let d = p["decision_accuracy"].as_array().unwrap();
+        // h16-noptp vs h2: ep 1 lost, ep 3 won (4 of 8 is not a majority: h2 wrong there)
+        assert_eq!(
+            (&d[0]["row"], &d[0]["against"], &d[0]["won"], &d[0]["lost"]),
+            (&json!("h16-noptp"), &json!("h2"), &json!(1), &json!(1))
+        );
+        // PTP vs h2: eps 0 and 2 won; vs no-PTP: 0, 1, 2 won, 3 lost
+        assert_eq!(
+            (&d[1]["won"], &d[1]["lost"], &d[1]["units"]),
+            (&json!(2), &json!(0), &json!(4))
+        );
+        assert_eq!(
+            (&d[2]["against"], &d[2]["won"], &d[2]["lost"]),
+            (&json!("h16-noptp"), &json!(3), &json!(1))
+        );
+        assert_eq!(d.len(), 3, "h2 is not compared with itself");
+        let v = &p["verification"][0];
+        assert_eq!(
+            (&v["row"], &v["won"], &v["lost"], &v["units"]),
+            (&json!("h16-ptp"), &json!(2), &json!(0), &json!(3))
+        );
+        assert!((v["sign_test_p"].as_f64().unwrap() - 0.5).abs() < 1e-12);
+        // a broken episodes.jsonl is named, not skipped
+        std::fs::write(&s8, "{\"seed\":7}\n").unwrap();
+        let e = paired_comparisons(&rows).unwrap_err().to_string();
+        assert!(e.contains("s8.jsonl") && e.contains("success"), "{e}");
     }
 
     #[test]
