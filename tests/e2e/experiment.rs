@@ -48,6 +48,24 @@ fn a_tiny_experiment_reports_every_variant_and_a_rerun_redoes_nothing() {
         assert_eq!(v["recipe"]["action_norm"], "dp-abs-pose");
     }
     assert_eq!(r["variants"][3]["steps"], 6, "the quarter checkpoint");
+    assert_eq!(r["plan"]["dropout"], 0.1, "a low-dim --quick run's dropout");
+    // paired: every row against h2 (PTP rows also against no-PTP), 8 samples against 1
+    let pairs: Vec<(String, String)> = r["paired"]["decision_accuracy"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            assert_eq!(c["units"], 4, "{c}");
+            let p = c["sign_test_p"].as_f64().unwrap();
+            assert!(p > 0.0 && p <= 1.0, "{c}");
+            (c["row"].to_string(), c["against"].to_string())
+        })
+        .collect();
+    assert_eq!(pairs.len(), 5, "{pairs:?}");
+    assert!(pairs.contains(&("\"h16-ptp\"".into(), "\"h16-noptp\"".into())));
+    let ver = r["paired"]["verification"].as_array().unwrap();
+    assert_eq!(ver.len(), 2, "h16-ptp and its quarter checkpoint");
+    assert!(ver.iter().all(|c| c["units"] == 1));
     // validated only at its last step, the best checkpoint is the final one: no extra row
     assert_eq!(r["best_checkpoint"]["step"], 24, "{}", r["best_checkpoint"]);
     assert_eq!(r["best_checkpoint"]["evaluated"], false);
@@ -197,6 +215,10 @@ fn an_image_experiment_trains_the_end_to_end_baseline_for_the_cached_runs_wall_t
     let r: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
     let names = variant_names(&r);
     assert_eq!(names, ["h16-ptp", "h16-ptp-quarter", "h16-e2e"]);
+    assert_eq!(
+        r["plan"]["dropout"], 0.3,
+        "an image --quick run keeps the paper's dropout"
+    );
     let e2e = &r["variants"][2];
     assert!(
         e2e["offline"]["decision_accuracy"].as_f64().is_some(),

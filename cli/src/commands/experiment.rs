@@ -66,10 +66,13 @@ pub struct Args {
     /// Experiment directory (stores, runs, evaluations, results.{json,md,png}).
     #[arg(long)]
     pub out: PathBuf,
-    /// The same comparison sized to finish in under half an hour on a 2-core machine: 4000 steps
-    /// instead of 40000 and 10 closed-loop episodes per variant instead of 50, with the full run's
-    /// 50 held-out demonstrations (the offline measure is cheap, and 20 left its intervals
-    /// overlapping) — the smoke test of the pipeline and the decision signal. Both use a 2 x 64 decoder at
+    /// The same comparison sized to finish in under half an hour on a 2-core machine: 8000 steps
+    /// at dropout 0.1 instead of 40000 at 0.3 (with --obs image 4000 at 0.3, which with stage 1,
+    /// the caches and the end-to-end baseline takes ~40 min) and 10 closed-loop episodes per
+    /// variant instead of 50, with the full run's 50 held-out demonstrations (the offline measure
+    /// is cheap, and 20 left its intervals overlapping) — the smoke test of the pipeline and the
+    /// decision signal; steps and dropout chosen on held-out seeds 300000.. (docs/results.md).
+    /// Both use a 2 x 64 decoder at
     /// lr 1e-3 (chosen on held-out seeds, docs/results.md) and DDIM 10 with 4 actions per plan,
     /// so that the full run fits in a 3-hour session here (the machine's state does not outlive
     /// one); 4 x 128 at the paper's lr 1e-4 is `--layers 4 --width 128 --lr 1e-4`.
@@ -84,8 +87,8 @@ pub struct Args {
     /// Training seed (initialisation, windows, noise, dropout) of every variant.
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
-    /// Optimisation steps per variant (default: 4000 quick, 40000 full — ~11 and ~115 epochs of
-    /// 100 square-long demonstrations).
+    /// Optimisation steps per variant (default: 8000 quick — 4000 with --obs image — and 40000
+    /// full: ~23, ~11 and ~115 epochs of 100 square-long demonstrations).
     #[arg(long)]
     pub steps: Option<u64>,
     /// Closed-loop episodes per evaluation (default: 10 quick, 50 full).
@@ -118,7 +121,8 @@ pub struct Args {
     /// Stage-1 steps of `--obs image` (default: 500 quick, 5000 full).
     #[arg(long)]
     pub stage1_steps: Option<u64>,
-    /// Attention / residual dropout of every variant (default 0.3, the paper's).
+    /// Attention / residual dropout of every variant (default 0.3, the paper's; 0.1 for a
+    /// low-dim --quick run, whose 23 epochs it fits better: chosen on held-out seeds 300000..).
     #[arg(long)]
     pub dropout: Option<f64>,
     /// Peak learning rate of every variant (default 1e-3, chosen on held-out seeds 300000..,
@@ -245,6 +249,10 @@ impl Plan {
 impl Args {
     fn plan(&self) -> Plan {
         let q = self.quick;
+        // --quick at low dim: 8000 steps at dropout 0.1 (chosen on held-out seeds 300000..,
+        // docs/results.md); with images 4000 at 0.3, as measured, so that stage 1, the caches
+        // and the end-to-end baseline stay at ~40 min
+        let lowdim_quick = q && self.obs != "image";
         Plan {
             task: self.task.clone(),
             obs: self.obs.clone(),
@@ -255,7 +263,13 @@ impl Args {
             } else {
                 50
             }),
-            steps: self.steps.unwrap_or(if q { 4000 } else { 40_000 }),
+            steps: self.steps.unwrap_or(if lowdim_quick {
+                8000
+            } else if q {
+                4000
+            } else {
+                40_000
+            }),
             batch: 64,
             layers: self.layers.unwrap_or(2),
             width: self.width.unwrap_or(64),
@@ -270,7 +284,7 @@ impl Args {
             jobs: self.jobs.max(1),
             seed: self.seed,
             lr: self.lr.unwrap_or(1e-3),
-            dropout: self.dropout.unwrap_or(0.3),
+            dropout: self.dropout.unwrap_or(if lowdim_quick { 0.1 } else { 0.3 }),
             held_out_seed: self.held_out_seed,
         }
     }
@@ -1732,12 +1746,12 @@ pub fn results_md(r: &Value) -> String {
             c["sign_test_p"].as_f64().unwrap_or(f64::NAN)
         );
     }
-    s += "\nFailures (closed loop, per outcome):\n\n";
+    let mut failures = String::new();
     for v in r["variants"].as_array().into_iter().flatten() {
         for k in ["samples_1", "samples_8"] {
             let e = &v["closed_loop"][k];
             if !e.is_null() {
-                s += &format!(
+                failures += &format!(
                     "- {} ({}): {}\n",
                     v["label"].as_str().unwrap_or(""),
                     k.replace('_', " "),
@@ -1745,6 +1759,10 @@ pub fn results_md(r: &Value) -> String {
                 );
             }
         }
+    }
+    if !failures.is_empty() {
+        s += "\nFailures (closed loop, per outcome):\n\n";
+        s += &failures;
     }
     s
 }
