@@ -66,6 +66,8 @@ fn a_tiny_experiment_reports_every_variant_and_a_rerun_redoes_nothing() {
     let ver = r["paired"]["verification"].as_array().unwrap();
     assert_eq!(ver.len(), 2, "h16-ptp and its quarter checkpoint");
     assert!(ver.iter().all(|c| c["units"] == 1));
+    // success: no-PTP against h2; PTP and its quarter, 1 and 8 samples, against h2 and no-PTP
+    assert_eq!(r["paired"]["success"].as_array().unwrap().len(), 9);
     // validated only at its last step, the best checkpoint is the final one: no extra row
     assert_eq!(r["best_checkpoint"]["step"], 24, "{}", r["best_checkpoint"]);
     assert_eq!(r["best_checkpoint"]["evaluated"], false);

@@ -1011,8 +1011,9 @@ fn closed_loop_units(row: &Value, samples: &str) -> anyhow::Result<Option<BTreeM
 
 /// The paired comparisons behind "above h2" and "verification helps": each row's memory
 /// decision against h2's (and a PTP row's against h16 no-PTP's) on the same held-out episodes,
-/// and each row's 8 verified samples against its 1 sample on the same closed-loop seeds. A
-/// paired test sees what two overlapping intervals cannot: whether the same episodes move.
+/// each row's closed-loop success (1 and 8 samples) against h2's and a PTP row's also against
+/// no-PTP's single sample, and each row's 8 verified samples against its 1 sample, on the same
+/// closed-loop seeds. A paired test sees what two overlapping intervals cannot: whether the same episodes move.
 fn paired_comparisons(rows: &[Value]) -> anyhow::Result<Value> {
     let units = |name: &str| {
         rows.iter()
@@ -1038,19 +1039,45 @@ fn paired_comparisons(rows: &[Value]) -> anyhow::Result<Value> {
         }
     }
     let mut verification = Vec::new();
+    let mut success = Vec::new();
+    let one_sample = |name: &str| -> anyhow::Result<Option<BTreeMap<u64, bool>>> {
+        match rows.iter().find(|r| r["name"] == name) {
+            Some(r) => closed_loop_units(r, "samples_1"),
+            None => Ok(None),
+        }
+    };
+    let baselines = [
+        ("h2", one_sample("h2")?),
+        ("h16-noptp", one_sample("h16-noptp")?),
+    ];
     for r in rows {
-        if let (Some(s8), Some(s1)) = (
-            closed_loop_units(r, "samples_8")?,
-            closed_loop_units(r, "samples_1")?,
-        ) {
-            let mut c = paired(&s8, &s1);
+        let s1 = closed_loop_units(r, "samples_1")?;
+        let s8 = closed_loop_units(r, "samples_8")?;
+        if let (Some(s8), Some(s1)) = (&s8, &s1) {
+            let mut c = paired(s8, s1);
             c["row"] = r["name"].clone();
             verification.push(c);
+        }
+        // closed-loop success against the baselines' single sample, on the same seeds
+        for (samples, units) in [(1, &s1), (8, &s8)] {
+            let Some(a) = units else { continue };
+            for (o, b) in &baselines {
+                let Some(b) = b else { continue };
+                if r["name"] == *o || (*o == "h16-noptp" && r["ptp"] == "none") {
+                    continue;
+                }
+                let mut c = paired(a, b);
+                c["row"] = r["name"].clone();
+                c["samples"] = json!(samples);
+                c["against"] = json!(o);
+                success.push(c);
+            }
         }
     }
     Ok(json!({
         "decision_accuracy": decision,
         "verification": verification,
+        "success": success,
     }))
 }
 
@@ -1718,33 +1745,57 @@ pub fn results_md(r: &Value) -> String {
         pct(&d["memory_nn_at_decision"]), pct(&d["memory_chance"])
     );
     let p = &r["paired"];
-    if p["decision_accuracy"]
-        .as_array()
-        .is_some_and(|a| !a.is_empty())
-        || p["verification"].as_array().is_some_and(|a| !a.is_empty())
+    if ["decision_accuracy", "success", "verification"]
+        .iter()
+        .any(|k| p[k].as_array().is_some_and(|a| !a.is_empty()))
     {
         s += "\nPaired on the same units (won / lost: where exactly one of the two is right; exact two-sided sign test):\n\n";
     }
-    for c in p["decision_accuracy"].as_array().into_iter().flatten() {
+    // where no unit differs the comparison says nothing: counted, not listed
+    let mut same = 0;
+    let mut line = |c: &Value, what: String, units: &str| {
+        if c["won"] == 0 && c["lost"] == 0 {
+            same += 1;
+            return;
+        }
+        let p = c["sign_test_p"].as_f64().unwrap_or(f64::NAN);
         s += &format!(
-            "- memory decision, {} vs {}: {} won / {} lost of {} held-out episodes, p = {:.3}\n",
-            c["row"].as_str().unwrap_or(""),
-            c["against"].as_str().unwrap_or(""),
+            "- {what}: {} won / {} lost of {} {units}, p {}\n",
             c["won"],
             c["lost"],
             c["units"],
-            c["sign_test_p"].as_f64().unwrap_or(f64::NAN)
+            if p < 0.001 {
+                "< 0.001".to_string()
+            } else {
+                format!("= {p:.3}")
+            }
         );
+    };
+    let name = |c: &Value, k: &str| c[k].as_str().unwrap_or("").to_string();
+    for c in p["decision_accuracy"].as_array().into_iter().flatten() {
+        let what = format!(
+            "memory decision, {} vs {}",
+            name(c, "row"),
+            name(c, "against")
+        );
+        line(c, what, "held-out episodes");
+    }
+    for c in p["success"].as_array().into_iter().flatten() {
+        let n = c["samples"].as_u64().unwrap_or(1);
+        let what = format!(
+            "closed-loop success, {} with {n} sample{} vs {} with 1",
+            name(c, "row"),
+            if n == 1 { "" } else { "s" },
+            name(c, "against")
+        );
+        line(c, what, "seeds");
     }
     for c in p["verification"].as_array().into_iter().flatten() {
-        s += &format!(
-            "- verification, {} with 8 samples vs 1: {} won / {} lost of {} closed-loop seeds, p = {:.3}\n",
-            c["row"].as_str().unwrap_or(""),
-            c["won"],
-            c["lost"],
-            c["units"],
-            c["sign_test_p"].as_f64().unwrap_or(f64::NAN)
-        );
+        let what = format!("verification, {} with 8 samples vs 1", name(c, "row"));
+        line(c, what, "closed-loop seeds");
+    }
+    if same > 0 {
+        s += &format!("- {same} more where no episode differs\n");
     }
     let mut failures = String::new();
     for v in r["variants"].as_array().into_iter().flatten() {
@@ -1860,8 +1911,11 @@ mod tests {
         let s8 = d.path().join("s8.jsonl");
         std::fs::write(&s1, "{\"seed\":7,\"success\":false}\n{\"seed\":8,\"success\":true}\n{\"seed\":9,\"success\":false}\n").unwrap();
         std::fs::write(&s8, "{\"seed\":7,\"success\":true}\n{\"seed\":8,\"success\":true}\n{\"seed\":9,\"success\":true}\n").unwrap();
+        let h2 = d.path().join("h2.jsonl");
+        std::fs::write(&h2, "{\"seed\":7,\"success\":false}\n{\"seed\":8,\"success\":false}\n{\"seed\":9,\"success\":true}\n").unwrap();
         let rows = vec![
-            json!({"name": "h2", "ptp": "none", "offline": {"per_episode": ep(&[(0, 0), (1, 8), (2, 3), (3, 4)])}}),
+            json!({"name": "h2", "ptp": "none", "offline": {"per_episode": ep(&[(0, 0), (1, 8), (2, 3), (3, 4)])},
+                   "closed_loop": {"samples_1": {"episodes_jsonl": h2}}}),
             json!({"name": "h16-noptp", "ptp": "none", "offline": {"per_episode": ep(&[(0, 0), (1, 0), (2, 3), (3, 8)])}}),
             json!({"name": "h16-ptp", "ptp": "full",
                    "offline": {"per_episode": ep(&[(0, 5), (1, 8), (2, 7), (3, 0)])},
@@ -1890,6 +1944,20 @@ mod tests {
             (&json!("h16-ptp"), &json!(2), &json!(0), &json!(3))
         );
         assert!((v["sign_test_p"].as_f64().unwrap() - 0.5).abs() < 1e-12);
+        assert_eq!(p["verification"].as_array().unwrap().len(), 1);
+        // success against h2's single sample (no-PTP has no closed loop here): PTP's 1 sample
+        // wins seed 8 and loses seed 9, its 8 samples win seeds 7 and 8
+        let s = p["success"].as_array().unwrap();
+        assert_eq!(s.len(), 2, "{s:?}");
+        assert_eq!(
+            (&s[0]["row"], &s[0]["samples"], &s[0]["against"]),
+            (&json!("h16-ptp"), &json!(1), &json!("h2"))
+        );
+        assert_eq!((&s[0]["won"], &s[0]["lost"]), (&json!(1), &json!(1)));
+        assert_eq!(
+            (&s[1]["samples"], &s[1]["won"], &s[1]["lost"]),
+            (&json!(8), &json!(2), &json!(0))
+        );
         // a broken episodes.jsonl is named, not skipped
         std::fs::write(&s8, "{\"seed\":7}\n").unwrap();
         let e = paired_comparisons(&rows).unwrap_err().to_string();
