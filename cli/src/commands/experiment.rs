@@ -1015,63 +1015,54 @@ fn closed_loop_units(row: &Value, samples: &str) -> anyhow::Result<Option<BTreeM
 /// no-PTP's single sample, and each row's 8 verified samples against its 1 sample, on the same
 /// closed-loop seeds. A paired test sees what two overlapping intervals cannot: whether the same episodes move.
 fn paired_comparisons(rows: &[Value]) -> anyhow::Result<Value> {
-    let units = |name: &str| {
-        rows.iter()
-            .find(|r| r["name"] == name)
-            .and_then(offline_units)
-    };
-    let mut decision = Vec::new();
-    for r in rows {
-        let (Some(name), Some(a)) = (r["name"].as_str(), offline_units(r)) else {
-            continue;
-        };
-        let mut against = vec!["h2"];
-        if r["ptp"] != "none" {
-            against.push("h16-noptp");
-        }
-        for o in against.into_iter().filter(|o| *o != name) {
-            if let Some(b) = units(o) {
-                let mut c = paired(&a, &b);
-                c["row"] = json!(name);
-                c["against"] = json!(o);
-                decision.push(c);
-            }
-        }
+    // each row's units, read once: offline episodes, closed-loop seeds with 1 and 8 samples
+    struct Units<'a> {
+        name: &'a str,
+        ptp: bool,
+        offline: Option<BTreeMap<u64, bool>>,
+        s1: Option<BTreeMap<u64, bool>>,
+        s8: Option<BTreeMap<u64, bool>>,
     }
-    let mut verification = Vec::new();
-    let mut success = Vec::new();
-    let one_sample = |name: &str| -> anyhow::Result<Option<BTreeMap<u64, bool>>> {
-        match rows.iter().find(|r| r["name"] == name) {
-            Some(r) => closed_loop_units(r, "samples_1"),
-            None => Ok(None),
+    let all = rows
+        .iter()
+        .map(|r| {
+            Ok(Units {
+                name: r["name"].as_str().unwrap_or(""),
+                ptp: r["ptp"] != "none",
+                offline: offline_units(r),
+                s1: closed_loop_units(r, "samples_1")?,
+                s8: closed_loop_units(r, "samples_8")?,
+            })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let find = |name: &str| all.iter().find(|u| u.name == name);
+    let compare = |a: &BTreeMap<u64, bool>, b: &BTreeMap<u64, bool>, fields: Value| {
+        let mut c = paired(a, b);
+        for (k, v) in fields.as_object().into_iter().flatten() {
+            c[k] = v.clone();
         }
+        c
     };
-    let baselines = [
-        ("h2", one_sample("h2")?),
-        ("h16-noptp", one_sample("h16-noptp")?),
-    ];
-    for r in rows {
-        let s1 = closed_loop_units(r, "samples_1")?;
-        let s8 = closed_loop_units(r, "samples_8")?;
-        if let (Some(s8), Some(s1)) = (&s8, &s1) {
-            let mut c = paired(s8, s1);
-            c["row"] = r["name"].clone();
-            verification.push(c);
-        }
-        // closed-loop success against the baselines' single sample, on the same seeds
-        for (samples, units) in [(1, &s1), (8, &s8)] {
-            let Some(a) = units else { continue };
-            for (o, b) in &baselines {
-                let Some(b) = b else { continue };
-                if r["name"] == *o || (*o == "h16-noptp" && r["ptp"] == "none") {
-                    continue;
-                }
-                let mut c = paired(a, b);
-                c["row"] = r["name"].clone();
-                c["samples"] = json!(samples);
-                c["against"] = json!(o);
-                success.push(c);
+    let (mut decision, mut success, mut verification) = (Vec::new(), Vec::new(), Vec::new());
+    for u in &all {
+        // h2, and for a PTP row also no-PTP; never a row against itself
+        let against = ["h2", "h16-noptp"]
+            .into_iter()
+            .filter(|o| *o != u.name && (*o == "h2" || u.ptp))
+            .filter_map(find);
+        for o in against {
+            if let (Some(a), Some(b)) = (&u.offline, &o.offline) {
+                decision.push(compare(a, b, json!({"row": u.name, "against": o.name})));
             }
+            for (samples, a) in [(1, &u.s1), (8, &u.s8)] {
+                if let (Some(a), Some(b)) = (a, &o.s1) {
+                    let f = json!({"row": u.name, "samples": samples, "against": o.name});
+                    success.push(compare(a, b, f));
+                }
+            }
+        }
+        if let (Some(s8), Some(s1)) = (&u.s8, &u.s1) {
+            verification.push(compare(s8, s1, json!({"row": u.name})));
         }
     }
     Ok(json!({
