@@ -12,13 +12,25 @@ mod util;
 use clap::Parser;
 
 fn main() {
-    // Output piped into `head` or a pager that quits early: end quietly, as `cat` and `ls` do,
-    // instead of panicking in `println!` (Rust ignores SIGPIPE, so a write to a closed pipe is an
-    // error, which `println!` turns into a panic).
-    // SAFETY: restoring a signal's default disposition before any thread exists.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
-    }
+    // Output piped into `head` or a pager that quits early ends the command quietly, by SIGPIPE,
+    // as `cat` and `ls` end. SIGPIPE itself stays ignored (Rust's default): the S3 client writes
+    // to sockets with `writev`, and a server that dies during an upload would otherwise kill the
+    // process by signal with no message. So each write decides: a closed *stdout* (seen by the
+    // panic `println!` raises, or by an error that reaches `main`) re-raises SIGPIPE with its
+    // default action; any other broken pipe is an error like any other.
+    let prev = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if msg.starts_with("failed printing to stdout") && util::stdout_closed() {
+            util::die_of_sigpipe();
+        }
+        prev(info);
+    }));
     // MKL inside libtorch chooses GEMM kernels by buffer alignment unless asked for conditional
     // numerical reproducibility; exact training resume needs bit-identical results, which STRICT
     // gives at a small cost. It must be set before libtorch first runs.
@@ -35,7 +47,18 @@ fn main() {
     if std::env::var_os("LP_NUM_THREADS").is_none() {
         std::env::set_var("LP_NUM_THREADS", "0");
     }
-    let cli = commands::Cli::parse();
+    let cli = match commands::Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            // --help, --version and usage errors: clap ignores a failed write of its text, so a
+            // closed stdout is told apart here, as everywhere else.
+            let _ = e.print();
+            if !e.use_stderr() && util::stdout_closed() {
+                util::die_of_sigpipe();
+            }
+            std::process::exit(e.exit_code());
+        }
+    };
     init_logging(cli.verbosity());
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     if cli.ingests() {
@@ -57,8 +80,8 @@ fn main() {
     let code = match cli.run() {
         Ok(code) => code,
         Err(e) => {
-            if util::is_broken_pipe(&e) {
-                0
+            if util::is_broken_pipe(&e) && util::stdout_closed() {
+                util::die_of_sigpipe()
             } else {
                 eprintln!("error: {e:#}");
                 2

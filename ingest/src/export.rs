@@ -234,6 +234,23 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
 }
 
 fn check_target(out: &Path, overwrite: bool) -> Result<()> {
+    // A dangling symbolic link: `exists()` says no, but nothing can be moved onto it.
+    if let (Ok(m), false) = (std::fs::symlink_metadata(out), out.exists()) {
+        if m.file_type().is_symlink() {
+            let to = std::fs::read_link(out).unwrap_or_default();
+            return Err(Error::Io {
+                path: out.to_path_buf(),
+                source: std::io::Error::new(
+                    std::io::ErrorKind::InvalidInput,
+                    format!(
+                        "is a symbolic link to {}, which does not exist; remove the link or \
+                         export to the path it names",
+                        to.display()
+                    ),
+                ),
+            });
+        }
+    }
     if out.exists() && !overwrite {
         return Err(Error::Io {
             path: out.to_path_buf(),
@@ -354,6 +371,18 @@ pub fn export_lerobot(
     let mut video_paths = Vec::new();
     for &i in &images {
         let f = &feats[i];
+        // A camera's name becomes a folder of the export: a store written before names were
+        // checked at ingest may hold one that would lead outside `out` (`../../x`).
+        if let Some(why) = ptpdata_schemas::feature::name_problem(&f.name) {
+            return Err(Error::Layout {
+                file: store.to_path_buf(),
+                object: format!("feature {:?}", f.name),
+                expected: format!(
+                    "a camera name that can name a folder of the export ({why}); rename the \
+                     feature (re-ingest) before exporting"
+                ),
+            });
+        }
         let rel = format!("videos/{}/chunk-000/file-000.mp4", f.name);
         let p = root.join(&rel);
         std::fs::create_dir_all(p.parent().expect("parent")).map_err(io(&p))?;
@@ -689,7 +718,10 @@ pub fn export_lerobot(
     .map_err(io(&meta))?;
     fsync_dir(&root).map_err(io(&root))?;
     let done = tmp.keep();
-    swap_into_place(&done, out).map_err(io(out))?;
+    if let Err(e) = swap_into_place(&done, out) {
+        let _ = std::fs::remove_dir_all(&done);
+        return Err(io(out)(e));
+    }
     Ok(ExportReport {
         path: out.display().to_string(),
         episodes: eps.len() as u64,

@@ -289,7 +289,7 @@ fn write_part(
         .map(|&i| plan.episodes[i].len)
         .max()
         .unwrap_or(0);
-    let depth = if biggest * frame_bytes > 32 << 20 {
+    let depth = if biggest.saturating_mul(frame_bytes) > 32 << 20 {
         0
     } else {
         1
@@ -343,35 +343,49 @@ fn write_part(
             }
             (stats, blocked)
         });
-        let mut written = 0usize;
-        let (mut waited, mut writing) = (Duration::ZERO, Duration::ZERO);
-        let mut t_wait = Instant::now();
-        for msg in rx.iter() {
-            waited += t_wait.elapsed();
-            let (i, data) = msg?;
-            let ep = &plan.episodes[i];
-            let info = EpisodeInfo {
-                episode_index: first_episode + i as u64,
-                source_name: ep.source_name.clone(),
-                splits: ep.splits.clone(),
-                metadata: ep.metadata.to_string(),
-            };
-            let t0 = Instant::now();
-            pw.write_episode(info, data)?;
-            let dt = t0.elapsed();
-            writing += dt;
-            tracing::debug!(
-                part,
-                episode = i,
-                frames = ep.len,
-                encode_ms = ms(dt),
-                "episode written"
-            );
-            progress.episode_done(ep.len as u64);
-            written += 1;
-            t_wait = Instant::now();
+        // The encoder side runs in a closure that owns the receiver: when it stops on an error
+        // (a full disk inside a frame part, say) the receiver is dropped before the reader is
+        // joined, so a reader blocked in `send` wakes up with an error and ends instead of
+        // holding the scope — and the store's lock and temporary directory — open forever.
+        let encode = || -> Result<(usize, Duration, Duration)> {
+            let rx = rx;
+            let mut written = 0usize;
+            let (mut waited, mut writing) = (Duration::ZERO, Duration::ZERO);
+            let mut t_wait = Instant::now();
+            for msg in rx.iter() {
+                waited += t_wait.elapsed();
+                let (i, data) = msg?;
+                let ep = &plan.episodes[i];
+                let info = EpisodeInfo {
+                    episode_index: first_episode + i as u64,
+                    source_name: ep.source_name.clone(),
+                    splits: ep.splits.clone(),
+                    metadata: ep.metadata.to_string(),
+                };
+                let t0 = Instant::now();
+                pw.write_episode(info, data)?;
+                let dt = t0.elapsed();
+                writing += dt;
+                tracing::debug!(
+                    part,
+                    episode = i,
+                    frames = ep.len,
+                    encode_ms = ms(dt),
+                    "episode written"
+                );
+                progress.episode_done(ep.len as u64);
+                written += 1;
+                t_wait = Instant::now();
+            }
+            Ok((written, waited, writing))
+        };
+        let encoded = encode();
+        if encoded.is_err() {
+            // Stops the reader before its next episode as well (its `send` already fails).
+            abort.store(true, Ordering::SeqCst);
         }
         let (stats, blocked) = reader.join().expect("reader thread does not panic");
+        let (written, waited, writing) = encoded?;
         // Which side of the pipeline held the other up: the encoder waiting on the reader means
         // the source (disk, decompression, video decoding) is the limit; the reader blocked on a
         // full channel means Parquet/zstd encoding is.
@@ -418,6 +432,27 @@ fn prepare(src: &Path, opts: &IngestOptions) -> Result<Prepared> {
             })
         })?;
     let plan = opened.plan().clone();
+    // Names become file and folder names downstream (an export's videos/<camera>/…): one rule
+    // for every source, checked before anything is written (see ptpdata_schemas::feature).
+    let bad_name = |what: &str, name: &str| {
+        ptpdata_schemas::feature::name_problem(name).map(|why| Error::Layout {
+            file: src.to_path_buf(),
+            object: format!("{what} {name:?}"),
+            expected: format!(
+                "a name that is not a path ({why}; no '/', '\\', '..' or control characters, no leading '.')"
+            ),
+        })
+    };
+    for f in &plan.features {
+        if let Some(e) = bad_name("feature", &f.name) {
+            return Err(e);
+        }
+    }
+    if let Some(name) = opts.dataset_name.as_deref() {
+        if let Some(e) = bad_name("dataset name", name) {
+            return Err(e);
+        }
+    }
     tracing::info!(
         source = source.name(),
         file = %src.display(),
@@ -437,8 +472,8 @@ fn prepare(src: &Path, opts: &IngestOptions) -> Result<Prepared> {
     let mut parts: Vec<Vec<usize>> = Vec::new();
     let mut acc = usize::MAX;
     for (i, e) in plan.episodes.iter().enumerate() {
-        let b = e.len * frame_bytes;
-        if acc != usize::MAX && acc + b <= opts.writer.part_bytes {
+        let b = e.len.saturating_mul(frame_bytes);
+        if acc != usize::MAX && acc.saturating_add(b) <= opts.writer.part_bytes {
             acc += b;
             parts.last_mut().expect("a part exists").push(i);
         } else {

@@ -130,7 +130,13 @@ pub fn find_source(name: Option<&str>, path: &Path) -> Result<&'static dyn Sourc
                 why: "the input is an empty file (0 bytes)".into(),
             })
         }
-        Ok(_) => {}
+        Ok(_) => {
+            // A FIFO or a device would block the sniffing (or read without end).
+            ptpdata_schemas::fsutil::check_input_kind(path).map_err(|e| crate::Error::Io {
+                path: path.to_path_buf(),
+                source: e,
+            })?;
+        }
     }
     match name {
         Some(n) if n != "auto" => {

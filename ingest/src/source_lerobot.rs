@@ -137,8 +137,13 @@ fn open_parquet(
         .map_err(|e| layout(file, "parquet", format!("a readable Parquet file ({e})")))
 }
 
+/// Metadata files larger than this are refused rather than read (a `meta/episodes.jsonl` of a
+/// million episodes is ~100 MB).
+const MAX_META_BYTES: u64 = 1 << 30;
+
 fn read_json(path: &Path, what: &str) -> Result<Json> {
-    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+    let text =
+        ptpdata_schemas::fsutil::read_regular_text(path, MAX_META_BYTES).map_err(io_err(path))?;
     if text.trim().is_empty() {
         return Err(layout(path, "file", format!("{what}; the file is empty")));
     }
@@ -146,7 +151,8 @@ fn read_json(path: &Path, what: &str) -> Result<Json> {
 }
 
 fn read_jsonl(path: &Path, what: &str) -> Result<Vec<Json>> {
-    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+    let text =
+        ptpdata_schemas::fsutil::read_regular_text(path, MAX_META_BYTES).map_err(io_err(path))?;
     let mut out = Vec::new();
     for (n, line) in text.lines().enumerate() {
         if line.trim().is_empty() {
@@ -184,6 +190,9 @@ fn fill_template(template: &str, vars: &[(&str, &str)], nums: &[(&str, u64)]) ->
                 .trim_end_matches('d')
                 .parse()
                 .unwrap_or(0);
+            if width > 32 {
+                return None; // `{episode_index:0999999999d}` would be a gigabyte of zeros
+            }
             out.push_str(&format!("{v:0width$}"));
         } else {
             return None;
@@ -192,6 +201,29 @@ fn fill_template(template: &str, vars: &[(&str, &str)], nums: &[(&str, u64)]) ->
     }
     out.push_str(rest);
     Some(out)
+}
+
+/// `root/rel` for a path that a filled `key` template of `info` names, refused unless it stays
+/// inside the dataset: relative, with no `..` (and no root or drive prefix). Symbolic links
+/// inside the dataset are followed as they are (the Hugging Face hub's cache links every file
+/// to a blob outside the snapshot folder).
+fn inside(root: &Path, rel: &str, info: &Path, key: &str) -> Result<PathBuf> {
+    use std::path::Component;
+    let p = Path::new(rel);
+    if rel.contains('\0')
+        || !p
+            .components()
+            .all(|c| matches!(c, Component::Normal(_) | Component::CurDir))
+    {
+        return Err(layout(
+            info,
+            key,
+            format!(
+                "a relative path inside the dataset folder, without '..'; the template gives {rel:?}"
+            ),
+        ));
+    }
+    Ok(root.join(p))
 }
 
 fn dtype_from(name: &str) -> Option<DType> {
@@ -561,10 +593,16 @@ impl Lerobot {
                             .ok_or_else(|| {
                                 layout(&p, format!("line {}", n + 1), "an integer episode_index")
                             })?;
-                    let len =
-                        e.get("length").and_then(|v| v.as_u64()).ok_or_else(|| {
-                            layout(&p, format!("line {}", n + 1), "an integer length")
-                        })? as usize;
+                    let len = e.get("length").and_then(|v| v.as_u64()).ok_or_else(|| {
+                        layout(
+                            &p,
+                            format!("line {}", n + 1),
+                            format!(
+                                "a non-negative integer length, found {}",
+                                e.get("length").unwrap_or(&Json::Null)
+                            ),
+                        )
+                    })? as usize;
                     let etasks: Vec<String> = e
                         .get("tasks")
                         .and_then(|t| serde_json::from_value(t.clone()).ok())
@@ -577,13 +615,13 @@ impl Lerobot {
                         let tpl = video_tpl.as_deref().expect("checked above");
                         let v = fill_template(tpl, &[("video_key", k)], &[("episode_chunk", chunk), ("episode_index", index), ("chunk_index", chunk)])
                             .ok_or_else(|| layout(&info_path, "video_path", format!("a template with {{video_key}}, {{episode_chunk}} and {{episode_index}}, found {tpl:?}")))?;
-                        videos.push((root.join(v), 0.0));
+                        videos.push((inside(root, &v, &info_path, "video_path")?, 0.0));
                     }
                     raw.push(Raw {
                         index,
                         len,
                         tasks: etasks,
-                        data_file: root.join(data),
+                        data_file: inside(root, &data, &info_path, "data_path")?,
                         videos,
                     });
                 }
@@ -671,6 +709,38 @@ impl Lerobot {
                     format!("episode {}", r.index),
                     "the episode's Parquet data file (it does not exist)",
                 ));
+            }
+        }
+
+        // Every episode's length against the rows its data file really has (its footer's row
+        // count), before anything is sized by it: a length of 5.6e13 in the episode table would
+        // otherwise be an allocation that aborts the process.
+        {
+            let mut claimed: BTreeMap<&Path, (u64, u64)> = BTreeMap::new();
+            for r in &raw {
+                let c = claimed.entry(r.data_file.as_path()).or_insert((0, r.index));
+                c.0 = c.0.saturating_add(r.len as u64);
+            }
+            for (file, (sum, first)) in claimed {
+                let f = File::open(file).map_err(io_err(file))?;
+                let rows = open_parquet(f, file)?.metadata().file_metadata().num_rows();
+                let rows = u64::try_from(rows).unwrap_or(0);
+                if sum > rows {
+                    let (what, source) = match version {
+                        Version::V2 => ("meta/episodes.jsonl", format!("episode {first}'s length")),
+                        Version::V3 => (
+                            "meta/episodes/",
+                            "the lengths of the episodes it holds".to_string(),
+                        ),
+                    };
+                    return Err(layout(
+                        file,
+                        format!("episode {first}"),
+                        format!(
+                            "at least {sum} rows, as {source} in {what} says; the file has {rows}"
+                        ),
+                    ));
+                }
             }
         }
 
@@ -853,19 +923,37 @@ fn int_column(file: &Path, name: &str, a: &ArrayRef) -> Result<Vec<u64>> {
             format!("integers, found {}", a.data_type()),
         )
     };
+    // A negative value (a length of -1) is an error here, not a huge unsigned number that a
+    // later allocation aborts on.
+    let negative = |at: usize, v: i64| {
+        layout(
+            file,
+            format!("column {name:?} row {at}"),
+            format!("a non-negative integer, found {v}"),
+        )
+    };
+    if a.null_count() > 0 {
+        return Err(layout(
+            file,
+            format!("column {name:?}"),
+            "integers without nulls",
+        ));
+    }
     Ok(match a.data_type() {
-        DataType::Int64 => a
-            .as_primitive::<Int64Type>()
-            .values()
-            .iter()
-            .map(|&v| v as u64)
-            .collect(),
-        DataType::Int32 => a
-            .as_primitive::<Int32Type>()
-            .values()
-            .iter()
-            .map(|&v| v as u64)
-            .collect(),
+        DataType::Int64 => {
+            let v = a.as_primitive::<Int64Type>().values();
+            if let Some(at) = v.iter().position(|&x| x < 0) {
+                return Err(negative(at, v[at]));
+            }
+            v.iter().map(|&v| v as u64).collect()
+        }
+        DataType::Int32 => {
+            let v = a.as_primitive::<Int32Type>().values();
+            if let Some(at) = v.iter().position(|&x| x < 0) {
+                return Err(negative(at, v[at] as i64));
+            }
+            v.iter().map(|&v| v as u64).collect()
+        }
         DataType::UInt64 => a.as_primitive::<UInt64Type>().values().to_vec(),
         DataType::UInt32 => a
             .as_primitive::<UInt32Type>()
@@ -990,7 +1078,7 @@ fn read_v3_episodes(
                 let tpl = video_tpl.expect("checked by the caller");
                 let v = fill_template(tpl, &[("video_key", k)], &[("chunk_index", c[r]), ("file_index", fi[r])])
                     .ok_or_else(|| layout(info_path, "video_path", format!("a template with {{video_key}}, {{chunk_index}} and {{file_index}}, found {tpl:?}")))?;
-                videos.push((root.join(v), from[r]));
+                videos.push((inside(root, &v, info_path, "video_path")?, from[r]));
             }
             let tasks = match &tasks_col {
                 Some(a) => match a.data_type() {
@@ -1006,7 +1094,8 @@ fn read_v3_episodes(
                 },
                 None => Vec::new(),
             };
-            sink(idx[r], len[r] as usize, tasks, root.join(data), videos);
+            let data_file = inside(root, &data, info_path, "data_path")?;
+            sink(idx[r], len[r] as usize, tasks, data_file, videos);
         }
     }
     Ok(())

@@ -136,10 +136,12 @@ pub struct Mapping {
 impl Mapping {
     /// Reads a mapping file (`.json` as JSON, anything else as TOML) and checks it.
     pub fn load(path: &Path) -> Result<Mapping> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::Io {
-            path: path.to_path_buf(),
-            source: e,
-        })?;
+        // A mapping is a few kilobytes; a FIFO or /dev/zero given as one is refused, not read.
+        let text =
+            ptpdata_schemas::fsutil::read_regular_text(path, 16 << 20).map_err(|e| Error::Io {
+                path: path.to_path_buf(),
+                source: e,
+            })?;
         let bad = |what: String| Error::Layout {
             file: path.to_path_buf(),
             object: "mapping".into(),
@@ -298,6 +300,8 @@ struct McapEpisode {
 /// An opened MCAP input.
 pub struct Mcap {
     mapping: Mapping,
+    /// `--allow-nonfinite`: NaN and Inf values are ingested instead of refused.
+    allow_nonfinite: bool,
     features: Vec<Feature>,
     files: Vec<FileData>,
     episodes: Vec<McapEpisode>,
@@ -844,6 +848,7 @@ impl Mcap {
         };
         Ok(Mcap {
             mapping,
+            allow_nonfinite: settings.allow_nonfinite,
             features,
             files,
             episodes,
@@ -890,10 +895,33 @@ impl OpenedSource for Mcap {
             for &p in &ep.picks[fi] {
                 v.extend_from_slice(&fd.values[fi][p]);
             }
-            columns.push(match f.dtype {
+            let v = match f.dtype {
                 DType::Float64 => Values::Float64(v),
                 _ => Values::Float32(v.into_iter().map(|x| x as f32).collect()),
-            });
+            };
+            // NaN/Inf are refused as the other sources refuse them (a NaN in a condition token
+            // or an action trains a model on nothing), unless --allow-nonfinite.
+            if !self.allow_nonfinite {
+                if let Some(at) = v.first_nonfinite() {
+                    let per = f.elements().max(1);
+                    let m = &self.mapping.features[fi];
+                    return Err(Error::NonFinite {
+                        file: fd.path.clone(),
+                        object: format!(
+                            "feature {:?} (topic {}, field {})",
+                            f.name,
+                            m.topic,
+                            m.field
+                                .clone()
+                                .or_else(|| m.fields.as_ref().map(|f| f.join(",")))
+                                .unwrap_or_default()
+                        ),
+                        frame: at / per,
+                        element: at % per,
+                    });
+                }
+            }
+            columns.push(v);
         }
         if !images.is_empty() {
             // Which ordinal of which topic fills which (feature, frame) slots.

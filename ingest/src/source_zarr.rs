@@ -125,14 +125,18 @@ impl Backing {
     /// The bytes of `key`; `None` when there is no such file (a missing chunk).
     fn read(&self, key: &str) -> Result<Option<Vec<u8>>> {
         match self {
-            Backing::Dir(d) => match std::fs::read(d.join(key)) {
-                Ok(b) => Ok(Some(b)),
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-                Err(e) => Err(Error::Io {
-                    path: d.join(key),
-                    source: e,
-                }),
-            },
+            // Bounded and regular files only: a chunk or `.zarray` that is /dev/zero or a FIFO
+            // is refused by name instead of read without end.
+            Backing::Dir(d) => {
+                match ptpdata_schemas::fsutil::read_regular(&d.join(key), MAX_CHUNK_BYTES as u64) {
+                    Ok(b) => Ok(Some(b)),
+                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+                    Err(e) => Err(Error::Io {
+                        path: d.join(key),
+                        source: e,
+                    }),
+                }
+            }
             Backing::Zip {
                 archive,
                 names,

@@ -95,3 +95,18 @@ def test_the_extension_links_no_libtorch_and_no_libpython():
     out = subprocess.run(["readelf", "-d", ptpdata._native.__file__], capture_output=True, text=True, check=True).stdout
     needed = [l.split("[")[1].rstrip("]") for l in out.splitlines() if "(NEEDED)" in l]
     assert needed and not [n for n in needed if "torch" in n or "c10" in n or "python" in n], needed
+
+
+def test_a_store_replaced_after_open_is_an_error_not_new_data(fresh_store, tmp_path):
+    """Issue 34, item 7: a long-lived reader opened before `ingest --overwrite` used to serve the
+    new store's frames under the old manifest (or fail with a Parquet size error); it now says
+    the store was replaced, and a reader opened afterwards reads the new version."""
+    s = ptpdata.Store(fresh_store)
+    before = s.frames()
+    h5 = tmp_path / "fresh.hdf5"
+    cli("ingest", h5, "--out", fresh_store, "-q", "--overwrite", "--part-mib", "1")
+    with pytest.raises(Exception, match="replaced after it was opened") as e:
+        s.frames()
+    assert str(fresh_store) in str(e.value)
+    again = ptpdata.Store(fresh_store).frames()
+    assert again.num_rows == before.num_rows

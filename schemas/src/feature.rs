@@ -29,6 +29,43 @@ pub const FIELD_META_KIND: &str = "ptpdata.kind";
 /// Field-metadata key holding a feature's element dtype.
 pub const FIELD_META_DTYPE: &str = "ptpdata.dtype";
 
+/// Why `name` cannot name a feature, a camera or a dataset, or `None` when it can.
+///
+/// Names end up in file and folder names (an export's `videos/<camera>/…`, a dataset folder), so
+/// one rule holds for every source: no path separator (`/`, `\`), no `..`, no control character
+/// (NUL included), no leading `.` (hidden files, `.` and `..`), not empty, at most 255 bytes.
+/// Checked at ingest for every source and again at every export, for stores written before the
+/// check existed.
+pub fn name_problem(name: &str) -> Option<&'static str> {
+    if name.is_empty() {
+        Some("it is empty")
+    } else if name.len() > 255 {
+        Some("it is longer than 255 bytes")
+    } else if name.contains(['/', '\\']) {
+        Some("it contains a path separator")
+    } else if name.contains("..") {
+        Some("it contains '..'")
+    } else if name.chars().any(char::is_control) {
+        Some("it contains a control character")
+    } else if name.starts_with('.') {
+        Some("it starts with '.'")
+    } else {
+        None
+    }
+}
+
+/// [`name_problem`] as an error: `what` says what the name names (`feature`, `dataset name`).
+pub fn check_name(what: &str, name: &str) -> crate::Result<()> {
+    match name_problem(name) {
+        None => Ok(()),
+        Some(why) => Err(crate::Error::BadName {
+            what: what.to_string(),
+            name: name.to_string(),
+            why,
+        }),
+    }
+}
+
 /// Element type of a feature, named as numpy names it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -183,5 +220,38 @@ impl Feature {
             (FIELD_META_DTYPE.to_string(), self.dtype.name().to_string()),
         ]);
         Field::new(&self.name, self.arrow_type(), false).with_metadata(meta)
+    }
+}
+
+#[cfg(test)]
+mod name_tests {
+    use super::name_problem;
+
+    #[test]
+    fn names_that_could_leave_a_folder_are_refused() {
+        for ok in [
+            "observation.images.top",
+            "obs.agentview_image",
+            "action",
+            "a.b",
+            "x-y_z 1",
+        ] {
+            assert_eq!(name_problem(ok), None, "{ok:?}");
+        }
+        for bad in [
+            "",
+            "../../../x",
+            "..",
+            ".",
+            ".hidden",
+            "a/b",
+            "a\\b",
+            "a..b",
+            "nul\0byte",
+            "new\nline",
+            &"x".repeat(256),
+        ] {
+            assert!(name_problem(bad).is_some(), "{bad:?} should be refused");
+        }
     }
 }

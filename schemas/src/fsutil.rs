@@ -85,6 +85,96 @@ pub fn hash_file(path: &Path) -> io::Result<(String, u64)> {
     Ok((h.finalize().to_hex().to_string(), n))
 }
 
+/// The bytes of the regular file `path` (a symbolic link is followed), at most `limit` of them.
+///
+/// Inputs name files (a zarr chunk, an `info.json`, a mapping file); one that is a FIFO, a
+/// device (`/dev/zero`) or a socket would make `fs::read` block forever or grow without bound,
+/// so anything but a regular file is refused by name (`InvalidInput`), and the read stops at the
+/// size the file had when it was opened: a file that grows while it is read cannot make it
+/// allocate more. A file larger than `limit` is refused too (`InvalidData`).
+pub fn read_regular(path: &Path, limit: u64) -> io::Result<Vec<u8>> {
+    use std::io::Read;
+    // Looked at before opening: opening a FIFO blocks until someone writes to it.
+    let before = fs::metadata(path)?;
+    if !before.is_file() {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            format!(
+                "not a regular file ({}); refusing to read it",
+                file_kind(&before)
+            ),
+        ));
+    }
+    let f = fs::File::open(path)?;
+    let meta = f.metadata()?;
+    if !meta.is_file() {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            format!(
+                "not a regular file ({}); refusing to read it",
+                file_kind(&meta)
+            ),
+        ));
+    }
+    let len = meta.len();
+    if len > limit {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidData,
+            format!("{len} bytes, more than the {limit} this file may have"),
+        ));
+    }
+    let mut out = Vec::with_capacity(len as usize);
+    f.take(len).read_to_end(&mut out)?;
+    Ok(out)
+}
+
+/// [`read_regular`] as UTF-8 text.
+pub fn read_regular_text(path: &Path, limit: u64) -> io::Result<String> {
+    String::from_utf8(read_regular(path, limit)?)
+        .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("not UTF-8 text ({e})")))
+}
+
+/// Refuses an input path that exists but is no regular file or directory (a FIFO, a device, a
+/// socket), naming what it is: reading one would block or never end.
+pub fn check_input_kind(path: &Path) -> io::Result<()> {
+    match fs::metadata(path) {
+        Ok(m) if !(m.is_file() || m.is_dir()) => Err(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            format!(
+                "not a regular file or directory ({}); refusing to read it",
+                file_kind(&m)
+            ),
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// What kind of file `m` describes, in words.
+fn file_kind(m: &fs::Metadata) -> &'static str {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        let t = m.file_type();
+        if t.is_fifo() {
+            return "a FIFO";
+        }
+        if t.is_char_device() {
+            return "a character device";
+        }
+        if t.is_block_device() {
+            return "a block device";
+        }
+        if t.is_socket() {
+            return "a socket";
+        }
+    }
+    if m.is_dir() {
+        "a directory"
+    } else {
+        "a special file"
+    }
+}
+
 /// fsyncs a directory so that renames and creations inside it are durable.
 pub fn fsync_dir(path: &Path) -> io::Result<()> {
     File::open(path)?.sync_all()

@@ -138,6 +138,26 @@ pub enum Error {
     /// Data that does not fit the declared features.
     #[error("{0}")]
     Schema(String),
+    /// A feature, camera or dataset name that could not safely name a file or folder (see
+    /// [`feature::name_problem`]).
+    #[error("{what} {name:?} cannot be used: {why} (names must not contain '/', '\\', '..' or control characters, nor start with '.')")]
+    BadName {
+        /// What the name names (`feature`, `dataset name`).
+        what: String,
+        /// The name.
+        name: String,
+        /// What is wrong with it.
+        why: &'static str,
+    },
+    /// The store was replaced (an `--overwrite`, an `--append`) after this reader opened it: its
+    /// files are no longer the ones the manifest it read describes.
+    #[error("{}: the store was replaced after it was opened ({what}); open it again to read the new version", path.display())]
+    Replaced {
+        /// The store.
+        path: PathBuf,
+        /// What changed.
+        what: String,
+    },
     /// An episode index past the end.
     #[error("no episode {0} in the store")]
     NoSuchEpisode(u64),

@@ -48,6 +48,26 @@ pub struct Store {
     verified: std::sync::Arc<std::sync::Mutex<std::collections::HashSet<u32>>>,
     /// Where the files are.
     backend: Backend,
+    /// The identity (device, inode) of the local store directory that was opened. A store is
+    /// replaced by swapping a new directory into its place (`--overwrite`, `--append`), so a
+    /// directory of another identity is another version: every file this reader opens is
+    /// checked against it after opening, and a replaced store is [`Error::Replaced`], never new
+    /// frames read under the old manifest.
+    pin: Option<(u64, u64)>,
+}
+
+/// (device, inode) of the directory `p` (a symbolic link followed).
+fn dir_identity(p: &Path) -> Option<(u64, u64)> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        std::fs::metadata(p).ok().map(|m| (m.dev(), m.ino()))
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = p;
+        None
+    }
 }
 
 /// Where a store's files are: a local directory, or one version's directory on object storage.
@@ -82,6 +102,7 @@ impl Store {
                 why: "no such directory".into(),
             });
         }
+        let pin = dir_identity(root);
         let mpath = root.join(MANIFEST_FILE);
         let bytes = std::fs::read(&mpath).map_err(|e| match e.kind() {
             std::io::ErrorKind::NotFound => Error::NotAStore {
@@ -113,7 +134,28 @@ impl Store {
             check_file(root, &manifest, EPISODES_FILE)?;
         }
         let episodes = read_episodes(root)?;
-        Self::assemble(root, manifest, episodes, verify, Backend::Local)
+        if dir_identity(root) != pin {
+            return Err(Error::Replaced {
+                path: root.to_path_buf(),
+                what: "it was replaced while its manifest and episode table were read".into(),
+            });
+        }
+        let mut store = Self::assemble(root, manifest, episodes, verify, Backend::Local)?;
+        store.pin = pin;
+        Ok(store)
+    }
+
+    /// Fails with [`Error::Replaced`] when the local store directory is no longer the one this
+    /// reader opened. Called after each file is opened: a file opened before a replacement is
+    /// the old version's and stays readable (its data are what the manifest describes).
+    fn check_pinned(&self) -> Result<()> {
+        match self.pin {
+            Some(pin) if dir_identity(&self.root) != Some(pin) => Err(Error::Replaced {
+                path: self.root.clone(),
+                what: "its directory is not the one that was opened".into(),
+            }),
+            _ => Ok(()),
+        }
     }
 
     #[cfg(not(feature = "object-store"))]
@@ -183,6 +225,7 @@ impl Store {
             part_meta: Default::default(),
             verified: Default::default(),
             backend,
+            pin: None,
         })
     }
 
@@ -211,9 +254,11 @@ impl Store {
         match &self.backend {
             Backend::Local => {
                 let p = self.root.join(rel);
-                std::fs::read(&p)
+                let b = std::fs::read(&p)
                     .map(bytes::Bytes::from)
-                    .map_err(|e| Error::io(&p, e))
+                    .map_err(|e| Error::io(&p, e));
+                self.check_pinned()?;
+                b
             }
             #[cfg(feature = "object-store")]
             Backend::Remote(d) => d.remote.get(&d.rel(rel)),
@@ -225,7 +270,9 @@ impl Store {
         match &self.backend {
             Backend::Local => {
                 let p = self.root.join(rel);
-                crate::fsutil::hash_file(&p).map_err(|e| Error::io(&p, e))
+                let h = crate::fsutil::hash_file(&p).map_err(|e| Error::io(&p, e));
+                self.check_pinned()?;
+                h
             }
             #[cfg(feature = "object-store")]
             Backend::Remote(d) => d.remote.hash(&d.rel(rel)),
@@ -261,7 +308,9 @@ impl Store {
         match &self.backend {
             Backend::Local => {
                 let p = self.root.join(rel);
-                File::open(&p).map(Blob::File).map_err(|e| Error::io(&p, e))
+                let f = File::open(&p).map(Blob::File).map_err(|e| Error::io(&p, e));
+                self.check_pinned()?;
+                f
             }
             #[cfg(feature = "object-store")]
             Backend::Remote(_) => self.read_file(rel).map(Blob::Mem),
@@ -375,7 +424,9 @@ impl Store {
             return finish_episode(&rel, index, e, batches);
         }
         let path = self.root.join(&rel);
-        let file = File::open(&path).map_err(|err| Error::io(&path, err))?;
+        let file = File::open(&path).map_err(|err| Error::io(&path, err));
+        self.check_pinned()?;
+        let file = file?;
         let meta = self.part_metadata(e.part, &file)?;
         let builder = ParquetRecordBatchReaderBuilder::new_with_metadata(file, meta);
         let builder = match columns {
@@ -449,6 +500,10 @@ impl Store {
         use futures::TryStreamExt;
         use parquet::arrow::async_reader::ParquetRecordBatchStreamBuilder;
         let e = &self.episodes[index];
+        // As a local reader does: the part's blake3 against the manifest before its first
+        // read through this store (one streamed GET of the whole part), so a changed object is
+        // an error, never different windows.
+        self.verify_part(e.part)?;
         let (size, reader, corrupt) = self.remote_part(d, e.part)?;
         let cached = self
             .part_meta
@@ -591,13 +646,15 @@ impl Store {
                 continue;
             }
             self.verify_part(p)?;
-            part_column_values(
+            let read = part_column_values(
                 &self.root.join(part_path(p as usize)),
                 &part_path(p as usize),
                 &self.manifest.features,
                 features,
                 f,
-            )?;
+            );
+            self.check_pinned()?;
+            read?;
         }
         Ok(())
     }
@@ -643,6 +700,7 @@ impl Store {
         features: &[usize],
         f: &mut impl FnMut(usize, &Values),
     ) -> Result<()> {
+        self.verify_part(part)?;
         let rel = part_path(part as usize);
         let size = listed(&self.manifest, &rel)?.bytes;
         part_column_values_remote(

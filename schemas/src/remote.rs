@@ -65,6 +65,60 @@ pub struct VersionRecord {
     pub manifest: Manifest,
 }
 
+/// How long the S3 client waits and how often it tries again, from the environment:
+///
+/// | variable | default | what |
+/// |---|---|---|
+/// | `PTPDATA_S3_TIMEOUT` | 30 | seconds one request may take, sending and answer included |
+/// | `PTPDATA_S3_CONNECT_TIMEOUT` | 5 | seconds to open a connection |
+/// | `PTPDATA_S3_RETRIES` | 3 | tries after the first, with exponential backoff (0.2 s doubling to 5 s, jittered) |
+/// | `PTPDATA_S3_RETRY_TIMEOUT` | 60 | seconds after the first try past which no retry starts |
+///
+/// object_store's own defaults (10 retries within 3 minutes) kept a client blocked for the whole
+/// of a paused server's pause; with these, a server that stops answering fails a command within
+/// about two minutes, naming the request and the object.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NetConfig {
+    /// Per request.
+    pub timeout: Duration,
+    /// Per connection.
+    pub connect_timeout: Duration,
+    /// Retries after the first try.
+    pub retries: usize,
+    /// No retry starts later than this after the first try.
+    pub retry_timeout: Duration,
+}
+
+impl NetConfig {
+    /// The settings in the environment (see the table above); a value that is not a number is
+    /// an error naming the variable.
+    pub fn from_env() -> std::result::Result<NetConfig, String> {
+        fn secs(var: &str, default: f64) -> std::result::Result<Duration, String> {
+            match std::env::var(var) {
+                Err(_) => Ok(Duration::from_secs_f64(default)),
+                Ok(v) => match v.trim().parse::<f64>() {
+                    Ok(x) if x > 0.0 && x.is_finite() && x < 1e7 => Ok(Duration::from_secs_f64(x)),
+                    _ => Err(format!(
+                        "{var}={v:?}: expected a positive number of seconds"
+                    )),
+                },
+            }
+        }
+        let retries = match std::env::var("PTPDATA_S3_RETRIES") {
+            Err(_) => 3,
+            Ok(v) => v.trim().parse::<usize>().map_err(|_| {
+                format!("PTPDATA_S3_RETRIES={v:?}: expected a whole number of retries")
+            })?,
+        };
+        Ok(NetConfig {
+            timeout: secs("PTPDATA_S3_TIMEOUT", 30.0)?,
+            connect_timeout: secs("PTPDATA_S3_CONNECT_TIMEOUT", 5.0)?,
+            retries,
+            retry_timeout: secs("PTPDATA_S3_RETRY_TIMEOUT", 60.0)?,
+        })
+    }
+}
+
 /// A connection to `s3://bucket/prefix`.
 pub struct Remote {
     url: String,
@@ -101,7 +155,7 @@ pub struct GcReport {
     pub removed_dirs: Vec<String>,
     /// Unreferenced directories younger than the grace period (kept: a write may be uploading).
     pub young_dirs: Vec<String>,
-    /// Objects removed.
+    /// Objects removed (by a dry run: that the real run would remove).
     pub removed_objects: usize,
     /// Bytes removed.
     pub removed_bytes: u64,
@@ -150,6 +204,24 @@ impl Remote {
                 b = b.with_region(r);
             }
         }
+        let net = NetConfig::from_env().map_err(bad)?;
+        // As configuration keys, not a new `ClientOptions`: that would drop what `from_env` set
+        // in the client options (AWS_ALLOW_HTTP, proxies).
+        use object_store::aws::AmazonS3ConfigKey as Key;
+        use object_store::ClientConfigKey as Client;
+        let ms = |d: Duration| format!("{}ms", d.as_millis().max(1));
+        b = b
+            .with_config(Key::Client(Client::Timeout), ms(net.timeout))
+            .with_config(Key::Client(Client::ConnectTimeout), ms(net.connect_timeout))
+            .with_retry(object_store::RetryConfig {
+                backoff: object_store::BackoffConfig {
+                    init_backoff: Duration::from_millis(200),
+                    max_backoff: Duration::from_secs(5),
+                    base: 2.0,
+                },
+                max_retries: net.retries,
+                retry_timeout: net.retry_timeout,
+            });
         for (k, v) in config {
             let key: object_store::aws::AmazonS3ConfigKey = k
                 .parse()
@@ -453,16 +525,30 @@ impl Remote {
                 .map_err(|e| self.err(rel, e))?;
             let mut w = object_store::WriteMultipart::new_with_chunk_size(up, PIECE);
             let mut buf = vec![0u8; PIECE];
-            loop {
-                let n = f.read(&mut buf).map_err(|e| Error::io(src, e))?;
-                if n == 0 {
-                    break;
+            let failed = |e: object_store::Error| Error::Remote {
+                url: format!("{}/{rel}", self.url),
+                what: format!("multipart upload of {} failed: {e}", src.display()),
+            };
+            let sent: Result<()> = async {
+                loop {
+                    let n = f.read(&mut buf).map_err(|e| Error::io(src, e))?;
+                    if n == 0 {
+                        break;
+                    }
+                    w.wait_for_capacity(4).await.map_err(failed)?;
+                    w.write(&buf[..n]);
+                    progress(n as u64);
                 }
-                w.wait_for_capacity(4).await.map_err(|e| self.err(rel, e))?;
-                w.write(&buf[..n]);
-                progress(n as u64);
+                Ok(())
             }
-            w.finish().await.map_err(|e| self.err(rel, e))?;
+            .await;
+            if let Err(e) = sent {
+                // The parts already sent are dropped on the server, best effort (a server that
+                // is gone cannot be told; `gc` reports what is left).
+                let _ = w.abort().await;
+                return Err(e);
+            }
+            w.finish().await.map_err(failed)?;
             Ok(())
         })
     }
@@ -502,6 +588,14 @@ impl Remote {
             Default::default();
         let mut stage: std::collections::BTreeMap<String, chrono::DateTime<chrono::Utc>> =
             Default::default();
+        // Objects and bytes under each directory, so that a dry run reports what the real run
+        // removes.
+        let mut held: std::collections::BTreeMap<String, (usize, u64)> = Default::default();
+        let mut count = |dir: String, size: u64| {
+            let c = held.entry(dir).or_default();
+            c.0 += 1;
+            c.1 += size;
+        };
         for (rel, m) in self.list("")? {
             for root in ["_ptpdata/shards/", "_ptpdata/cache-shards/"] {
                 if let Some((unit, _)) = rel.strip_prefix(root).and_then(|r| r.split_once('/')) {
@@ -509,6 +603,12 @@ impl Remote {
                         .entry(format!("{root}{unit}"))
                         .or_insert(m.last_modified);
                     *t = (*t).max(m.last_modified);
+                    count(format!("{root}{unit}"), m.size);
+                }
+            }
+            if let Some((top, _)) = rel.split_once('/') {
+                if top.starts_with("v-") {
+                    count(top.to_string(), m.size);
                 }
             }
             let Some((top, _)) = rel.split_once('/') else {
@@ -526,11 +626,13 @@ impl Remote {
             if live.contains(&d) {
                 r.live_dirs.push(d);
             } else if now.signed_duration_since(t).to_std().unwrap_or_default() >= grace {
-                if !dry_run {
-                    let (n, b) = self.remove_dir(&d)?;
-                    r.removed_objects += n;
-                    r.removed_bytes += b;
-                }
+                let (n, b) = if dry_run {
+                    held.get(&d).copied().unwrap_or_default()
+                } else {
+                    self.remove_dir(&d)?
+                };
+                r.removed_objects += n;
+                r.removed_bytes += b;
                 r.removed_dirs.push(d);
             } else {
                 r.young_dirs.push(d);
@@ -538,8 +640,12 @@ impl Remote {
         }
         for (d, t) in stage {
             if now.signed_duration_since(t).to_std().unwrap_or_default() >= grace {
-                if staging && !dry_run {
-                    let (n, b) = self.remove_dir(&d)?;
+                if staging {
+                    let (n, b) = if dry_run {
+                        held.get(&d).copied().unwrap_or_default()
+                    } else {
+                        self.remove_dir(&d)?
+                    };
                     r.removed_objects += n;
                     r.removed_bytes += b;
                 }

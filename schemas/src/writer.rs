@@ -207,6 +207,9 @@ pub struct StoreWriter {
     options: WriterOptions,
     base: Option<Base>,
     seen: TargetState,
+    /// The version of the store an `--overwrite` replaces: the new one is the next (as on object
+    /// storage), so versions only ever grow at one path.
+    replaced_version: Option<u64>,
     _lock: PathLock,
 }
 
@@ -280,6 +283,13 @@ impl StoreWriter {
                 stats,
             });
         }
+        let replaced_version = match (&seen, mode) {
+            (TargetState::Store(_), WriteMode::Overwrite) => fs::read(target.join(MANIFEST_FILE))
+                .ok()
+                .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+                .and_then(|m| m.get("version").and_then(|v| v.as_u64())),
+            _ => None,
+        };
         Ok(StoreWriter {
             target: target.to_path_buf(),
             tmp,
@@ -288,6 +298,7 @@ impl StoreWriter {
             options,
             base,
             seen,
+            replaced_version,
             _lock: lock,
         })
     }
@@ -368,7 +379,7 @@ impl StoreWriter {
                 StatsBuilder::new(&self.features),
                 Vec::new(),
                 Vec::new(),
-                1,
+                self.replaced_version.map_or(1, |v| v.saturating_add(1)),
             ),
         };
         for p in parts {
@@ -533,6 +544,7 @@ pub(crate) fn check_features(features: &[Feature]) -> Result<()> {
                 f.name
             )));
         }
+        crate::feature::check_name("feature", &f.name)?;
         if ["episode_index", "frame_index", "timestamp"].contains(&f.name.as_str()) {
             return Err(Error::Schema(format!(
                 "a feature may not be named {:?} (an index column of every frame part)",

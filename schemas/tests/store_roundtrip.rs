@@ -464,6 +464,59 @@ fn feature_names_must_be_usable() {
     assert!(!d.path().join("s").exists());
 }
 
+/// Names that could leave a folder are refused by the writer too (issue 34), whatever source
+/// or program writes the store.
+#[test]
+fn feature_names_that_are_paths_are_refused() {
+    let d = tempfile::tempdir().unwrap();
+    for name in ["../../../x", "a/b", ".cam", "a..b", "nul\0"] {
+        let mut f = features();
+        f[2].name = name.into();
+        match StoreWriter::create(&d.path().join("s"), f, WriteMode::CreateNew, no_wait()) {
+            Err(e @ Error::BadName { .. }) => {
+                assert!(e.to_string().contains(&format!("{name:?}")), "{e}")
+            }
+            other => panic!("{name:?}: expected BadName, got {:?}", other.map(|_| ())),
+        }
+    }
+    assert!(!d.path().join("s").exists());
+}
+
+/// A reader holds the version it opened (issue 34, item 7): after the store is replaced
+/// (`--overwrite`, `--append`) its reads fail with `Replaced`, naming the store — before, a
+/// reader whose parts had the same sizes served the new store's frames under the old manifest.
+/// A file the reader had already read stays what it read.
+#[test]
+fn a_reader_of_a_replaced_store_fails_instead_of_reading_the_new_version() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().join("s");
+    write(&dir, &[5, 6], 1, WriteMode::CreateNew, no_wait());
+    let old = Store::open(&dir).unwrap();
+    let first = old.read_episode(0).unwrap();
+    // The same shapes, other values: what an overwrite with a re-recorded dataset looks like.
+    let m = write(&dir, &[5, 6], 1, WriteMode::Overwrite, no_wait());
+    // An overwrite is the next version, as on object storage (it used to start again at 1).
+    assert_eq!(m.version, 2);
+    for r in [
+        old.read_episode(0).map(|_| ()),
+        old.read_episode(1).map(|_| ()),
+        old.stats().map(|_| ()),
+    ] {
+        match r {
+            Err(e @ Error::Replaced { .. }) => {
+                assert!(e.to_string().contains(&dir.display().to_string()), "{e}")
+            }
+            other => panic!("expected Replaced, got {other:?}"),
+        }
+    }
+    let new = Store::open(&dir).unwrap();
+    assert_eq!(new.read_episode(0).unwrap(), first);
+    // An append replaces the store too.
+    write(&dir, &[3], 1, WriteMode::Append, no_wait());
+    assert!(matches!(new.read_episode(1), Err(Error::Replaced { .. })));
+    assert_eq!(Store::open(&dir).unwrap().episodes().len(), 3);
+}
+
 /// A [`ByteProgress`] that counts.
 #[derive(Default)]
 struct Counted(std::sync::Mutex<(u64, u64)>);

@@ -8,6 +8,7 @@ mod cache;
 mod cli_docs;
 mod experiment;
 mod export;
+mod hardening;
 mod lerobot;
 mod mcap;
 mod mcap_ingest;

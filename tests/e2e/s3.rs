@@ -730,3 +730,204 @@ fn a_store_ingested_to_s3_by_two_shards_is_the_one_process_store() {
     assert_eq!(g["staging_removed"], true, "{g}");
     assert!(m.keys("timing/_ptpdata/shards/").is_empty());
 }
+
+/// A TCP proxy on loopback in front of `upstream` that plays a server dying during an upload:
+/// every connection on which a multipart part upload (`PUT …?partNumber=`) begins is cut after
+/// 1 MiB more of it. Everything else passes through. Its threads end with the test process.
+fn dying_proxy(upstream: &str) -> String {
+    let up: String = upstream.trim_start_matches("http://").to_string();
+    let l = TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = l.local_addr().unwrap().port();
+    std::thread::spawn(move || {
+        for client in l.incoming().flatten() {
+            let up = up.clone();
+            std::thread::spawn(move || {
+                let Ok(server) = TcpStream::connect(&up) else {
+                    return;
+                };
+                let (mut c_read, mut s_write) =
+                    (client.try_clone().unwrap(), server.try_clone().unwrap());
+                let (mut s_read, mut c_write) = (server, client);
+                std::thread::spawn(move || {
+                    let _ = std::io::copy(&mut s_read, &mut c_write);
+                    let _ = c_write.shutdown(std::net::Shutdown::Both);
+                });
+                let mut buf = vec![0u8; 64 << 10];
+                let mut cut_after: Option<usize> = None;
+                let mut tail: Vec<u8> = Vec::new();
+                loop {
+                    let n = match c_read.read(&mut buf) {
+                        Ok(0) | Err(_) => break,
+                        Ok(n) => n,
+                    };
+                    if cut_after.is_none() {
+                        tail.extend_from_slice(&buf[..n]);
+                        if tail.windows(11).any(|w| w == b"partNumber=") {
+                            cut_after = Some(1 << 20);
+                        }
+                        let keep = tail.len().saturating_sub(16);
+                        tail.drain(..keep);
+                    }
+                    if s_write.write_all(&buf[..n]).is_err() {
+                        break;
+                    }
+                    if let Some(left) = cut_after.as_mut() {
+                        if *left <= n {
+                            break; // the "server" dies here
+                        }
+                        *left -= n;
+                    }
+                }
+                let _ = s_write.shutdown(std::net::Shutdown::Both);
+                let _ = c_read.shutdown(std::net::Shutdown::Both);
+            });
+        }
+    });
+    format!("http://127.0.0.1:{port}")
+}
+
+/// Issue 34, item 5: a server that dies during a multipart upload is an error naming the object,
+/// exit 2 — before, SIGPIPE (restored to its default for `| head`) killed the client with no
+/// message.
+#[test]
+fn a_server_that_dies_during_an_upload_is_an_error_not_a_signal() {
+    use std::os::unix::process::ExitStatusExt;
+    let m = Moto::start();
+    let t = tmp();
+    let staging = t.path().join("staging");
+    let src = fixture(t.path(), "noise_images_big");
+    let proxy = dying_proxy(&m.endpoint);
+    let url = format!("s3://{BUCKET}/stores/dying");
+    let o = m
+        .cmd(&staging)
+        .env("AWS_ENDPOINT_URL", &proxy)
+        .env("PTPDATA_S3_RETRIES", "1")
+        .args(["ingest", src.to_str().unwrap(), "--out", &url, "-q"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(
+        o.status.signal(),
+        None,
+        "killed by a signal: {:?}\n{err}",
+        o.status
+    );
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("part-00000.parquet") && err.contains("multipart upload"),
+        "the error names the object and the request: {err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    // Nothing is visible: no version record was written.
+    assert!(m.keys("stores/dying/_ptpdata/versions").is_empty());
+}
+
+/// Issue 34, item 6: with the server paused, a command fails after the configured timeout and
+/// retries, naming the object — before, it blocked for the whole pause (object_store's default
+/// of 10 retries within 3 minutes).
+#[test]
+fn a_paused_server_fails_a_command_after_the_timeout_not_the_pause() {
+    let m = Moto::start();
+    let t = tmp();
+    let staging = t.path().join("staging");
+    let src = demo_hdf5(t.path(), 4);
+    let url = format!("s3://{BUCKET}/stores/paused");
+    ingest_s3(&m, &staging, &src, &url, &[]).ok();
+    let pid = m.child.id() as i32;
+    // SAFETY: signals to the child this test started.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    let t0 = Instant::now();
+    let o = run(m
+        .cmd(&staging)
+        .env("PTPDATA_S3_TIMEOUT", "2")
+        .env("PTPDATA_S3_RETRIES", "1")
+        .args(["info", &url, "--json"]));
+    let took = t0.elapsed();
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    assert_eq!(o.code, 2, "{}\n{}", o.stdout, o.stderr);
+    assert!(
+        took < Duration::from_secs(30),
+        "took {took:?}: {}",
+        o.stderr
+    );
+    assert!(
+        o.stderr.contains(&format!("s3://{BUCKET}/stores/paused")),
+        "the error names the object: {}",
+        o.stderr
+    );
+    assert!(
+        o.stderr.to_lowercase().contains("timed out") || o.stderr.contains("timeout"),
+        "{}",
+        o.stderr
+    );
+    // A setting that is not a number is an error naming the variable.
+    let o = run(m
+        .cmd(&staging)
+        .env("PTPDATA_S3_TIMEOUT", "soon")
+        .args(["info", &url]));
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("PTPDATA_S3_TIMEOUT"), "{}", o.stderr);
+    // After the pause the store reads as before.
+    m.run(&staging, &["info", &url]).ok();
+}
+
+/// Issue 34, item 9: a bit flipped in a frame part on the server is an error of `sample` (as of
+/// every local reader), not different windows.
+#[test]
+fn sample_over_s3_refuses_a_changed_part() {
+    let m = Moto::start();
+    let t = tmp();
+    let staging = t.path().join("staging");
+    let src = demo_hdf5(t.path(), 4);
+    let url = format!("s3://{BUCKET}/stores/flipped");
+    ingest_s3(&m, &staging, &src, &url, &[]).ok();
+    let part = m
+        .keys("stores/flipped")
+        .into_iter()
+        .find(|k| k.ends_with("frames/part-00000.parquet"))
+        .expect("a frame part");
+    let rel = part.strip_prefix("stores/flipped/").unwrap().to_string();
+    let r = m.remote(&url);
+    let mut b = r.get(&rel).unwrap().to_vec();
+    let at = b.len() / 2;
+    b[at] ^= 0x10;
+    r.put(&rel, b.into(), false).unwrap();
+    let o = m.run(&staging, &["sample", &url, "--json", "--all", "--contents"]);
+    assert_ne!(o.code, 0, "a changed part was served: {}", o.stdout);
+    assert!(
+        o.stderr.contains("part-00000.parquet") && o.stderr.contains("changed"),
+        "{}",
+        o.stderr
+    );
+}
+
+/// Issue 34 (smaller): `gc --dry-run` counts the objects the real run removes.
+#[test]
+fn gc_dry_run_counts_what_the_real_run_removes() {
+    let m = Moto::start();
+    let t = tmp();
+    let staging = t.path().join("staging");
+    let src = demo_hdf5(t.path(), 4);
+    let url = format!("s3://{BUCKET}/stores/gc");
+    ingest_s3(&m, &staging, &src, &url, &[]).ok();
+    // A directory no record names: what a killed writer leaves.
+    let r = m.remote(&url);
+    for f in ["a", "b", "c"] {
+        r.put(
+            &format!("v-00000000000000000009-dead/{f}"),
+            vec![1u8; 10].into(),
+            false,
+        )
+        .unwrap();
+    }
+    let gc = |extra: &[&str]| {
+        let mut a = vec!["gc", url.as_str(), "--grace", "0", "--json"];
+        a.extend_from_slice(extra);
+        json(&m.run(&staging, &a).ok())
+    };
+    let dry = gc(&["--dry-run"]);
+    let real = gc(&[]);
+    assert_eq!(dry["removed_objects"], 3, "{dry}");
+    assert_eq!(dry["removed_objects"], real["removed_objects"]);
+    assert_eq!(dry["removed_bytes"], real["removed_bytes"]);
+}

@@ -67,9 +67,29 @@ def lowdim_random(f, rng):
         g.create_dataset("obs/vel", data=rng.normal(size=(n, 4)))
 
 
+def noise_images(f, rng, demos=12, n=40, side=64):
+    """12 demos of 40 frames with a 64x64 camera of uniform noise (~5.9 MB that zstd cannot
+    shrink) and low-dim obs: big enough that a small file system fills inside a frame part."""
+    data = f.create_group("data")
+    for i in range(demos):
+        g = data.create_group(f"demo_{i}")
+        g.create_dataset("actions", data=rng.uniform(-1, 1, size=(n, 7)))
+        g.create_dataset("obs/agentview_image", data=rng.integers(0, 256, size=(n, side, side, 3), dtype=np.uint8))
+        g.create_dataset("obs/robot0_eef_pos", data=rng.normal(size=(n, 3)).astype(np.float32))
+
+
 def main(out, variant):
     rng = np.random.default_rng(1234)
     with h5py.File(out, "w") as f:
+        if variant == "noise_images":
+            noise_images(f, rng)
+            return
+        if variant == "noise_images_big":  # ~20 MB: one frame part that is uploaded in pieces
+            noise_images(f, rng, demos=40)
+            return
+        if variant == "noise_images_huge":  # ~94 MB: more than one 64 MiB row group in a part
+            noise_images(f, rng, demos=12, n=160, side=128)
+            return
         if variant == "lowdim_random":
             lowdim_random(f, rng)
             return

@@ -1,7 +1,7 @@
 """A robot recording in MCAP, written with the reference Python writers, and an independent
 as-of alignment oracle for the store ptpdata makes from it.
 
-  mcap_robot.py make OUT.mcap VARIANT     VARIANT: ros2 | json | protobuf
+  mcap_robot.py make OUT.mcap VARIANT     VARIANT: ros2 | ros2_nan (one joint reading NaN) | json | protobuf
   mcap_robot.py check OUT.mcap MAPPING.json STORE
 
 The recording: joint positions at ~50 Hz with jittered log times, commands at 20 Hz that stall
@@ -77,7 +77,7 @@ def header(t):
     return {"stamp": {"sec": t // 1_000_000_000, "nanosec": t % 1_000_000_000}, "frame_id": "base"}
 
 
-def make_ros2(out):
+def make_ros2(out, nan=False):
     from mcap_ros2.writer import Writer
     with open(out, "wb") as f:
         w = Writer(f)
@@ -89,6 +89,8 @@ def make_ros2(out):
         s["/camera/jpeg"] = s["/camera/png"]
         for topic, t, p in timeline():
             if topic == "/joint_states":
+                if nan and 40 <= p["k"] < 60:
+                    p["position"][2] = float("nan")  # ros2_nan: one joint reading is NaN
                 m = {"header": header(t - 3_000_000), "name": ["a", "b", "c", "d"], "position": p["position"],
                      "velocity": [], "effort": []}
             elif topic == "/cmd":
@@ -310,6 +312,7 @@ def check(path, mapping_path, store):
 
 if __name__ == "__main__":
     if sys.argv[1] == "make":
-        {"ros2": make_ros2, "json": make_json, "protobuf": make_protobuf}[sys.argv[3]](sys.argv[2])
+        {"ros2": make_ros2, "ros2_nan": lambda out: make_ros2(out, nan=True), "json": make_json,
+         "protobuf": make_protobuf}[sys.argv[3]](sys.argv[2])
     else:
         check(sys.argv[2], sys.argv[3], sys.argv[4])
