@@ -404,6 +404,7 @@ impl Task for SquareEnv {
             "assets": "robosuite 1.5.1 (Panda, panda gripper, square nut, pegs arena)",
             "robot": "Franka Panda, grip-site pose targets -> DLS IK -> computed-torque PD",
             "action": "grip-site position (3), rotation 6D (first two columns, 6), gripper (-1 open .. 1 closed)",
+            "gripper": crate::square::GRIPPER_MODEL,
             "control_hz": Self::FPS,
             "max_steps": crate::square::MAX_STEPS,
             "seed": opts.seed,

@@ -18,6 +18,12 @@
 //! representation; orthonormalised here) and the gripper command in [−1 open, 1 closed]. The
 //! environment turns that into joint targets by damped-least-squares IK and tracks them with a
 //! computed-torque PD law on robosuite's torque motors (mass matrix and bias forces from MuJoCo).
+//! The gripper is driven as robosuite's `PandaGripper.format_action` drives it: only the command's
+//! *sign* counts, integrated at [`GRIPPER_SPEED`] per 2 ms physics step into a state clipped to
+//! [−1, 1] that is mapped onto the fingers' control range — so any positive command closes the
+//! gripper fully (in 0.4 s from open), any negative one opens it, and 0 holds it. (Before
+//! 2026-12-22 the command was mapped linearly onto the finger targets: a diffusion policy's 0.6
+//! near the open/close transitions halved the grip force, and 0.2 gave none.)
 //! Observations: `agentview` and `robot0_eye_in_hand` RGB 84×84, `observation.eef_pos` (3),
 //! `observation.eef_quat` (4, xyzw, sign kept continuous within an episode) and
 //! `observation.gripper_qpos` (2), like robomimic's, and the nut's pose `observation.object`
@@ -79,6 +85,13 @@ const HOME: [f64; 7] = [
 const KP: f64 = 400.0;
 const KD: f64 = 40.0;
 const FINGER_OPEN: f64 = 0.04;
+/// How far robosuite's Panda gripper state moves per physics step (`PandaGripper.speed`), towards
+/// the command's sign.
+pub const GRIPPER_SPEED: f64 = 0.01;
+/// What a store's `env.sim.gripper` says of the gripper model (collect records it, so stores of
+/// the linear model made before are told apart).
+pub const GRIPPER_MODEL: &str =
+    "robosuite PandaGripper: sign(command) integrated at 0.01 per 2 ms step, clipped to [-1, 1]";
 const NUT_HALF_HEIGHT: f64 = 0.01;
 
 fn edit(e: impl std::fmt::Display) -> Error {
@@ -231,6 +244,8 @@ pub struct SquareEnv {
     q_target: Vec<f64>,
     last_quat: [f64; 4],
     t: usize,
+    /// The gripper's state, −1 open .. 1 closed (robosuite's `current_action`).
+    grip: f64,
     /// The nut's start (centre xyz) and yaw.
     pub start: [f64; 3],
     /// The nut's start yaw.
@@ -299,6 +314,7 @@ impl SquareEnv {
             q_target: HOME.to_vec(),
             last_quat: [1.0, 0.0, 0.0, 0.0],
             t: 0,
+            grip: -1.0,
             start: [0.0; 3],
             start_yaw: 0.0,
             target: 0,
@@ -427,6 +443,7 @@ impl Env for SquareEnv {
             self.data.qpos_mut()[self.finger_qpos[k]] = v;
             self.data.ctrl_mut()[self.finger_ctrl[k]] = v;
         }
+        self.grip = -1.0;
         let x = rng.uniform(NUT_X.0, NUT_X.1);
         let y = rng.uniform(NUT_Y.0, NUT_Y.1);
         // drawn in both modes, so that x and y of a seed do not depend on the mode
@@ -471,11 +488,20 @@ impl Env for SquareEnv {
         let rot = from_rot6(&a[3..9]);
         let q1 = self.ik([a[0], a[1], a[2]], &rot);
         let q0 = std::mem::replace(&mut self.q_target, q1.clone());
-        let g = ((1.0 - a[9].clamp(-1.0, 1.0)) / 2.0) * FINGER_OPEN;
-        self.data.ctrl_mut()[self.finger_ctrl[0]] = g;
-        self.data.ctrl_mut()[self.finger_ctrl[1]] = -g;
+        // robosuite: sign(action), 0 for 0 (and here for NaN).
+        let dir = if a[9] > 0.0 {
+            1.0
+        } else if a[9] < 0.0 {
+            -1.0
+        } else {
+            0.0
+        };
         let nv = self.mass.len().isqrt();
         for s in 0..SUBSTEPS {
+            self.grip = (self.grip + GRIPPER_SPEED * dir).clamp(-1.0, 1.0);
+            let g = ((1.0 - self.grip) / 2.0) * FINGER_OPEN;
+            self.data.ctrl_mut()[self.finger_ctrl[0]] = g;
+            self.data.ctrl_mut()[self.finger_ctrl[1]] = -g;
             // Joint targets move linearly from the last control step's to this one's.
             let f = (s + 1) as f64 / SUBSTEPS as f64;
             self.data.full_m(&mut self.mass).expect("buffer is nv × nv");

@@ -187,3 +187,50 @@ fn the_nut_starts_as_in_ldps_runner_unless_asked_for_a_random_yaw() {
         "random yaws {yaws:?}"
     );
 }
+
+/// The gripper is driven as robosuite's `PandaGripper` drives it (issue 28): only the command's
+/// sign counts, so a small positive command closes the fingers fully and a small negative one
+/// opens them fully — with the old linear mapping, +0.3 left them 35 % open.
+#[test]
+fn gripper_commands_act_by_their_sign_as_robosuite_has_it() {
+    let mut env = SquareEnv::new(&[]).expect("scene loads");
+    env.reset(3).unwrap();
+    let p = env.eef_pos();
+    let rot = ptpdata_sim::square::rot6(&env.down);
+    let hold =
+        |g: f32| -> Vec<f32> { p.iter().chain(&rot).map(|&v| v as f32).chain([g]).collect() };
+    let open = env.gripper_qpos();
+    assert!(open[0] > 0.039 && open[1] < -0.039, "starts open: {open:?}");
+    // One control step (50 × 2 ms) moves the state by 0.5 of its 2: the fingers are on their
+    // way, not there.
+    env.step(&hold(0.3)).unwrap();
+    let mid = env.gripper_qpos();
+    assert!(mid[0] > 0.005, "not closed after one step: {mid:?}");
+    for _ in 0..9 {
+        env.step(&hold(0.3)).unwrap();
+    }
+    let closed = env.gripper_qpos();
+    assert!(
+        closed[0].abs() < 0.002 && closed[1].abs() < 0.002,
+        "+0.3 closes fully: {closed:?}"
+    );
+    for _ in 0..10 {
+        env.step(&hold(-0.3)).unwrap();
+    }
+    let reopened = env.gripper_qpos();
+    assert!(
+        reopened[0] > 0.038 && reopened[1] < -0.038,
+        "-0.3 opens fully: {reopened:?}"
+    );
+    // 0 holds the state where it is: one step of +1 from open (state −0.5, fingers at 0.03),
+    // then 0 for five steps.
+    env.step(&hold(1.0)).unwrap();
+    for _ in 0..5 {
+        env.step(&hold(0.0)).unwrap();
+    }
+    let held = env.gripper_qpos();
+    assert!(
+        held[0] > 0.025 && held[0] < 0.035,
+        "0 holds a partly closed gripper at 0.03: {held:?}"
+    );
+}
