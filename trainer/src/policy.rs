@@ -62,6 +62,30 @@ fn minmax_layout() -> String {
     "minmax".into()
 }
 
+/// Which dimensions of rows made of `features` (name, width; concatenated in this order) are
+/// quaternion parts, for [`Normalizer::hybrid`], told apart by name as Diffusion Policy's image
+/// workspaces tell them (`*quat` keys pass unchanged): a feature whose name ends in `quat` is a
+/// quaternion; one ending in `object` is an object pose as robomimic and ptpdata's simulator
+/// lay it out — width 7: position 3 + quaternion 4 (ptpdata's `observation.object`), width 14:
+/// robomimic's square `object` (position, quaternion, position and quaternion relative to the
+/// end effector); everything else is a position-like range dimension.
+pub fn quaternion_dims(features: &[(String, usize)]) -> Vec<bool> {
+    let mut out = Vec::new();
+    for (name, n) in features {
+        let n = *n;
+        if name.ends_with("quat") {
+            out.extend(std::iter::repeat_n(true, n));
+        } else if name.ends_with("object") && (n == 7 || n == 14) {
+            for k in 0..n {
+                out.push(k % 7 >= 3);
+            }
+        } else {
+            out.extend(std::iter::repeat_n(false, n));
+        }
+    }
+    out
+}
+
 /// Whether statistics describe absolute pose actions in DP's layout: per arm 10 values —
 /// position (3), rotation 6D (6, each value within [-1, 1]), gripper (1).
 pub fn is_abs_pose(min: &[f64], max: &[f64]) -> bool {
@@ -105,6 +129,41 @@ impl Normalizer {
             }
         }
         n.layout = "dp-minmax".into();
+        n
+    }
+
+    /// Diffusion Policy's low-dim observation normaliser (`normalizer_from_stat` in
+    /// `robomimic_replay_lowdim_dataset.py`): every dimension scaled by one global
+    /// `1 / max|x|`, no offset — so the dimensions keep their relative sizes, and a dimension
+    /// with a small training range (a quaternion's tilt) is not blown up by its own range.
+    pub fn from_max_abs(min: &[f64], max: &[f64]) -> Normalizer {
+        let m = min
+            .iter()
+            .chain(max)
+            .map(|v| v.abs())
+            .filter(|v| v.is_finite())
+            .fold(0.0f64, f64::max);
+        let s = if m > 0.0 { 1.0 / m } else { 1.0 };
+        Normalizer {
+            scale: vec![s as f32; min.len()],
+            offset: vec![0.0; min.len()],
+            layout: "dp-maxabs".into(),
+        }
+    }
+
+    /// Diffusion Policy's hybrid image workspace rule (`robomimic_replay_image_dataset.py`,
+    /// which ldp follows): positions (and anything else) by [`Normalizer::from_range`],
+    /// quaternions unchanged — `identity[i]` says which dimensions are quaternion parts (see
+    /// [`quaternion_dims`]).
+    pub fn hybrid(min: &[f64], max: &[f64], identity: &[bool]) -> Normalizer {
+        let mut n = Normalizer::from_range(min, max);
+        for (i, &id) in identity.iter().enumerate().take(min.len()) {
+            if id {
+                n.scale[i] = 1.0;
+                n.offset[i] = 0.0;
+            }
+        }
+        n.layout = "dp-hybrid".into();
         n
     }
 
@@ -505,6 +564,71 @@ impl Policy {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Observation normalisers on rows whose dimensions have very different ranges (issue 28):
+    /// a position (0.5 wide), a quaternion part that barely moves (0.01 wide, as a carried
+    /// object's tilt) and a large one (0..10).
+    #[test]
+    fn observation_normalisers_follow_the_references() {
+        let (min, max) = (vec![-0.2, 0.99, 0.0], vec![0.3, 1.0, 10.0]);
+        // Per-dimension range: the quaternion part gets a scale of 200 — a closed-loop tilt of
+        // 0.05 lands 10 units outside anything trained on.
+        let r = Normalizer::from_range(&min, &max);
+        assert!((r.scale[1] - 200.0).abs() < 1e-3, "{r:?}");
+        // DP low-dim: one global 1/max|x|, no offset.
+        let m = Normalizer::from_max_abs(&min, &max);
+        assert_eq!(m.scale, vec![0.1; 3]);
+        assert_eq!(m.offset, vec![0.0; 3]);
+        assert_eq!(m.layout, "dp-maxabs");
+        let mut x = vec![0.3f32, -1.0, 10.0];
+        m.normalize(&mut x);
+        assert!(
+            (x[0] - 0.03).abs() < 1e-6 && (x[1] + 0.1).abs() < 1e-6 && (x[2] - 1.0).abs() < 1e-6
+        );
+        // A negative extreme counts by its size.
+        assert_eq!(Normalizer::from_max_abs(&[-4.0], &[2.0]).scale, vec![0.25]);
+        // DP/ldp hybrid: range for positions, quaternions unchanged.
+        let h = Normalizer::hybrid(&min, &max, &[false, true, false]);
+        assert!(
+            (h.scale[0] - 4.0).abs() < 1e-6 && (h.offset[0] + 0.2).abs() < 1e-6,
+            "{h:?}"
+        );
+        assert_eq!((h.scale[1], h.offset[1]), (1.0, 0.0));
+        assert!((h.scale[2] - 0.2).abs() < 1e-6 && (h.offset[2] + 1.0).abs() < 1e-6);
+        assert_eq!(h.layout, "dp-hybrid");
+    }
+
+    #[test]
+    fn quaternion_dimensions_are_told_apart_by_name() {
+        let f = |v: &[(&str, usize)]| {
+            quaternion_dims(
+                &v.iter()
+                    .map(|(n, k)| (n.to_string(), *k))
+                    .collect::<Vec<_>>(),
+            )
+        };
+        assert_eq!(
+            f(&[
+                ("observation.eef_pos", 3),
+                ("observation.eef_quat", 4),
+                ("observation.gripper_qpos", 2)
+            ]),
+            [false, false, false, true, true, true, true, false, false]
+        );
+        // ptpdata's object pose: position 3 + quaternion 4; robomimic's 14-d object key.
+        assert_eq!(
+            f(&[("observation.object", 7)]),
+            [false, false, false, true, true, true, true]
+        );
+        let o14 = f(&[("obs.object", 14)]);
+        assert_eq!(o14.iter().filter(|&&q| q).count(), 8);
+        assert!(!o14[7] && o14[10]);
+        // Anything else is a range dimension.
+        assert_eq!(
+            f(&[("observation.state", 2), ("obs.object", 10)]),
+            vec![false; 12]
+        );
+    }
 
     #[test]
     fn dp_normaliser_scales_only_positions_of_absolute_pose_actions() {

@@ -173,10 +173,15 @@ pub struct DecoderArgs {
     /// Cache entry (key or prefix; `ptpdata cache list`).
     #[arg(long)]
     cache: String,
-    /// Observation normalisation: auto (minmax for an identity cache — low-dim observations, as
-    /// Diffusion Policy's low-dim policies normalise them — none for an encoder's embeddings,
-    /// which ldp uses as they are), none, or minmax (per dimension to [-1, 1] over the entry).
-    #[arg(long, default_value = "auto", value_parser = ["auto", "none", "minmax"])]
+    /// Observation normalisation, over every row of the entry: auto (maxabs for an identity
+    /// cache — low-dim observations, as Diffusion Policy's low-dim workspaces scale them —
+    /// none for an encoder's embeddings, which ldp uses as they are); maxabs (one global
+    /// 1/max|x| for all dimensions, no offset: DP's low-dim `normalizer_from_stat`); hybrid
+    /// (range to [-1, 1] for positions, quaternions unchanged, told apart by the feature names
+    /// the entry records: DP's and ldp's image workspaces); minmax (every dimension to [-1, 1]
+    /// by its own range — a dimension with a small range, a carried object's tilt, gets a large
+    /// scale); none.
+    #[arg(long, default_value = "auto", value_parser = ["auto", "none", "maxabs", "hybrid", "minmax"])]
     obs_norm: String,
 }
 
@@ -392,14 +397,14 @@ impl DecoderArgs {
             dropout: c.dropout,
             ..DecoderConfig::paper(action_dim, dims[0], spec.n_obs, spec.horizon)
         };
-        let minmax = match self.obs_norm.as_str() {
-            "auto" => entry.manifest.encoder.kind == "identity",
-            m => m == "minmax",
+        let rule = match self.obs_norm.as_str() {
+            "auto" if entry.manifest.encoder.kind == "identity" => "maxabs",
+            "auto" => "none",
+            m => m,
         };
-        let obs_normalizer = if minmax {
-            Some(obs_range(&entry)?)
-        } else {
-            None
+        let obs_normalizer = match rule {
+            "none" => None,
+            r => Some(obs_normalizer(&entry, &store, r)?),
         };
         let data = DecoderData {
             train: &train,
@@ -414,8 +419,44 @@ impl DecoderArgs {
     }
 }
 
-/// Diffusion Policy's range normaliser over every embedding of a cache entry.
-fn obs_range(entry: &CacheEntry) -> anyhow::Result<Normalizer> {
+/// The observation normaliser `rule` (`maxabs`, `hybrid`, `minmax`) over every embedding of a
+/// cache entry of `store`.
+fn obs_normalizer(entry: &CacheEntry, store: &Store, rule: &str) -> anyhow::Result<Normalizer> {
+    let (lo, hi) = obs_range(entry)?;
+    Ok(match rule {
+        "maxabs" => Normalizer::from_max_abs(&lo, &hi),
+        "minmax" => Normalizer::from_range(&lo, &hi),
+        "hybrid" => {
+            // The entry's rows: the module's output (unchanged: an encoder's features), then
+            // the appended store features by name.
+            let spec = &entry.manifest.preprocessing.spec;
+            let mut dims = vec![true; spec.output_dim.unwrap_or(0)];
+            let mut feats = Vec::new();
+            for name in &spec.append {
+                let (_, f) = store.feature(name).ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "cache entry {} appends feature {name:?}, which the store lacks",
+                        entry.manifest.key
+                    )
+                })?;
+                feats.push((name.clone(), f.elements()));
+            }
+            dims.extend(ptpdata_trainer::policy::quaternion_dims(&feats));
+            anyhow::ensure!(
+                dims.len() == lo.len(),
+                "cache entry {}: its spec describes {} dimensions, its rows have {}",
+                entry.manifest.key,
+                dims.len(),
+                lo.len()
+            );
+            Normalizer::hybrid(&lo, &hi, &dims)
+        }
+        other => anyhow::bail!("unknown observation normalisation {other:?}"),
+    })
+}
+
+/// Per-dimension minima and maxima over every embedding of a cache entry.
+fn obs_range(entry: &CacheEntry) -> anyhow::Result<(Vec<f64>, Vec<f64>)> {
     use ptpdata_sampler::Frames;
     let frames = ptpdata_cache_store::CachedFrames::open(entry, Access::Mmap)?;
     let d = frames.embedding_dim();
@@ -434,7 +475,7 @@ fn obs_range(entry: &CacheEntry) -> anyhow::Result<Normalizer> {
         }
     }
     anyhow::ensure!(n > 0, "cache entry {} has no frames", entry.manifest.key);
-    Ok(Normalizer::from_range(&lo, &hi))
+    Ok((lo, hi))
 }
 
 /// The image model of a store and the frames it samples from: the cameras (`uint8` in memory)
