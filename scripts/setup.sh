@@ -27,6 +27,9 @@ PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap
   # pytest suite (the registry's torch 2.11.0 wheel needs its CUDA runtime packages to import:
   # ~5 GB installed, ~90 s here).
   "maturin==1.16.0" "pytest==9.2.0" "torch==2.11.0"
+  # The training-step parity test's reference loop (trainer/tests/parity.rs): diffusers'
+  # DDPMScheduler and get_cosine_schedule_with_warmup, as Diffusion Policy trains with them.
+  "diffusers==0.42.1"
   # The readers the README says open a store unchanged, tested (python/tests/test_readers.py).
   "polars==2.2.0" "duckdb==2.0.1"
   # `ptpdata view` writes rerun recordings through it (python/ptpdata/view.py); the tests read

@@ -154,10 +154,13 @@ impl AdamW {
     }
 }
 
-/// Cosine decay to 0 after a linear warm-up (diffusers' `get_cosine_schedule_with_warmup`).
+/// Cosine decay to 0 after a linear warm-up (diffusers' `get_cosine_schedule_with_warmup`),
+/// for the optimiser step `step` (0-based). As diffusers' `LambdaLR` has it, step 0 runs at
+/// `lr_lambda(0) = 0` and step `k < warmup` at `base · k / warmup` (before 2026-12-22 this was
+/// `(k + 1) / warmup`, one step ahead; found by the training-step parity test).
 pub fn cosine_lr(base: f64, step: u64, warmup: u64, total: u64) -> f64 {
     if step < warmup {
-        return base * (step as f64 + 1.0) / warmup.max(1) as f64;
+        return base * step as f64 / warmup.max(1) as f64;
     }
     let progress = (step - warmup) as f64 / (total.saturating_sub(warmup)).max(1) as f64;
     base * 0.5 * (1.0 + (std::f64::consts::PI * progress.min(1.0)).cos())
@@ -190,9 +193,16 @@ impl Ema {
         }
     }
 
-    /// Decay at optimisation step `step` (0-based).
+    /// Decay of the update after optimisation step `step` (1-based: the trainer calls
+    /// [`Ema::update`] after its step counter moved on). Diffusion Policy's `EMAModel.step`
+    /// computes `get_decay(optimization_step)` with its own counter, which counts the calls
+    /// *before* this one (0 at the first), as `max(0, optimization_step - update_after_step - 1)`:
+    /// so the first two updates copy the weights (decay 0) and the third decays by
+    /// `1 - 2^-power`. (Before 2026-12-22 the second update already decayed by that: one step
+    /// ahead, found by the training-step parity test.)
     pub fn decay(&self, step: u64) -> f64 {
-        let step = step.saturating_sub(1) as f64; // EMAModel's update_after_step = 0, step counted from 1
+        let calls_before = step.saturating_sub(1);
+        let step = calls_before.saturating_sub(1) as f64; // update_after_step = 0
         if step <= 0.0 {
             return 0.0;
         }
@@ -233,8 +243,10 @@ mod tests {
 
     #[test]
     fn schedule_shape() {
-        assert!((cosine_lr(1.0, 0, 10, 100) - 0.1).abs() < 1e-12);
-        assert!((cosine_lr(1.0, 9, 10, 100) - 1.0).abs() < 1e-12);
+        // diffusers: the first step at lr_lambda(0) = 0, step k of the warm-up at k / warmup
+        assert_eq!(cosine_lr(1.0, 0, 10, 100), 0.0);
+        assert!((cosine_lr(1.0, 1, 10, 100) - 0.1).abs() < 1e-12);
+        assert!((cosine_lr(1.0, 9, 10, 100) - 0.9).abs() < 1e-12);
         assert!((cosine_lr(1.0, 10, 10, 100) - 1.0).abs() < 1e-12);
         assert!(cosine_lr(1.0, 100, 10, 100).abs() < 1e-12);
         assert!((cosine_lr(1.0, 55, 10, 100) - 0.5).abs() < 1e-12);

@@ -313,6 +313,11 @@ impl DecoderTrainer {
         })
     }
 
+    /// The EMA weights (by parameter name), as the checkpoint saves them.
+    pub fn ema_weights(&self) -> &[(String, Tensor)] {
+        &self.ema.shadow
+    }
+
     /// The observation tokens `[B, n_obs, obs_dim]` of a batch: the cached embeddings, or the
     /// encoder run on the cameras (cropped) and the low-dim features.
     pub fn obs_tokens(&self, batch: &Batch, train: bool) -> Tensor {
@@ -358,22 +363,61 @@ impl DecoderTrainer {
         enc.forward(&cams, low.as_ref()).view([b, to, -1])
     }
 
-    /// The PTP loss of one batch (normalised actions), in training or evaluation mode.
+    /// The PTP loss of one batch (normalised actions), in training or evaluation mode, with
+    /// noise and timesteps drawn from libtorch's generator (after the observation tokens, whose
+    /// crops and colour jitter draw first).
     pub fn loss(&self, batch: &Batch, normalizer: &Normalizer, train: bool) -> Tensor {
+        let (x0, obs) = self.inputs(batch, normalizer, train);
+        let noise = Tensor::randn(x0.size(), (Kind::Float, self.device));
+        let t = Tensor::randint(
+            self.opts.diffusion_steps as i64,
+            [batch.size as i64],
+            (Kind::Int64, self.device),
+        );
+        self.loss_of(&x0, &obs, &noise, &t, train)
+    }
+
+    /// [`DecoderTrainer::loss`] with the noise `[B, horizon, action_dim]` and timesteps `[B]`
+    /// given: what the training-step parity test against PyTorch feeds both sides.
+    pub fn loss_given(
+        &self,
+        batch: &Batch,
+        normalizer: &Normalizer,
+        train: bool,
+        noise: &Tensor,
+        t: &Tensor,
+    ) -> Tensor {
+        let (x0, obs) = self.inputs(batch, normalizer, train);
+        self.loss_of(
+            &x0,
+            &obs,
+            &noise.to_device(self.device),
+            &t.to_device(self.device),
+            train,
+        )
+    }
+
+    /// The normalised actions `[B, horizon, action_dim]` and observation tokens of a batch.
+    fn inputs(&self, batch: &Batch, normalizer: &Normalizer, train: bool) -> (Tensor, Tensor) {
         let c = self.decoder.config();
         let (b, h) = (batch.size as i64, c.horizon as i64);
         let mut acts = batch.actions.clone();
         normalizer.normalize(&mut acts);
         let x0 = tensor(&acts, &[b, h, c.action_dim as i64], self.device);
-        let obs = self.obs_tokens(batch, train);
-        let noise = Tensor::randn(x0.size(), (Kind::Float, self.device));
-        let t = Tensor::randint(
-            self.opts.diffusion_steps as i64,
-            [b],
-            (Kind::Int64, self.device),
-        );
-        let noisy = self.schedule.add_noise(&x0, &noise, &t);
-        let pred = self.decoder.forward(&noisy, &t, &obs, train);
+        (x0, self.obs_tokens(batch, train))
+    }
+
+    fn loss_of(
+        &self,
+        x0: &Tensor,
+        obs: &Tensor,
+        noise: &Tensor,
+        t: &Tensor,
+        train: bool,
+    ) -> Tensor {
+        let h = self.decoder.config().horizon as i64;
+        let noisy = self.schedule.add_noise(x0, noise, t);
+        let pred = self.decoder.forward(&noisy, t, obs, train);
         let n = h - self.first_token as i64;
         (pred.narrow(1, self.first_token as i64, n) - noise.narrow(1, self.first_token as i64, n))
             .square()
@@ -383,9 +427,30 @@ impl DecoderTrainer {
     /// One optimisation step on `batch`; returns (loss, grad norm, lr).
     pub fn train_step(&mut self, batch: &Batch, normalizer: &Normalizer) -> (f64, f64, f64) {
         tch::manual_seed(step_seed(self.opts.seed, self.step));
-        let lr = cosine_lr(self.opts.lr, self.step, self.opts.warmup, self.opts.steps);
         self.opt.zero_grad();
         let loss = self.loss(batch, normalizer, true);
+        self.finish_step(loss)
+    }
+
+    /// [`DecoderTrainer::train_step`] with the noise and timesteps given (see
+    /// [`DecoderTrainer::loss_given`]).
+    pub fn train_step_given(
+        &mut self,
+        batch: &Batch,
+        normalizer: &Normalizer,
+        noise: &Tensor,
+        t: &Tensor,
+    ) -> (f64, f64, f64) {
+        tch::manual_seed(step_seed(self.opts.seed, self.step));
+        self.opt.zero_grad();
+        let loss = self.loss_given(batch, normalizer, true, noise, t);
+        self.finish_step(loss)
+    }
+
+    /// Backward pass, gradient norm (clipped if asked), the AdamW step at this step's learning
+    /// rate, EMA.
+    fn finish_step(&mut self, loss: Tensor) -> (f64, f64, f64) {
+        let lr = cosine_lr(self.opts.lr, self.step, self.opts.warmup, self.opts.steps);
         loss.backward();
         let norm = match self.opts.grad_clip {
             Some(max) => self.opt.clip_grad_norm(max),

@@ -651,6 +651,8 @@ fn gradients_are_not_clipped_unless_asked() {
             cfg(),
             TrainOptions {
                 grad_clip: clip,
+                // no warm-up: its first step runs at lr 0 (as diffusers' schedule has it)
+                warmup: 0,
                 ..opts(10)
             },
             Device::Cpu,
