@@ -123,6 +123,14 @@ impl NetConfig {
 pub struct Remote {
     url: String,
     store: Arc<dyn ObjectStore>,
+    /// The same client, typed: its credentials and its multipart calls (for `gc`).
+    s3: object_store::aws::AmazonS3,
+    /// Where requests go (`http(s)://host[:port]`, path-style) and the client options, for the
+    /// one request built here (ListMultipartUploads).
+    endpoint: String,
+    bucket: String,
+    region: String,
+    allow_http: bool,
     prefix: ObjPath,
     rt: tokio::runtime::Runtime,
     /// Bytes fetched by the Parquet readers of this connection (ranged reads).
@@ -166,6 +174,11 @@ pub struct GcReport {
     pub stale_staging: Vec<String>,
     /// Whether `stale_staging` was removed.
     pub staging_removed: bool,
+    /// Multipart uploads under the prefix that were never completed and are older than the
+    /// grace period (a client that died mid-upload): their keys. Aborted unless a dry run.
+    pub incomplete_uploads: Vec<String>,
+    /// How many of them were aborted (by a dry run: would be).
+    pub aborted_uploads: usize,
 }
 
 impl Remote {
@@ -228,6 +241,13 @@ impl Remote {
                 .map_err(|e: object_store::Error| bad(e.to_string()))?;
             b = b.with_config(key, *v);
         }
+        let cfg = |k: Key| b.get_config_value(&k);
+        let region = cfg(Key::Region).unwrap_or_else(|| "us-east-1".into());
+        let endpoint = cfg(Key::Endpoint)
+            .unwrap_or_else(|| format!("https://s3.{region}.amazonaws.com"))
+            .trim_end_matches('/')
+            .to_string();
+        let allow_http = cfg(Key::Client(Client::AllowHttp)).is_some_and(|v| v == "true");
         let store = b.build().map_err(|e| bad(e.to_string()))?;
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
@@ -239,6 +259,11 @@ impl Remote {
             url: format!("s3://{bucket}/{prefix}")
                 .trim_end_matches('/')
                 .to_string(),
+            s3: store.clone(),
+            endpoint,
+            bucket: bucket.to_string(),
+            region,
+            allow_http,
             store: Arc::new(store),
             prefix: ObjPath::from(prefix),
             rt,
@@ -553,6 +578,115 @@ impl Remote {
         })
     }
 
+    /// The multipart uploads under the store's prefix that were started and never completed
+    /// or aborted (a client that died mid-upload): `(key relative to the prefix, upload id,
+    /// started)`. S3's ListMultipartUploads, which object_store has no call for: built here,
+    /// signed with object_store's SigV4 signer and the connection's credentials, paged.
+    pub fn incomplete_uploads(
+        &self,
+    ) -> Result<Vec<(String, String, chrono::DateTime<chrono::Utc>)>> {
+        use object_store::client::{HttpConnector, HttpRequestBody, ReqwestConnector};
+        let what = |e: String| Error::Remote {
+            url: format!("{}/ (ListMultipartUploads)", self.url),
+            what: e,
+        };
+        let client = ReqwestConnector::default()
+            .connect(
+                &object_store::ClientOptions::new()
+                    .with_allow_http(self.allow_http)
+                    .with_timeout(NetConfig::from_env().map_err(what)?.timeout),
+            )
+            .map_err(|e| what(e.to_string()))?;
+        let prefix = if self.prefix.as_ref().is_empty() {
+            String::new()
+        } else {
+            format!("{}/", self.prefix.as_ref())
+        };
+        let strip = prefix.len();
+        let mut out = Vec::new();
+        let (mut key_marker, mut id_marker) = (String::new(), String::new());
+        self.block_on(async {
+            loop {
+                let mut q = vec![("prefix", prefix.as_str()), ("uploads", "")];
+                if !key_marker.is_empty() {
+                    q.push(("key-marker", key_marker.as_str()));
+                    q.push(("upload-id-marker", id_marker.as_str()));
+                }
+                q.sort();
+                let query: Vec<String> = q
+                    .iter()
+                    .map(|(k, v)| format!("{k}={}", uri_encode(v)))
+                    .collect();
+                let uri = format!("{}/{}?{}", self.endpoint, self.bucket, query.join("&"));
+                let mut req = http::Request::builder()
+                    .method("GET")
+                    .uri(&uri)
+                    .body(HttpRequestBody::empty())
+                    .map_err(|e| what(e.to_string()))?;
+                let cred = self
+                    .s3
+                    .credentials()
+                    .get_credential()
+                    .await
+                    .map_err(|e| what(e.to_string()))?;
+                object_store::aws::AwsAuthorizer::new(&cred, "s3", &self.region)
+                    .try_authorize(&mut req, None)
+                    .map_err(|e| what(e.to_string()))?;
+                let resp = client.execute(req).await.map_err(|e| what(e.to_string()))?;
+                let status = resp.status();
+                let body = resp
+                    .into_body()
+                    .bytes()
+                    .await
+                    .map_err(|e| what(e.to_string()))?;
+                let text = String::from_utf8_lossy(&body);
+                if !status.is_success() {
+                    return Err(what(format!("HTTP {status}: {}", text.trim())));
+                }
+                for up in text.split("<Upload>").skip(1) {
+                    let (Some(key), Some(id)) = (xml_field(up, "Key"), xml_field(up, "UploadId"))
+                    else {
+                        continue;
+                    };
+                    let started = xml_field(up, "Initiated")
+                        .and_then(|t| chrono::DateTime::parse_from_rfc3339(&t).ok())
+                        .map(|t| t.with_timezone(&chrono::Utc))
+                        .unwrap_or_else(chrono::Utc::now);
+                    if let Some(rel) = key.get(strip..) {
+                        out.push((rel.to_string(), id, started));
+                    }
+                }
+                if xml_field(&text, "IsTruncated").as_deref() != Some("true") {
+                    break;
+                }
+                match (
+                    xml_field(&text, "NextKeyMarker"),
+                    xml_field(&text, "NextUploadIdMarker"),
+                ) {
+                    (Some(k), Some(i)) if !(k == key_marker && i == id_marker) => {
+                        key_marker = k;
+                        id_marker = i;
+                    }
+                    _ => break,
+                }
+            }
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// Aborts the multipart upload `id` of `rel` (its parts are dropped on the server).
+    pub fn abort_upload(&self, rel: &str, id: &str) -> Result<()> {
+        use object_store::multipart::MultipartStore;
+        let key = self.key(rel);
+        self.block_on(async {
+            self.s3
+                .abort_multipart(&key, &id.to_string())
+                .await
+                .map_err(|e| self.err(rel, e))
+        })
+    }
+
     /// Removes every object under `rel`; returns (objects, bytes).
     pub fn remove_dir(&self, rel: &str) -> Result<(usize, u64)> {
         let objs = self.list(rel)?;
@@ -653,8 +787,54 @@ impl Remote {
             }
         }
         r.staging_removed = staging && !dry_run && !r.stale_staging.is_empty();
+        // Parts of uploads that never completed are invisible to listings but kept (and billed)
+        // until aborted; one still running is younger than the grace period.
+        for (rel, id, started) in self.incomplete_uploads()? {
+            if now
+                .signed_duration_since(started)
+                .to_std()
+                .unwrap_or_default()
+                >= grace
+            {
+                if !dry_run {
+                    self.abort_upload(&rel, &id)?;
+                }
+                r.aborted_uploads += 1;
+                r.incomplete_uploads.push(rel);
+            }
+        }
         Ok(r)
     }
+}
+
+/// RFC 3986 unreserved characters kept, everything else percent-encoded (SigV4's canonical
+/// query encoding).
+fn uri_encode(s: &str) -> String {
+    let mut out = String::new();
+    for b in s.bytes() {
+        if b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.' | b'~') {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
+}
+
+/// The text of the first `<name>…</name>` in `xml`, entities decoded.
+fn xml_field(xml: &str, name: &str) -> Option<String> {
+    let open = format!("<{name}>");
+    let close = format!("</{name}>");
+    let start = xml.find(&open)? + open.len();
+    let end = start + xml[start..].find(&close)?;
+    Some(
+        xml[start..end]
+            .replace("&lt;", "<")
+            .replace("&gt;", ">")
+            .replace("&quot;", "\"")
+            .replace("&apos;", "'")
+            .replace("&amp;", "&"),
+    )
 }
 
 /// The record file of version `v`, relative to the prefix.

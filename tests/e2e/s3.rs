@@ -117,6 +117,58 @@ impl Moto {
     }
 }
 
+impl Moto {
+    /// A raw request on loopback (moto does not check signatures): (status line, body).
+    fn raw(&self, method: &str, path_query: &str, body: &[u8]) -> (String, String) {
+        let port: u16 = self.endpoint.rsplit(':').next().unwrap().parse().unwrap();
+        let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+        let head = format!(
+            "{method} {path_query} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+            body.len()
+        );
+        s.write_all(head.as_bytes()).unwrap();
+        s.write_all(body).unwrap();
+        let mut resp = Vec::new();
+        s.read_to_end(&mut resp).unwrap();
+        let resp = String::from_utf8_lossy(&resp).into_owned();
+        let status = resp.lines().next().unwrap_or_default().to_string();
+        let body = resp
+            .split("\r\n\r\n")
+            .nth(1)
+            .unwrap_or_default()
+            .to_string();
+        (status, body)
+    }
+
+    /// Starts a multipart upload of `key` and sends one part, never completing it: what a
+    /// client that dies mid-upload leaves.
+    fn abandon_upload(&self, key: &str) {
+        let (st, body) = self.raw("POST", &format!("/{BUCKET}/{key}?uploads"), b"");
+        assert!(st.contains("200"), "{st} {body}");
+        let id = body
+            .split("<UploadId>")
+            .nth(1)
+            .and_then(|r| r.split("</UploadId>").next())
+            .unwrap()
+            .to_string();
+        let (st, _) = self.raw(
+            "PUT",
+            &format!("/{BUCKET}/{key}?partNumber=1&uploadId={id}"),
+            &vec![7u8; 1 << 16],
+        );
+        assert!(st.contains("200"), "{st}");
+    }
+
+    /// Keys of the multipart uploads in progress under `prefix`.
+    fn uploads(&self, prefix: &str) -> Vec<String> {
+        let (_, body) = self.raw("GET", &format!("/{BUCKET}?uploads&prefix={prefix}"), b"");
+        body.split("<Key>")
+            .skip(1)
+            .map(|k| k.split("</Key>").next().unwrap().to_string())
+            .collect()
+    }
+}
+
 impl Drop for Moto {
     fn drop(&mut self) {
         let _ = self.child.kill();
@@ -901,7 +953,8 @@ fn sample_over_s3_refuses_a_changed_part() {
     );
 }
 
-/// Issue 34 (smaller): `gc --dry-run` counts the objects the real run removes.
+/// Issue 34: `gc --dry-run` counts the objects the real run removes (it said 0), and `gc`
+/// aborts the multipart uploads under the store that were never completed.
 #[test]
 fn gc_dry_run_counts_what_the_real_run_removes() {
     let m = Moto::start();
@@ -925,9 +978,27 @@ fn gc_dry_run_counts_what_the_real_run_removes() {
         a.extend_from_slice(extra);
         json(&m.run(&staging, &a).ok())
     };
+    // And an upload a client started and never completed (its parts are invisible to
+    // listings, and kept until aborted).
+    m.abandon_upload("stores/gc/v-00000000000000000009-dead/frames/part-00000.parquet");
+    m.abandon_upload("elsewhere/not-this-store");
+    assert_eq!(m.uploads("stores/gc/").len(), 1);
     let dry = gc(&["--dry-run"]);
+    assert_eq!(dry["aborted_uploads"], 1, "{dry}");
+    assert_eq!(m.uploads("stores/gc/").len(), 1, "a dry run aborts nothing");
     let real = gc(&[]);
     assert_eq!(dry["removed_objects"], 3, "{dry}");
     assert_eq!(dry["removed_objects"], real["removed_objects"]);
     assert_eq!(dry["removed_bytes"], real["removed_bytes"]);
+    assert_eq!(
+        real["incomplete_uploads"],
+        serde_json::json!(["v-00000000000000000009-dead/frames/part-00000.parquet"])
+    );
+    assert!(m.uploads("stores/gc/").is_empty(), "the upload was aborted");
+    assert_eq!(
+        m.uploads("elsewhere/").len(),
+        1,
+        "another prefix's upload is kept"
+    );
+    assert_eq!(gc(&[])["aborted_uploads"], 0);
 }

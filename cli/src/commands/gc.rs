@@ -1,7 +1,8 @@
 //! `ptpdata gc s3://BUCKET/PREFIX`: removes the version directories of a store on object storage
 //! that no version record names (left by a writer that was killed, or that lost a commit race
-//! and could not clean up), once they are older than the grace period. Thin: the work is
-//! `ptpdata_schemas::remote::Remote::gc`.
+//! and could not clean up), once they are older than the grace period, and aborts the multipart
+//! uploads under the prefix that were never completed (a client that died mid-upload). Thin:
+//! the work is `ptpdata_schemas::remote::Remote::gc`.
 
 use std::path::PathBuf;
 
@@ -74,6 +75,19 @@ impl Args {
                     } else {
                         ": kept (remove with --staging)"
                     }
+                );
+            }
+            if r.aborted_uploads > 0 {
+                eprintln!(
+                    "{} incomplete multipart upload{} {} ({})",
+                    r.aborted_uploads,
+                    if r.aborted_uploads == 1 { "" } else { "s" },
+                    if self.dry_run {
+                        "would be aborted"
+                    } else {
+                        "aborted"
+                    },
+                    r.incomplete_uploads.join(", ")
                 );
             }
         }
