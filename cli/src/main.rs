@@ -83,7 +83,7 @@ fn main() {
             if util::is_broken_pipe(&e) && util::stdout_closed() {
                 util::die_of_sigpipe()
             } else {
-                eprintln!("error: {e:#}");
+                eprintln!("error: {}", util::error_message(&e));
                 2
             }
         }

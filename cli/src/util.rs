@@ -16,6 +16,24 @@ pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
     })
 }
 
+/// The error and its causes joined by `: `, as anyhow's `{:#}` prints them, without a cause whose
+/// text the message already ends with: the libraries' I/O errors name their path *and* their
+/// cause (`st: Device or resource busy (os error 16)`), which the chain would repeat.
+pub fn error_message(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for c in e.chain() {
+        let s = c.to_string();
+        if !out.is_empty() && out.ends_with(&s) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&s);
+    }
+    out
+}
+
 /// Whether standard output is a pipe or socket whose reading end has gone (`| head` after its
 /// lines): `poll` reports POLLERR or POLLHUP on it. A broken pipe seen elsewhere (a socket of
 /// the S3 client) is not this.

@@ -149,6 +149,14 @@ pub enum Error {
         /// What is wrong with it.
         why: &'static str,
     },
+    /// The target cannot be written as asked (it is a mount point, say), found before any work.
+    #[error("{}: {why}", path.display())]
+    Unwritable {
+        /// The target.
+        path: PathBuf,
+        /// Why.
+        why: String,
+    },
     /// The store was replaced (an `--overwrite`, an `--append`) after this reader opened it: its
     /// files are no longer the ones the manifest it read describes.
     #[error("{}: the store was replaced after it was opened ({what}); open it again to read the new version", path.display())]

@@ -756,17 +756,22 @@ impl Remote {
         }
         let now = chrono::Utc::now();
         let mut r = GcReport::default();
+        // Removes `d` (a dry run: counts what it holds) into the report's totals.
+        let remove = |d: &str, r: &mut GcReport| -> Result<()> {
+            let (n, b) = if dry_run {
+                held.get(d).copied().unwrap_or_default()
+            } else {
+                self.remove_dir(d)?
+            };
+            r.removed_objects += n;
+            r.removed_bytes += b;
+            Ok(())
+        };
         for (d, t) in dirs {
             if live.contains(&d) {
                 r.live_dirs.push(d);
             } else if now.signed_duration_since(t).to_std().unwrap_or_default() >= grace {
-                let (n, b) = if dry_run {
-                    held.get(&d).copied().unwrap_or_default()
-                } else {
-                    self.remove_dir(&d)?
-                };
-                r.removed_objects += n;
-                r.removed_bytes += b;
+                remove(&d, &mut r)?;
                 r.removed_dirs.push(d);
             } else {
                 r.young_dirs.push(d);
@@ -775,13 +780,7 @@ impl Remote {
         for (d, t) in stage {
             if now.signed_duration_since(t).to_std().unwrap_or_default() >= grace {
                 if staging {
-                    let (n, b) = if dry_run {
-                        held.get(&d).copied().unwrap_or_default()
-                    } else {
-                        self.remove_dir(&d)?
-                    };
-                    r.removed_objects += n;
-                    r.removed_bytes += b;
+                    remove(&d, &mut r)?;
                 }
                 r.stale_staging.push(d);
             }

@@ -249,6 +249,17 @@ impl StoreWriter {
                     .into(),
             });
         }
+        if exists && is_mount_point(target) {
+            // A new version is a new directory swapped into the store's place: the kernel
+            // refuses to move a mount point (EBUSY), so say so before any work is done.
+            return Err(Error::Unwritable {
+                path: target.to_path_buf(),
+                why: "is a mount point: a store is replaced by moving a new directory into its \
+                      place, which cannot be done to a mount point; keep the store in a folder \
+                      inside the mount"
+                    .into(),
+            });
+        }
         let tmp = TempDir::beside(target).map_err(|e| Error::io(target, e))?;
         fs::create_dir(tmp.path().join(FRAMES_DIR)).map_err(|e| Error::io(tmp.path(), e))?;
         if exists {
@@ -479,6 +490,36 @@ impl StoreWriter {
             return Err(Error::io(&self.target, e));
         }
         Ok(manifest)
+    }
+}
+
+/// Whether `p` is a mount point (its device differs from its parent's, or it is its parent's
+/// inode: a bind mount of a directory onto itself).
+fn is_mount_point(p: &Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        let (Ok(m), Ok(up)) = (fs::metadata(p), fs::metadata(p.join(".."))) else {
+            return false;
+        };
+        if m.dev() != up.dev() {
+            return true;
+        }
+        // A bind mount on the same device: /proc/self/mountinfo lists it.
+        let Ok(canon) = fs::canonicalize(p) else {
+            return false;
+        };
+        let Ok(info) = fs::read_to_string("/proc/self/mountinfo") else {
+            return false;
+        };
+        let want = canon.to_string_lossy().replace(' ', "\\040");
+        info.lines()
+            .any(|l| l.split(' ').nth(4).is_some_and(|mp| mp == want))
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = p;
+        false
     }
 }
 

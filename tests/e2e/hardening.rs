@@ -36,6 +36,20 @@ fn unshare_args() -> Option<&'static [&'static str]> {
     None
 }
 
+/// [`unshare_args`], or `None` after saying the test is skipped — never in CI, where a test that
+/// cannot run is a failure.
+fn namespace_or_skip() -> Option<&'static [&'static str]> {
+    let a = unshare_args();
+    if a.is_none() {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI must be able to mount a file system in a namespace of its own (unshare -m)"
+        );
+        eprintln!("skipped: no mount namespace can be made here (unshare -m / -rm refused)");
+    }
+    a
+}
+
 /// What a command did on a small file system.
 struct SmallFs {
     /// The command's exit code (124 when `timeout` stopped it: a hang).
@@ -172,12 +186,7 @@ fn clean_failure(what: &str, r: &SmallFs) {
 /// build leaves the store it started from valid.
 #[test]
 fn a_full_disk_ends_every_stage_with_an_error_not_a_hang() {
-    if unshare_args().is_none() {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI must be able to mount a tmpfs in a namespace of its own (unshare -m)"
-        );
-        eprintln!("skipped: no mount namespace can be made here (unshare -m / -rm refused)");
+    if namespace_or_skip().is_none() {
         return;
     }
     let d = tmp();
@@ -322,6 +331,24 @@ fn refused(dir: &Path, src: &Path, extra: &[&str], needles: &[&str]) -> String {
     o.stderr
 }
 
+/// A ROS 2 recording of mcap_robot.py's `variant` and a mapping file of `features` (the JSON
+/// list's entries) in `dir`: (recording, mapping).
+fn mcap_with_mapping(dir: &Path, variant: &str, features: &str) -> (PathBuf, PathBuf) {
+    let bag = dir.join(format!("{variant}.mcap"));
+    py(
+        "mcap_robot.py",
+        &["make".as_ref(), bag.as_os_str(), variant.as_ref()],
+    )
+    .ok();
+    let mapping = dir.join(format!("{variant}-map.json"));
+    std::fs::write(
+        &mapping,
+        format!(r#"{{"fps": 10, "features": [{features}]}}"#),
+    )
+    .unwrap();
+    (bag, mapping)
+}
+
 fn mutate(root: &Path, what: &str, value: &str) {
     py(
         "mutate_lerobot.py",
@@ -392,20 +419,12 @@ fn hostile_feature_names_are_refused_at_ingest() {
         std::fs::remove_dir_all(&src).unwrap();
     }
     // MCAP: the mapping names the features.
-    let bag = d.path().join("ros2.mcap");
-    py(
-        "mcap_robot.py",
-        &["make".as_ref(), bag.as_os_str(), "ros2".as_ref()],
-    )
-    .ok();
-    let mapping = d.path().join("map.json");
-    std::fs::write(
-        &mapping,
-        r#"{"fps": 10, "features": [
-  {"name": "observation.state", "topic": "/joint_states", "field": "position"},
-  {"name": "../../../x", "topic": "/camera/png"}]}"#,
-    )
-    .unwrap();
+    let (bag, mapping) = mcap_with_mapping(
+        d.path(),
+        "ros2",
+        r#"{"name": "observation.state", "topic": "/joint_states", "field": "position"},
+  {"name": "../../../x", "topic": "/camera/png"}"#,
+    );
     refused(
         d.path(),
         &bag,
@@ -422,20 +441,12 @@ fn hostile_feature_names_are_refused_at_ingest() {
 #[test]
 fn mcap_refuses_nan_unless_allowed() {
     let d = tmp();
-    let bag = d.path().join("nan.mcap");
-    py(
-        "mcap_robot.py",
-        &["make".as_ref(), bag.as_os_str(), "ros2_nan".as_ref()],
-    )
-    .ok();
-    let mapping = d.path().join("map.json");
-    std::fs::write(
-        &mapping,
-        r#"{"fps": 10, "features": [
-  {"name": "observation.state", "topic": "/joint_states", "field": "position"},
-  {"name": "action", "topic": "/cmd", "field": "data"}]}"#,
-    )
-    .unwrap();
+    let (bag, mapping) = mcap_with_mapping(
+        d.path(),
+        "ros2_nan",
+        r#"{"name": "observation.state", "topic": "/joint_states", "field": "position"},
+  {"name": "action", "topic": "/cmd", "field": "data"}"#,
+    );
     let m = mapping.to_str().unwrap();
     let err = refused(
         d.path(),
@@ -523,4 +534,52 @@ fn an_export_to_a_dangling_symlink_is_refused_and_leaves_nothing() {
         );
         std::fs::remove_file(&link).unwrap();
     }
+}
+
+/// Smaller: a store that is a mount point (a read-only bind mount, say) said "Device or resource
+/// busy (os error 16)" twice over when appended to; now the writer says why before any work,
+/// and a read-only one reads as before while a cache build names the read-only file system
+/// once.
+#[test]
+fn a_store_that_is_a_mount_point_is_refused_by_name() {
+    let Some(unshare) = namespace_or_skip() else {
+        return;
+    };
+    let d = tmp();
+    let src = fixture(d.path(), "good");
+    let store = d.path().join("store");
+    ingest(&src, &store, &[]).ok();
+    let (b, s, h) = (
+        env!("CARGO_BIN_EXE_ptpdata"),
+        store.to_str().unwrap(),
+        src.to_str().unwrap(),
+    );
+    let r = d.path().join("r");
+    std::fs::create_dir(&r).unwrap();
+    let r_ = r.to_str().unwrap();
+    let script = format!(
+        "mount --bind '{s}' '{s}' && mount -o remount,bind,ro '{s}' '{s}' || exit 90
+'{b}' ingest '{h}' --out '{s}' -q --append 2>'{r_}/append'; echo $? >'{r_}/append.code'
+'{b}' sample '{s}' --show 1 >/dev/null 2>'{r_}/sample'; echo $? >'{r_}/sample.code'
+'{b}' cache --encoder identity '{s}' --lowdim-keys obs.robot0_eef_pos >/dev/null 2>'{r_}/cache'; echo $? >'{r_}/cache.code'"
+    );
+    let st = Command::new("unshare")
+        .args(unshare)
+        .args(["sh", "-c", &script])
+        .status()
+        .unwrap();
+    assert!(st.success(), "{st:?}");
+    let read = |n: &str| std::fs::read_to_string(r.join(n)).unwrap();
+    assert_eq!(read("append.code").trim(), "2");
+    assert!(
+        read("append").contains("is a mount point"),
+        "{}",
+        read("append")
+    );
+    assert_eq!(read("sample.code").trim(), "0", "{}", read("sample"));
+    assert_eq!(read("cache.code").trim(), "2");
+    let c = read("cache");
+    assert_eq!(c.matches("Read-only file system").count(), 1, "{c}");
+    // Outside the namespace the store is untouched.
+    ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
 }
