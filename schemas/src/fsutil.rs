@@ -94,28 +94,12 @@ pub fn hash_file(path: &Path) -> io::Result<(String, u64)> {
 /// allocate more. A file larger than `limit` is refused too (`InvalidData`).
 pub fn read_regular(path: &Path, limit: u64) -> io::Result<Vec<u8>> {
     use std::io::Read;
-    // Looked at before opening: opening a FIFO blocks until someone writes to it.
-    let before = fs::metadata(path)?;
-    if !before.is_file() {
-        return Err(io::Error::new(
-            io::ErrorKind::InvalidInput,
-            format!(
-                "not a regular file ({}); refusing to read it",
-                file_kind(&before)
-            ),
-        ));
-    }
+    // Looked at before opening (opening a FIFO blocks until someone writes to it) and again on
+    // the opened file (the path may have been replaced in between).
+    regular(&fs::metadata(path)?)?;
     let f = fs::File::open(path)?;
     let meta = f.metadata()?;
-    if !meta.is_file() {
-        return Err(io::Error::new(
-            io::ErrorKind::InvalidInput,
-            format!(
-                "not a regular file ({}); refusing to read it",
-                file_kind(&meta)
-            ),
-        ));
-    }
+    regular(&meta)?;
     let len = meta.len();
     if len > limit {
         return Err(io::Error::new(
@@ -132,6 +116,17 @@ pub fn read_regular(path: &Path, limit: u64) -> io::Result<Vec<u8>> {
 pub fn read_regular_text(path: &Path, limit: u64) -> io::Result<String> {
     String::from_utf8(read_regular(path, limit)?)
         .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("not UTF-8 text ({e})")))
+}
+
+/// `InvalidInput` naming what `m` is, unless it is a regular file.
+fn regular(m: &fs::Metadata) -> io::Result<()> {
+    if m.is_file() {
+        return Ok(());
+    }
+    Err(io::Error::new(
+        io::ErrorKind::InvalidInput,
+        format!("not a regular file ({}); refusing to read it", file_kind(m)),
+    ))
 }
 
 /// Refuses an input path that exists but is no regular file or directory (a FIFO, a device, a

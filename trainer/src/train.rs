@@ -744,12 +744,27 @@ pub fn train_model(
                 spec.subsample
             )));
         }
-        if old.obs_normalizer.is_some() != data.obs_normalizer.is_some() {
+        // The rule, not only its presence: `--obs-norm auto` chose minmax for identity caches
+        // before 2026-12-22 and maxabs since, so a resumed run would otherwise switch what its
+        // decoder sees half way.
+        let same_obs_norm = match (&old.obs_normalizer, &data.obs_normalizer) {
+            (None, None) => true,
+            (Some(a), Some(b)) => a.scale == b.scale && a.offset == b.offset,
+            _ => false,
+        };
+        if !same_obs_norm {
+            let rule = |n: &Option<Normalizer>| match n {
+                None => "none".to_string(),
+                Some(n) => n.layout.trim_start_matches("dp-").to_string(),
+            };
             return Err(Error::Input(format!(
-                "cannot resume {}: it was trained {} observation normalisation, this run asks {} (--obs-norm)",
+                "cannot resume {}: it was trained with observation normalisation {}, this run \
+                 asks for {} — resume with --obs-norm {} (runs trained before 2026-12-22 with \
+                 --obs-norm auto on an identity cache used minmax)",
                 out.display(),
-                if old.obs_normalizer.is_some() { "with" } else { "without" },
-                if data.obs_normalizer.is_some() { "for it" } else { "for none" },
+                rule(&old.obs_normalizer),
+                rule(&data.obs_normalizer),
+                rule(&old.obs_normalizer),
             )));
         }
         if old.decoder != cfg || old.image != image {

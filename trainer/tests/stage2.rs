@@ -341,6 +341,33 @@ fn live_history_is_the_training_window_dense_and_strided() {
     );
 }
 
+/// A resumed run keeps its observation normaliser: resuming with another rule (`--obs-norm
+/// auto` changed from minmax to maxabs for identity caches) is an error naming the rule to pass,
+/// not a decoder that sees other inputs half way.
+#[test]
+fn resume_refuses_another_observation_normaliser() {
+    let f = fixture();
+    let train = sampler(&f, Selection::All);
+    let (lo, hi) = (vec![0.0, -1.0, -1.0], vec![1.0, 1.0, 1.0]);
+    let mut d = data(&f, &train, None);
+    d.obs_normalizer = Some(Normalizer::from_range(&lo, &hi));
+    let out = f.store.root().join("obsnorm");
+    train_decoder(&d, cfg(), opts(10), Device::Cpu, &out, false, &mut |_| {}).unwrap();
+    d.obs_normalizer = Some(Normalizer::from_max_abs(&lo, &hi));
+    match train_decoder(&d, cfg(), opts(20), Device::Cpu, &out, true, &mut |_| {}) {
+        Err(Error::Input(m)) => assert!(
+            m.contains("trained with observation normalisation minmax")
+                && m.contains("asks for maxabs")
+                && m.contains("--obs-norm minmax"),
+            "{m}"
+        ),
+        other => panic!("expected a refusal, got {:?}", other.map(|_| ())),
+    }
+    d.obs_normalizer = Some(Normalizer::from_range(&lo, &hi));
+    let r = train_decoder(&d, cfg(), opts(20), Device::Cpu, &out, true, &mut |_| {}).unwrap();
+    assert_eq!(r.resumed_from, 10);
+}
+
 #[test]
 fn resume_matches_an_uninterrupted_run() {
     let f = fixture();
