@@ -25,6 +25,7 @@ use std::sync::Arc;
 use arrow_array::{ArrayRef, Float32Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{Field, Schema};
 use parquet::arrow::ArrowWriter;
+use ptpdata_schemas::feature::short_name;
 use ptpdata_schemas::fsutil::{fsync_dir, swap_into_place, TempDir};
 use ptpdata_schemas::{DType, Feature, FeatureKind, Store, Values};
 
@@ -51,7 +52,7 @@ pub enum ExportNames {
     #[default]
     Keep,
     /// The names LeRobot's policies look for: images → `observation.images.<camera>`, the
-    /// numeric low-dim observations (`obs.*`, `observation.*`) concatenated (float32) into
+    /// numeric low-dim observations ([`Feature::in_lerobot_state`]) concatenated (float32) into
     /// `observation.state` with their element names in `info.json`, the actions into `action`,
     /// `rewards`/`dones` → `next.reward` / `next.done`; anything else (robomimic's simulator
     /// `states`, `next_obs.*`, boolean flags) keeps its name.
@@ -65,16 +66,6 @@ struct OutColumn {
     sources: Vec<usize>,
     /// Element names, for `info.json`.
     names: Option<Vec<String>>,
-}
-
-/// A feature's name without its observation prefix and image suffix (`obs.agentview_image` →
-/// `agentview`, `observation.images.top` → `top`).
-fn short_name(name: &str) -> &str {
-    let n = ["observation.images.", "observation.", "obs."]
-        .iter()
-        .find_map(|p| name.strip_prefix(p))
-        .unwrap_or(name);
-    n.strip_suffix("_image").unwrap_or(n)
 }
 
 /// The export's columns for `features` under `names`.
@@ -95,17 +86,7 @@ fn out_columns(features: &[Feature], names: ExportNames) -> Vec<OutColumn> {
     let group = |name: &str, kind: FeatureKind, sources: Vec<usize>| {
         let names: Vec<String> = sources
             .iter()
-            .flat_map(|&i| {
-                let (f, short) = (&features[i], short_name(&features[i].name));
-                let n = f.elements();
-                (0..n).map(move |j| {
-                    if n == 1 {
-                        short.to_string()
-                    } else {
-                        format!("{short}_{j}")
-                    }
-                })
-            })
+            .flat_map(|&i| features[i].element_names())
             .collect();
         OutColumn {
             feature: Feature {
@@ -119,14 +100,9 @@ fn out_columns(features: &[Feature], names: ExportNames) -> Vec<OutColumn> {
         }
     };
     let numeric = |f: &Feature| f.dtype != DType::Bool && !f.is_image();
+    // Observations only: robomimic's `states` (the simulator's state vector) is not one.
     let state: Vec<usize> = (0..features.len())
-        .filter(|&i| {
-            let f = &features[i];
-            // Observations only: robomimic's `states` (the simulator's state vector) is not one.
-            f.kind == FeatureKind::State
-                && numeric(f)
-                && (f.name.starts_with("obs.") || f.name.starts_with("observation."))
-        })
+        .filter(|&i| features[i].in_lerobot_state())
         .collect();
     let action: Vec<usize> = (0..features.len())
         .filter(|&i| features[i].kind == FeatureKind::Action && numeric(&features[i]))

@@ -23,20 +23,39 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Iterable, Optional, Sequence
+from typing import Iterable, Mapping, Optional, Sequence
 
 from . import _native
 from ._native import PtpdataError
 
 __version__ = _native.__version__
 
-__all__ = ["Store", "Windows", "PtpdataError", "__version__"]
+__all__ = ["Store", "Windows", "PtpdataError", "window_args_from_delta_timestamps", "image_array",
+           "__version__"]
 
 
 def _pyarrow():
     import pyarrow
 
     return pyarrow
+
+
+def image_array(column, shape: Sequence[int]):
+    """A ``fixed_size_binary`` image column (``Store.frames``' layout: one ``H*W*C`` value per
+    frame) as ``uint8 [N, H, W, C]``; a view of its buffer when it is one chunk."""
+    import numpy as np
+
+    pa = _pyarrow()
+    chunks = column.chunks if isinstance(column, pa.ChunkedArray) else [column]
+    width = int(np.prod(shape))
+    parts = []
+    for c in chunks:
+        if c.null_count:
+            raise ValueError("an image column with missing frames")
+        buf = c.buffers()[1]
+        parts.append(np.frombuffer(buf, dtype=np.uint8, count=len(c) * width, offset=c.offset * width))
+    flat = parts[0] if len(parts) == 1 else np.concatenate(parts) if parts else np.zeros(0, np.uint8)
+    return flat.reshape(-1, *shape)
 
 
 class Store:
@@ -98,31 +117,202 @@ class Store:
             table = table.select(list(columns))
         return table
 
-    def windows(self, **spec) -> "Windows":
-        """The training windows of this store; see :class:`Windows`."""
-        return Windows(self, **spec)
+    def images(self, feature: str, episodes: Optional[Iterable[int]] = None):
+        """An image feature's frames (of ``episodes``, default all) as one ``uint8`` numpy array
+        ``[N, H, W, C]``: a view of the Arrow buffer the store's column was read into (no copy
+        when it comes in one chunk)."""
+        feats = {f["name"]: f for f in self.info()["features"]}
+        f = feats.get(feature)
+        if f is None or f["kind"] != "image":
+            images = [n for n, g in feats.items() if g["kind"] == "image"]
+            raise ValueError(f"{feature!r} is not an image feature of {self.path} (images: {images})")
+        col = self.frames(columns=[feature], episodes=episodes).column(0)
+        return image_array(col, f["shape"])
+
+    def windows(self, **window_args) -> "Windows":
+        """The training windows of this store: ``Windows(self, **window_args)``, see
+        :class:`Windows` for the arguments."""
+        return Windows(self, **window_args)
+
+
+def window_args_from_delta_timestamps(delta_timestamps: Mapping[str, Sequence[float]], fps: float) -> dict:
+    """LeRobot's ``delta_timestamps`` (seconds relative to the current frame, per key) as the
+    window arguments that give the same frames: ``n_obs``, ``subsample``, ``horizon`` and the
+    per-key ``history``.
+
+    A ptpdata window holds each observation key's last ``k`` observations at a common stride
+    ``s`` (offsets ``-(k-1)s, …, -s, 0`` frames) and the actions at the history's steps followed by
+    the dense future (``-(n_obs-1)s, …, -s, 0, 1, …, horizon-n_obs``) — LeRobot's Diffusion
+    Policy and ACT configs are of that form. Other offsets are a ``ValueError`` naming the key and
+    the offsets that would fit. Timestamps must fall on frames within 1e-4 s, as LeRobot checks."""
+    if not fps or fps <= 0:
+        raise ValueError(f"the store's fps is {fps!r}: delta_timestamps need a frame rate")
+    idx = {}
+    for k, ts in delta_timestamps.items():
+        ts = [float(t) for t in ts]
+        if not ts:
+            raise ValueError(f"delta_timestamps[{k!r}] is empty")
+        frames = [round(t * fps) for t in ts]
+        off = [t for t, f in zip(ts, frames) if abs(t - f / fps) > 1e-4]
+        if off:
+            raise ValueError(f"delta_timestamps[{k!r}] has {off}, which fall between frames at {fps} fps")
+        idx[k] = frames
+    act_key = "action" if "action" in idx else ("actions" if "actions" in idx else None)
+    obs = {k: v for k, v in idx.items() if k != act_key}
+    strides = set()
+    history = {}
+    for k, f in obs.items():
+        if f[-1] != 0 or sorted(f) != f:
+            raise ValueError(f"delta_timestamps[{k!r}] as frames is {f}: an observation key's offsets "
+                             "must rise to 0 (the current frame)")
+        steps = {b - a for a, b in zip(f, f[1:])}
+        if len(steps) > 1 or 0 in steps:
+            raise ValueError(f"delta_timestamps[{k!r}] as frames is {f}: not evenly spaced")
+        strides |= steps
+        history[k] = len(f)
+    if len(strides) > 1:
+        raise ValueError(f"observation keys with different strides {sorted(strides)} (frames): a window "
+                         "has one history stride")
+    s = strides.pop() if strides else 1
+    n_obs = max(history.values()) if history else 1
+    past = [-(n_obs - 1 - j) * s for j in range(n_obs)]
+    if act_key is None:
+        horizon = n_obs
+    else:
+        a = idx[act_key]
+        future = a[n_obs:]
+        if a[:n_obs] != past or future != list(range(1, len(future) + 1)):
+            raise ValueError(f"delta_timestamps[{act_key!r}] as frames is {a}; a window with this history "
+                             f"holds the actions at {past} and then 1, 2, … (the dense future): "
+                             f"e.g. {past + [1, 2, 3]}")
+        horizon = len(a)
+    return {"n_obs": n_obs, "subsample": s, "horizon": horizon,
+            "history": {k: v for k, v in history.items() if v < n_obs} or None}
 
 
 class Windows:
     """Training windows exactly as ``ptpdata sample`` / ``ptpdata train`` make them.
 
-    Keyword arguments (the CLI's names and defaults): ``n_obs=16``, ``horizon=32``,
-    ``subsample=1``, ``pad_before`` (default: ``ptpdata train``'s, ``n_obs * subsample - 1``),
-    ``pad_after`` (default: train's, ``horizon - n_obs``); ``obs=[features]`` (default: every
-    low-dim state feature) or ``cache="KEY"`` (an embedding-cache entry, key or prefix);
-    ``action`` (default: the first action feature); ``images=[features]`` (uint8 images, returned
-    as ``[B, n_obs, H, W, C]``); ``split="train"`` or ``val_ratio=0.1, split_seed=42, val=False``.
-
-    ``get(ids)`` returns one batch as a dict of numpy arrays: each observation feature (or
-    ``embedding``) ``[B, n_obs, d]`` float32, each image feature ``[B, n_obs, H, W, C]`` uint8,
-    ``action`` ``[B, horizon, a]`` float32, ``obs_is_pad`` ``[B, n_obs]`` and ``action_is_pad``
-    ``[B, horizon]`` bool, and the anchor ``episode_index``, ``t`` ``[B]`` int64.
+    ``get(ids)`` returns one batch as a dict of numpy arrays: each observation array (a store
+    feature, ``embedding`` for a cache, ``observation.state`` under ``names="lerobot"``) ``[B,
+    n_obs, d]`` float32, each image ``[B, n_obs, H, W, C]`` uint8, ``action`` ``[B, horizon, a]``
+    float32, ``obs_is_pad`` ``[B, n_obs]`` and ``action_is_pad`` ``[B, horizon]`` bool, and the
+    anchor ``episode_index``, ``t`` ``[B]`` int64. Ids outside ``0 .. len(self)`` (negative ones
+    included) are an ``IndexError``.
     """
 
-    def __init__(self, store: "Store | str | os.PathLike[str]", **spec):
+    def __init__(
+        self,
+        store: "Store | str | os.PathLike[str]",
+        *,
+        n_obs: Optional[int] = None,
+        horizon: Optional[int] = None,
+        subsample: Optional[int] = None,
+        pad_before: Optional[int] = None,
+        pad_after: Optional[int] = None,
+        obs: Optional[Sequence[str]] = None,
+        cache: Optional[str] = None,
+        action: Optional[str] = None,
+        images: Optional[Sequence[str]] = None,
+        split: Optional[str] = None,
+        val_ratio: Optional[float] = None,
+        split_seed: int = 42,
+        val: bool = False,
+        names: str = "store",
+        rename: Optional[Mapping[str, str]] = None,
+        history: Optional[Mapping[str, int]] = None,
+        delta_timestamps: Optional[Mapping[str, Sequence[float]]] = None,
+    ):
+        """
+        Args:
+            store: a :class:`Store` or its path.
+            n_obs: observations per window (the history length; default 16, or the largest
+                ``history``).
+            horizon: actions per window (past, current and future; PTP predicts all of them;
+                default 32).
+            subsample: stride between the history's observations (default 1).
+            pad_before: steps a window may start before its episode (default: ``ptpdata
+                train``'s, ``n_obs * subsample - 1``).
+            pad_after: steps it may run past the end (default: train's, ``horizon - n_obs``).
+            obs: observation features. Default: every low-dim state feature except a
+                simulator's full state (robomimic's ``states`` is privileged: name it to get it);
+                none when ``images`` are given (unless ``names="lerobot"``).
+            cache: observations from this embedding-cache entry (key or prefix) instead, under
+                the key ``embedding``.
+            action: the action feature (default: the first one).
+            images: uint8 image features to return (``[B, n_obs, H, W, C]``).
+            split: only the episodes of this split of the store (``"train"``, ``"valid"``, …).
+            val_ratio: hold out this fraction of the episodes (seeded by ``split_seed``); the
+                windows are the training ones, or the held-out ones with ``val=True``.
+            names: ``"store"`` (the store's feature names, which depend on what made it:
+                ``obs.agentview_image``, ``observation.images.top``, ``img``) or ``"lerobot"``
+                (the same keys whatever the source, as ``ptpdata export --names lerobot`` writes:
+                the numeric observations concatenated in store order into
+                ``observation.state``, whose element names ``describe()["state_names"]`` lists;
+                images as ``observation.images.<camera>``; ``action``).
+            rename: ``{old: new}`` for observation and image keys of the batch dict (an old key
+                is a store feature or the key ``names`` gives it).
+            history: observations per key, when keys need fewer than ``n_obs`` (Diffusion
+                Policy's ``n_obs_steps`` per key, LeRobot's ``delta_timestamps``): ``{"observation.
+                images.agentview": 2, "observation.state": 16}`` gives each key its last ``k``
+                observations (a view, no copy) and its own ``<key>_is_pad`` mask. ``n_obs``
+                defaults to the largest.
+            delta_timestamps: LeRobot's form of the same, in seconds relative to the current
+                frame (``{"observation.state": [-0.1, -0.05, 0.0], "action": [-0.1, …, 0.75]}``),
+                turned into ``n_obs``, ``subsample``, ``horizon`` and ``history`` at the store's
+                fps (:func:`window_args_from_delta_timestamps`); what a ptpdata window cannot
+                hold is an error that says what it can.
+        """
+        if delta_timestamps is not None:
+            given = {k: v for k, v in dict(n_obs=n_obs, horizon=horizon, subsample=subsample,
+                                           history=history).items() if v is not None}
+            if given:
+                raise ValueError(f"give delta_timestamps or {', '.join(given)}, not both")
+            st = store if isinstance(store, Store) else Store(store)
+            args = window_args_from_delta_timestamps(delta_timestamps, st.info()["fps"])
+            n_obs, horizon, subsample, history = (args[k] for k in ("n_obs", "horizon", "subsample", "history"))
+            store = st
+        horizon = 32 if horizon is None else horizon
+        subsample = 1 if subsample is None else subsample
+        if history:
+            history = {str(k): int(v) for k, v in history.items()}
+            top = max(history.values())
+            if any(v < 1 for v in history.values()):
+                raise ValueError(f"history={history}: every key needs at least 1 observation")
+            n_obs = top if n_obs is None else n_obs
+            if top > n_obs:
+                raise ValueError(f"history={history} asks for {top} observations but n_obs={n_obs}: "
+                                 f"pass n_obs={top}")
+        n_obs = 16 if n_obs is None and not history else n_obs
         self.store = store if isinstance(store, Store) else Store(store)
-        self.spec = dict(spec)
-        self._w = _native.Windows(self.store._native, **spec)
+        self.spec = dict(
+            n_obs=n_obs, horizon=horizon, subsample=subsample, pad_before=pad_before,
+            pad_after=pad_after, obs=None if obs is None else list(obs), cache=cache, action=action,
+            images=None if images is None else list(images), split=split, val_ratio=val_ratio,
+            split_seed=split_seed, val=val, names=names, rename=None if rename is None else dict(rename),
+        )
+        self._w = _native.Windows(self.store._native, **self.spec)
+        self._history = self._check_history(history)
+
+    def _check_history(self, history):
+        if not history:
+            return None
+        keys = set(self.obs_keys) | set(self.image_keys)
+        unknown = sorted(set(history) - keys)
+        if unknown:
+            raise ValueError(f"history names {unknown}, which are not observation or image keys of "
+                             f"this batch dict ({', '.join(sorted(keys))})")
+        n_obs = self.spec["n_obs"]
+        return {k: v for k, v in history.items() if v < n_obs} or None
+
+    def _shape(self, batch: dict) -> dict:
+        """Applies ``history``: each key's last ``k`` observations, and its own pad mask."""
+        if self._history:
+            pad = batch["obs_is_pad"]
+            for k, n in self._history.items():
+                batch[k] = batch[k][:, -n:]
+                batch[f"{k}_is_pad"] = pad[:, -n:]
+        return batch
 
     @property
     def native(self):
@@ -134,12 +324,13 @@ class Windows:
 
     def __getstate__(self):
         # Spawned workers (and pickles) reopen the store in their own process.
-        return {"path": self.store.path, "spec": self.spec}
+        return {"path": self.store.path, "spec": self.spec, "history": self._history}
 
     def __setstate__(self, state):
         self.store = Store(state["path"])
         self.spec = state["spec"]
         self._w = _native.Windows(self.store._native, **self.spec)
+        self._history = state.get("history")
 
     def __len__(self) -> int:
         return len(self.native)
@@ -163,6 +354,7 @@ class Windows:
 
     @property
     def image_keys(self) -> list:
+        """Dict keys of the image arrays."""
         return list(self.native.keys()[2])
 
     @property
@@ -176,8 +368,9 @@ class Windows:
         return json.loads(self.native.window_info_json(int(i)))
 
     def get(self, ids: Iterable[int]) -> dict:
-        """Windows ``ids`` as one batch (dict of numpy arrays, see the class docs)."""
-        return self.native.get([int(i) for i in ids])
+        """Windows ``ids`` as one batch (dict of numpy arrays, see the class docs); an id outside
+        ``0 .. len(self)`` is an ``IndexError``."""
+        return self._shape(self.native.get([int(i) for i in ids]))
 
     def epoch_ids(self, epoch: int, seed: Optional[int] = 0, rank: int = 0, world: int = 1) -> list:
         """Window ids of ``epoch`` for shard ``rank`` of ``world`` (seeded permutation, then

@@ -207,8 +207,29 @@ class PTPPolicy(nn.Module):
     def device(self) -> torch.device:
         return self.model.head.weight.device
 
-    def _obs(self, obs) -> torch.Tensor:
-        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(self.n_obs, self.obs_dim)
+    def _obs(self, obs, obs_is_pad=None) -> torch.Tensor:
+        """``obs`` (store units) as ``[B, n_obs, obs_dim]``, padded frames replaced as the trainer
+        pads (the nearest real frame: the first one for frames before an episode's start),
+        normalised; a single history ``[n_obs, obs_dim]`` becomes ``B = 1``."""
+        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        want = f"[n_obs={self.n_obs}, obs_dim={self.obs_dim}] or [B, {self.n_obs}, {self.obs_dim}]"
+        if o.dim() == 2 and tuple(o.shape) == (self.n_obs, self.obs_dim):
+            o = o.unsqueeze(0)
+        elif o.dim() != 3 or tuple(o.shape[1:]) != (self.n_obs, self.obs_dim):
+            raise ValueError(f"obs_history has shape {tuple(o.shape)}; expected {want} "
+                             "(the last n_obs observations, oldest first, in store units)")
+        if obs_is_pad is not None:
+            pad = torch.as_tensor(obs_is_pad, dtype=torch.bool, device=self.device).reshape(-1, self.n_obs)
+            if pad.shape[0] != o.shape[0]:
+                raise ValueError(f"obs_is_pad has {pad.shape[0]} rows for {o.shape[0]} histories")
+            real = ~pad
+            if not bool(real.any(dim=1).all()):
+                raise ValueError("obs_is_pad marks every frame of a history as padding")
+            pos = torch.arange(self.n_obs, device=self.device).expand_as(pad)
+            before = torch.where(real, pos, torch.full_like(pos, -1)).cummax(dim=1).values
+            first = real.int().argmax(dim=1, keepdim=True).expand_as(pos)
+            src = torch.where(real, pos, torch.where(before >= 0, before, first))
+            o = o.gather(1, src.unsqueeze(-1).expand_as(o))
         return self.obs_normalizer.normalize(o) if self.obs_normalizer is not None else o
 
     def forward(self, sample, timestep, obs):
@@ -219,54 +240,113 @@ class PTPPolicy(nn.Module):
             o = self.obs_normalizer.normalize(o)
         return self.model(sample, timestep, o)
 
+    def _generator(self, seed: int, generator: Optional[torch.Generator]) -> torch.Generator:
+        # A generator of its own: the caller's global RNG is never touched. On the CPU a fresh
+        # generator seeded with ``seed`` draws what the Rust side draws from libtorch's seeded one.
+        if generator is not None:
+            return generator
+        return torch.Generator(device=self.device).manual_seed(int(seed))
+
     @torch.no_grad()
-    def sample(self, obs, n: int = 1, steps: int = 100, sampler: str = "ddpm", seed: int = 0) -> torch.Tensor:
-        """``n`` normalised action sequences ``[n, horizon, action_dim]`` for one observation
-        history ``obs [n_obs, obs_dim]`` (store units), from ``seed`` (the global generator, as the
-        Rust side seeds libtorch's)."""
-        torch.manual_seed(seed)
-        o = self._obs(obs).unsqueeze(0).repeat(n, 1, 1)
-        shape = (n, self.horizon, self.action_dim)
-        x = torch.randn(shape, device=self.device)
+    def sample(self, obs, n: int = 1, steps: int = 100, sampler: str = "ddpm", seed: int = 0,
+               generator: Optional[torch.Generator] = None, obs_is_pad=None) -> torch.Tensor:
+        """``n`` normalised action sequences per observation history: ``obs [n_obs, obs_dim]``
+        → ``[n, horizon, action_dim]``, ``obs [B, n_obs, obs_dim]`` → ``[B, n, horizon,
+        action_dim]`` (store units in; ``obs_is_pad [B, n_obs]`` marks frames before an episode's
+        start). The noise comes from ``generator``, or from a generator seeded with ``seed``;
+        the global RNG is left alone."""
+        if sampler not in ("ddpm", "ddim"):
+            raise ValueError(f"sampler={sampler!r}: expected 'ddpm' or 'ddim'")
+        single = torch.as_tensor(obs).dim() == 2
+        o = self._obs(obs, obs_is_pad)
+        b = o.shape[0]
+        g = self._generator(seed, generator)
+        o = o.repeat_interleave(n, dim=0)
+        shape = (b * n, self.horizon, self.action_dim)
+        x = torch.randn(shape, device=self.device, generator=g)
         ts = self.schedule.timesteps(steps)
         for i, t in enumerate(ts):
             prev = ts[i + 1] if i + 1 < len(ts) else -1
-            tt = torch.full((n,), t, dtype=torch.int64, device=self.device)
+            tt = torch.full((b * n,), t, dtype=torch.int64, device=self.device)
             eps = self.model(x, tt, o)
-            noise = torch.randn(shape, device=self.device)
+            noise = torch.randn(shape, device=self.device, generator=g)
             x = self.schedule.step(sampler, eps, t, prev, x, noise)
-        return x
+        x = x.reshape(b, n, self.horizon, self.action_dim)
+        return x[0] if single else x
 
-    def verify(self, samples: torch.Tensor, past_normalized: torch.Tensor):
+    def verify(self, samples: torch.Tensor, past_normalized: torch.Tensor, past_is_pad=None):
         """PTP's self-verification: the MSE of each sample's predicted past (the tokens just before
-        the current one) against the executed past (normalised, ``[k, action_dim]``, oldest
-        first); returns ``(scores [n], chosen)``."""
-        k = past_normalized.shape[0]
+        the current one) against the executed past (normalised, oldest first). One history:
+        ``samples [n, H, D]``, ``past [k, D]`` → ``(scores [n], chosen: int)``; a batch:
+        ``samples [B, n, H, D]``, ``past [B, k, D]`` (``past_is_pad [B, k]`` where no action was
+        executed yet) → ``(scores [B, n], chosen [B])``; with no executed past the scores are 0
+        and the first sample is kept."""
+        single = samples.dim() == 3
+        s = samples.unsqueeze(0) if single else samples
+        p = past_normalized.reshape(s.shape[0], -1, s.shape[-1]) if past_normalized.numel() else \
+            past_normalized.reshape(s.shape[0], 0, s.shape[-1])
+        k = p.shape[1]
         if k == 0:
-            return torch.zeros(samples.shape[0]), 0
-        first = self.n_obs - 1 - k
-        pred = samples[:, first : first + k]
-        scores = ((pred - past_normalized.unsqueeze(0)) ** 2).mean(dim=(1, 2))
-        return scores, int(torch.argmin(scores))
+            scores = torch.zeros(s.shape[:2], device=s.device)
+        else:
+            first = self.n_obs - 1 - k
+            pred = s[:, :, first : first + k]
+            real = torch.ones(s.shape[0], k, dtype=torch.bool, device=s.device) if past_is_pad is None else \
+                ~torch.as_tensor(past_is_pad, dtype=torch.bool, device=s.device).reshape(s.shape[0], k)
+            err = ((pred - p.unsqueeze(1)) ** 2).mean(dim=-1) * real.unsqueeze(1)
+            scores = err.sum(dim=-1) / real.sum(dim=-1, keepdim=True).clamp(min=1)
+        chosen = scores.argmin(dim=-1)
+        if single:
+            return scores[0], int(chosen[0])
+        return scores, chosen
 
     @torch.no_grad()
     def predict(self, obs_history, executed_past=None, samples: int = 8, steps: int = 100,
-                sampler: str = "ddpm", action_steps: int = 1, seed: int = 0) -> dict:
-        """Self-verified inference (REFERENCE §3): ``samples`` sequences in one batch, the one whose
-        predicted past best matches ``executed_past`` (store units ``[k, action_dim]``, oldest
-        first, ``k <= n_obs - 1``) is kept; returns its next ``action_steps`` actions (store
-        units), the choice and every score. With no past yet one sample is drawn."""
-        past = torch.as_tensor(executed_past if executed_past is not None else np.zeros((0, self.action_dim)),
-                               dtype=torch.float32, device=self.device).reshape(-1, self.action_dim)
-        k = past.shape[0]
+                sampler: str = "ddpm", action_steps: int = 1, seed: int = 0,
+                generator: Optional[torch.Generator] = None, obs_is_pad=None,
+                past_is_pad=None) -> dict:
+        """Self-verified inference (REFERENCE §3): ``samples`` sequences per history in one
+        batch; the one whose predicted past best matches ``executed_past`` is kept, and its next
+        ``action_steps`` actions are returned in store units.
+
+        Shapes (store units, oldest first):
+
+        - one history: ``obs_history [n_obs, obs_dim]``, ``executed_past [k, action_dim]`` with
+          ``k <= n_obs - 1`` (the actions executed before the current step) → ``actions
+          [action_steps, action_dim]``, ``chosen`` an int, ``scores [n]``, ``candidates [n,
+          horizon, action_dim]`` (normalised);
+        - a batch: ``obs_history [B, n_obs, obs_dim]`` with ``obs_is_pad [B, n_obs]`` (True for
+          frames before an episode's start: they are replaced by its first frame, as in
+          training), ``executed_past [B, k, action_dim]`` with ``past_is_pad [B, k]`` → ``actions
+          [B, action_steps, action_dim]``, ``chosen [B]``, ``scores [B, n]``, ``candidates [B,
+          n, horizon, action_dim]``.
+
+        With no executed past anywhere one sample is drawn. The noise comes from ``generator``
+        or from a generator of its own seeded with ``seed``: the global RNG is not touched."""
+        single = torch.as_tensor(obs_history).dim() == 2
+        b = 1 if single else torch.as_tensor(obs_history).shape[0]
+        if executed_past is None:
+            past = torch.zeros(b, 0, self.action_dim, device=self.device)
+        else:
+            past = torch.as_tensor(executed_past, dtype=torch.float32, device=self.device)
+            past = past.reshape(1, -1, self.action_dim) if single else past.reshape(b, -1, self.action_dim)
+        k = past.shape[1]
         if k > self.n_obs - 1:
             raise ValueError(f"the executed past has {k} actions; this policy compares at most {self.n_obs - 1}")
-        n = 1 if k == 0 else max(1, samples)
-        xs = self.sample(obs_history, n, steps, sampler, seed)
-        scores, chosen = self.verify(xs, self.normalizer.normalize(past))
+        if past_is_pad is not None:
+            past_is_pad = torch.as_tensor(past_is_pad, dtype=torch.bool, device=self.device).reshape(b, k)
+        any_past = k > 0 and (past_is_pad is None or bool((~past_is_pad).any()))
+        n = max(1, samples) if any_past else 1
+        xs = self.sample(obs_history if not single else torch.as_tensor(obs_history).unsqueeze(0), n, steps,
+                         sampler, seed, generator, obs_is_pad)
+        scores, chosen = self.verify(xs, self.normalizer.normalize(past), past_is_pad)
         start = self.n_obs - 1
         end = min(start + max(1, action_steps), self.horizon)
-        actions = self.normalizer.unnormalize(xs[chosen, start:end])
+        picked = xs[torch.arange(b, device=xs.device), chosen, start:end]
+        actions = self.normalizer.unnormalize(picked)
+        if single:
+            return {"actions": actions[0], "chosen": int(chosen[0]), "scores": scores[0], "samples": n,
+                    "candidates": xs[0]}
         return {"actions": actions, "chosen": chosen, "scores": scores, "samples": n, "candidates": xs}
 
 

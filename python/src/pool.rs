@@ -60,7 +60,8 @@ impl Pool {
             .unwrap_or_else(|| vec![T::default(); len])
     }
 
-    fn put<T: Pooled>(&self, v: Vec<T>) {
+    /// Gives a buffer back for a later [`Pool::take`] of its length.
+    pub fn put<T: Pooled>(&self, v: Vec<T>) {
         if let Ok(mut m) = T::slot(self).lock() {
             let list = m.entry(v.len()).or_default();
             if list.len() < KEEP {

@@ -27,6 +27,14 @@ struct ImageColumn {
     data: Vec<u8>,
 }
 
+/// One observation array of the batch dict: the sampler's columns `parts` (indices into its
+/// observation features), concatenated per frame when there are several (LeRobot's
+/// `observation.state`).
+struct Group {
+    key: String,
+    parts: Vec<usize>,
+}
+
 /// The windows of a store.
 #[pyclass(module = "ptpdata._native", frozen)]
 pub struct Windows {
@@ -35,8 +43,12 @@ pub struct Windows {
     action_key: String,
     images: Arc<Vec<ImageColumn>>,
     spec: WindowSpec,
-    /// Dict keys of the observation columns (feature names, or `embedding` for a cache).
-    obs_names: Vec<String>,
+    /// The observation arrays of the batch dict, in order.
+    groups: Arc<Vec<Group>>,
+    /// Dict keys of the image arrays (feature names, or LeRobot's `observation.images.<camera>`).
+    image_names: Vec<String>,
+    /// Element names of each observation array made of several features.
+    element_names: Vec<Option<Vec<String>>>,
     /// Buffers of batches Python has freed, for the next ones.
     pool: Arc<Pool>,
 }
@@ -53,7 +65,7 @@ impl Windows {
     #[new]
     #[pyo3(signature = (store, n_obs=16, horizon=32, subsample=1, pad_before=None, pad_after=None,
                         obs=None, cache=None, action=None, images=None, split=None,
-                        val_ratio=None, split_seed=42, val=false))]
+                        val_ratio=None, split_seed=42, val=false, names=None, rename=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -71,9 +83,21 @@ impl Windows {
         val_ratio: Option<f64>,
         split_seed: u64,
         val: bool,
+        names: Option<String>,
+        rename: Option<std::collections::BTreeMap<String, String>>,
     ) -> PyResult<Self> {
         let st = &store.inner;
         let feats = &st.manifest().features;
+        let lerobot = match names.as_deref() {
+            None | Some("store") => false,
+            Some("lerobot") => true,
+            Some(other) => {
+                return Err(value_err(format!(
+                    "names={other:?}: expected \"store\" (the store's own feature names) or \
+                     \"lerobot\" (observation.state, observation.images.<camera>, action)"
+                )))
+            }
+        };
         if obs.is_some() && cache.is_some() {
             return Err(value_err(
                 "give observation features (obs=…) or a cache entry (cache=…), not both",
@@ -88,20 +112,29 @@ impl Windows {
             return Err(value_err("val=True needs val_ratio"));
         }
         let images = images.unwrap_or_default();
-        // The CLI's defaults (`ptpdata sample`): every low-dim state feature, the first action.
+        // The CLI's defaults (`ptpdata sample`): every low-dim state feature but a simulator's
+        // full state (robomimic's `states`, privileged), the first action. LeRobot's names
+        // concatenate the numeric ones into `observation.state`.
         let obs_keys: Vec<String> = match (&obs, &cache) {
             (Some(k), _) => k.clone(),
             (None, Some(key)) => vec![format!("cache:{key}")],
-            (None, None) if !images.is_empty() => Vec::new(),
+            (None, None) if !images.is_empty() && !lerobot => Vec::new(),
             (None, None) => feats
                 .iter()
-                .filter(|f| f.kind == FeatureKind::State && !f.is_image())
+                .filter(|f| {
+                    if lerobot {
+                        f.in_lerobot_state()
+                    } else {
+                        f.observed_by_default()
+                    }
+                })
                 .map(|f| f.name.clone())
                 .collect(),
         };
         if obs_keys.is_empty() && images.is_empty() {
             return Err(err(format!(
-                "store {} has no low-dim state features; name some with obs=[…]",
+                "store {} has no low-dim observation features (a simulator's state such as \
+                 `states` is observed only when named); name some with obs=[…]",
                 st.root().display()
             )));
         }
@@ -209,16 +242,98 @@ impl Windows {
             }
             Ok((sampler, cols))
         })?;
-        let obs_names = if cache.is_some() {
-            vec!["embedding".to_string()]
+        // The batch dict's keys: one array per observation feature (or `embedding`), or under
+        // LeRobot's names the features concatenated into `observation.state`; then `rename`.
+        let mut groups: Vec<Group> = if cache.is_some() {
+            vec![Group {
+                key: "embedding".into(),
+                parts: vec![0],
+            }]
+        } else if lerobot && !obs_keys.is_empty() {
+            vec![Group {
+                key: "observation.state".into(),
+                parts: (0..obs_keys.len()).collect(),
+            }]
         } else {
-            obs_keys.clone()
+            obs_keys
+                .iter()
+                .enumerate()
+                .map(|(i, k)| Group {
+                    key: k.clone(),
+                    parts: vec![i],
+                })
+                .collect()
         };
-        for n in obs_names.iter().chain(images.iter()) {
+        let element_names: Vec<Option<Vec<String>>> = groups
+            .iter()
+            .map(|g| {
+                (g.parts.len() > 1 || lerobot && cache.is_none()).then(|| {
+                    g.parts
+                        .iter()
+                        .flat_map(|&i| {
+                            st.feature(&obs_keys[i])
+                                .map(|(_, f)| f.element_names())
+                                .unwrap_or_default()
+                        })
+                        .collect()
+                })
+            })
+            .collect();
+        let mut image_names: Vec<String> = images
+            .iter()
+            .map(|n| {
+                if lerobot {
+                    format!(
+                        "observation.images.{}",
+                        ptpdata_schemas::feature::short_name(n)
+                    )
+                } else {
+                    n.clone()
+                }
+            })
+            .collect();
+        if let Some(rename) = &rename {
+            for (from, to) in rename {
+                let mut hit = false;
+                for g in groups.iter_mut() {
+                    let own =
+                        g.parts.len() == 1 && cache.is_none() && obs_keys[g.parts[0]] == *from;
+                    if g.key == *from || own {
+                        g.key = to.clone();
+                        hit = true;
+                    }
+                }
+                for (n, orig) in image_names.iter_mut().zip(&images) {
+                    if n == from || orig == from {
+                        *n = to.clone();
+                        hit = true;
+                    }
+                }
+                if !hit {
+                    let keys: Vec<&str> = groups
+                        .iter()
+                        .map(|g| g.key.as_str())
+                        .chain(image_names.iter().map(|s| s.as_str()))
+                        .collect();
+                    return Err(value_err(format!(
+                        "rename: no observation or image {from:?} in this batch dict (its keys: {})",
+                        keys.join(", ")
+                    )));
+                }
+            }
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        for n in groups.iter().map(|g| &g.key).chain(image_names.iter()) {
             if RESERVED.contains(&n.as_str()) {
                 return Err(value_err(format!(
-                    "feature name {n:?} collides with a key of the batch dict ({})",
+                    "feature name {n:?} collides with a key of the batch dict ({}); pass \
+                     rename={{{n:?}: …}}",
                     RESERVED.join(", ")
+                )));
+            }
+            if !seen.insert(n.clone()) {
+                return Err(value_err(format!(
+                    "two arrays of the batch dict would both be called {n:?}"
                 )));
             }
         }
@@ -228,7 +343,9 @@ impl Windows {
             action_key,
             images: Arc::new(image_cols),
             spec,
-            obs_names,
+            groups: Arc::new(groups),
+            image_names,
+            element_names,
             pool: Arc::new(Pool::default()),
         })
     }
@@ -237,21 +354,54 @@ impl Windows {
         self.sampler.len()
     }
 
-    /// The observation features (`cache:KEY` for a cache), the action feature, the image
-    /// features, and the dict keys observations come under.
+    /// The observation features (`cache:KEY` for a cache), the action feature, the dict keys
+    /// of the image arrays, and the dict keys of the observation arrays.
     fn keys(&self) -> (Vec<String>, String, Vec<String>, Vec<String>) {
         (
             self.obs_keys.clone(),
             self.action_key.clone(),
-            self.images.iter().map(|c| c.name.clone()).collect(),
-            self.obs_names.clone(),
+            self.image_names.clone(),
+            self.groups.iter().map(|g| g.key.clone()).collect(),
         )
     }
 
     /// The window spec and the selection's sizes, as JSON text.
     fn describe_json(&self) -> PyResult<String> {
         let (obs_dims, action_dim) = self.sampler.dims();
+        let arrays: serde_json::Map<String, serde_json::Value> = self
+            .groups
+            .iter()
+            .zip(&self.element_names)
+            .map(|(g, names)| {
+                let dim: usize = g.parts.iter().map(|&i| obs_dims[i]).sum();
+                let features: Vec<&str> =
+                    g.parts.iter().map(|&i| self.obs_keys[i].as_str()).collect();
+                (
+                    g.key.clone(),
+                    serde_json::json!({"dim": dim, "features": features, "names": names}),
+                )
+            })
+            .chain(
+                self.image_names
+                    .iter()
+                    .zip(self.images.iter())
+                    .map(|(k, c)| {
+                        (
+                            k.clone(),
+                            serde_json::json!({"shape": c.shape, "features": [c.name]}),
+                        )
+                    }),
+            )
+            .collect();
+        let state_names = self
+            .groups
+            .iter()
+            .zip(&self.element_names)
+            .find(|(g, _)| g.key == "observation.state")
+            .and_then(|(_, n)| n.clone());
         serde_json::to_string(&serde_json::json!({
+            "arrays": arrays,
+            "state_names": state_names,
             "spec": self.spec,
             "sequence_length": self.spec.sequence_length(),
             "obs_keys": self.obs_keys,
@@ -267,21 +417,23 @@ impl Windows {
     }
 
     /// Everything about window `i` (as `ptpdata sample --json` shows it), as JSON text.
-    fn window_info_json(&self, i: usize) -> PyResult<String> {
-        self.check(i)?;
+    fn window_info_json(&self, i: i64) -> PyResult<String> {
+        let i = self.check(i)?;
         serde_json::to_string(&self.sampler.window_info(i)).map_err(err)
     }
 
     /// Windows `ids` as one batch: a dict of numpy arrays.
-    fn get<'py>(&self, py: Python<'py>, ids: Vec<usize>) -> PyResult<Bound<'py, PyDict>> {
-        for &i in &ids {
-            self.check(i)?;
-        }
+    fn get<'py>(&self, py: Python<'py>, ids: Vec<i64>) -> PyResult<Bound<'py, PyDict>> {
+        let ids = ids
+            .into_iter()
+            .map(|i| self.check(i))
+            .collect::<PyResult<Vec<usize>>>()?;
         let sampler = self.sampler.clone();
         let images = self.images.clone();
         let spec = self.spec;
         let pool = self.pool.clone();
-        let f = py.detach(move || fill(&sampler, &images, &spec, &pool, &ids, 0));
+        let groups = self.groups.clone();
+        let f = py.detach(move || fill(&sampler, &images, &groups, &spec, &pool, &ids, 0));
         self.to_dict(py, f, None)
     }
 
@@ -343,7 +495,7 @@ impl Windows {
         let mine = Arc::new(mine);
         let jobs = mine.len();
         let (sampler, images, spec) = (me.sampler.clone(), me.images.clone(), me.spec);
-        let pool = me.pool.clone();
+        let (pool, groups) = (me.pool.clone(), me.groups.clone());
         let job_list = mine.clone();
         let prefetch = Prefetcher::start(
             jobs,
@@ -351,7 +503,7 @@ impl Windows {
             depth,
             Arc::new(move |k: usize| {
                 let (j, ids) = &job_list[k];
-                fill(&sampler, &images, &spec, &pool, ids, *j)
+                fill(&sampler, &images, &groups, &spec, &pool, ids, *j)
             }),
         );
         Ok(BatchIter {
@@ -375,14 +527,16 @@ const RESERVED: [&str; 7] = [
 ];
 
 impl Windows {
-    fn check(&self, i: usize) -> PyResult<()> {
-        if i >= self.sampler.len() {
+    /// Window id `i` as an index, or an `IndexError` (negative ids are refused rather than
+    /// counted from the end: a batch of ids is a selection, not a Python slice).
+    fn check(&self, i: i64) -> PyResult<usize> {
+        let n = self.sampler.len();
+        if i < 0 || i as u64 >= n as u64 {
             return Err(pyo3::exceptions::PyIndexError::new_err(format!(
-                "window {i} out of range: there are {}",
-                self.sampler.len()
+                "window {i} out of range: there are {n} (ids 0..{n})"
             )));
         }
-        Ok(())
+        Ok(i as usize)
     }
 
     fn to_dict<'py>(
@@ -402,14 +556,16 @@ impl Windows {
         let (obs_dims, a_dim) = self.sampler.dims();
         let pool = &self.pool;
         if !self.obs_keys.is_empty() {
-            for ((name, buf), dim) in self.obs_names.iter().zip(batch.obs).zip(obs_dims) {
-                d.set_item(name, lend(py, pool, buf, &[b, n_obs, dim])?)?;
+            // `fill` left one buffer per group
+            for (g, buf) in self.groups.iter().zip(batch.obs) {
+                let dim: usize = g.parts.iter().map(|&i| obs_dims[i]).sum();
+                d.set_item(&g.key, lend(py, pool, buf, &[b, n_obs, dim])?)?;
             }
         }
-        for (col, px) in self.images.iter().zip(images) {
+        for ((col, name), px) in self.images.iter().zip(&self.image_names).zip(images) {
             let mut shape = vec![b, n_obs];
             shape.extend_from_slice(&col.shape);
-            d.set_item(&col.name, lend(py, pool, px, &shape)?)?;
+            d.set_item(name, lend(py, pool, px, &shape)?)?;
         }
         d.set_item("action", lend(py, pool, batch.actions, &[b, h, a_dim])?)?;
         let as_bool = |v: Vec<u8>| -> Vec<bool> { v.into_iter().map(|x| x != 0).collect() };
@@ -459,6 +615,7 @@ fn epoch_ids(n: usize, epoch: u64, seed: Option<u64>, rank: usize, world: usize)
 fn fill(
     sampler: &Sampler,
     images: &[ImageColumn],
+    groups: &[Group],
     spec: &WindowSpec,
     pool: &Pool,
     ids: &[usize],
@@ -474,6 +631,9 @@ fn fill(
         .collect();
     batch.actions = pool.take(b * spec.horizon * a_dim);
     sampler.fill_batch(ids, &mut batch);
+    if groups.iter().any(|g| g.parts.len() > 1) {
+        batch.obs = concat_groups(std::mem::take(&mut batch.obs), &obs_dims, groups, pool);
+    }
     let mut out: Vec<Vec<u8>> = Vec::with_capacity(images.len());
     if !images.is_empty() {
         let positions = spec.obs_positions();
@@ -501,6 +661,42 @@ fn fill(
         images: out,
         index,
     }
+}
+
+/// The sampler's per-feature observation buffers `[B, n_obs, d_i]` → one buffer per group,
+/// its features concatenated per frame (the parts go back to the pool).
+fn concat_groups(
+    parts: Vec<Vec<f32>>,
+    dims: &[usize],
+    groups: &[Group],
+    pool: &Pool,
+) -> Vec<Vec<f32>> {
+    let frames = parts
+        .first()
+        .zip(dims.first())
+        .and_then(|(p, &d)| p.len().checked_div(d))
+        .unwrap_or(0);
+    let out = groups
+        .iter()
+        .map(|g| {
+            let width: usize = g.parts.iter().map(|&i| dims[i]).sum();
+            let mut buf: Vec<f32> = pool.take(frames * width);
+            let mut at = 0;
+            for &i in &g.parts {
+                let (src, w) = (&parts[i], dims[i]);
+                for f in 0..frames {
+                    buf[f * width + at..f * width + at + w]
+                        .copy_from_slice(&src[f * w..(f + 1) * w]);
+                }
+                at += w;
+            }
+            buf
+        })
+        .collect();
+    for p in parts {
+        pool.put(p);
+    }
+    out
 }
 
 /// Batches of one epoch, in order, filled ahead on threads.

@@ -64,3 +64,49 @@ def test_load_policy_errors_name_the_file(tmp_path):
     (tmp_path / "config.json").write_text('{"format": "something-else"}')
     with pytest.raises(ValueError, match="expected 'ptpdata-policy'"):
         pt.load_policy(tmp_path)
+
+
+def test_predict_leaves_the_global_rng_alone(run):
+    _, rundir = run
+    p = pt.load_policy(rundir)
+    obs = torch.zeros(p.n_obs, p.obs_dim)
+    torch.manual_seed(123)
+    want = torch.rand(4)
+    torch.manual_seed(123)
+    p.predict(obs, torch.zeros(2, p.action_dim), samples=4, steps=3, seed=9)
+    assert torch.equal(torch.rand(4), want), "predict reseeded the caller's global generator"
+    g = torch.Generator().manual_seed(9)
+    a = p.predict(obs, torch.zeros(2, p.action_dim), samples=4, steps=3, generator=g)
+    b = p.predict(obs, torch.zeros(2, p.action_dim), samples=4, steps=3, seed=9)
+    assert torch.equal(a["actions"], b["actions"])
+
+
+def test_predict_takes_batches_with_pad_masks(run, store_path):
+    store, rundir = run
+    p = pt.load_policy(rundir)
+    w = ptpdata.Windows(store, cache=p.config["cache_key"], n_obs=p.n_obs, horizon=p.horizon)
+    b = pt.to_torch(w.get([0, 5, 9]))
+    obs, pad = b["embedding"], b["obs_is_pad"]
+    assert pad[0].any(), "window 0 starts its episode: its history is padded"
+    # a caller's history with zeros where there was no frame yet: the mask makes it the trainer's
+    zeroed = obs.masked_fill(pad[..., None], 0.0)
+    past = torch.randn(3, p.n_obs - 1, p.action_dim)
+    past_pad = torch.tensor([[True, True], [False, False], [True, False]])
+    out = p.predict(zeroed, past, samples=4, steps=3, seed=1, obs_is_pad=pad, past_is_pad=past_pad)
+    assert out["actions"].shape == (3, 1, p.action_dim) and out["chosen"].shape == (3,)
+    assert out["scores"].shape == (3, 4)
+    assert torch.all(out["scores"][0] == 0), "no executed past: nothing to verify"
+    # the zeros under the mask were replaced by the episode's first frame, as the trainer pads
+    ref = p.predict(obs, past, samples=4, steps=3, seed=1, past_is_pad=past_pad)
+    assert torch.equal(out["candidates"], ref["candidates"]) and torch.equal(out["chosen"], ref["chosen"])
+    unmasked = p.predict(zeroed, past, samples=4, steps=3, seed=1, past_is_pad=past_pad)
+    assert not torch.equal(unmasked["candidates"][0], ref["candidates"][0])
+    # masked scores: row 2 compares its one executed action only
+    sc, _ = p.verify(ref["candidates"], p.normalizer.normalize(past), past_pad)
+    last = p.normalizer.normalize(past[2, 1])
+    want = ((ref["candidates"][2, :, p.n_obs - 2] - last) ** 2).mean(-1)
+    torch.testing.assert_close(sc[2], want)
+    one = p.predict(obs[1], past[1], samples=4, steps=3, seed=1)
+    assert one["actions"].shape == (1, p.action_dim)
+    with pytest.raises(ValueError, match=r"obs_history has shape \(7,\); expected \[n_obs=3, obs_dim=13\] or \[B, 3, 13\]"):
+        p.predict(torch.zeros(7))

@@ -166,6 +166,17 @@ impl fmt::Display for FeatureKind {
     }
 }
 
+/// A feature's name without its observation prefix and image suffix (`obs.agentview_image` →
+/// `agentview`, `observation.images.top` → `top`, `observation.eef_pos` → `eef_pos`): a camera's
+/// name in LeRobot's `observation.images.<camera>`, an element's name in `observation.state`.
+pub fn short_name(name: &str) -> &str {
+    let n = ["observation.images.", "observation.", "obs."]
+        .iter()
+        .find_map(|p| name.strip_prefix(p))
+        .unwrap_or(name);
+    n.strip_suffix("_image").unwrap_or(n)
+}
+
 /// One per-frame column of the store.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Feature {
@@ -193,6 +204,36 @@ impl Feature {
     /// True when the feature is stored as a raw HWC image (`FixedSizeBinary`).
     pub fn is_image(&self) -> bool {
         self.kind == FeatureKind::Image && self.dtype == DType::Uint8 && self.shape.len() == 3
+    }
+
+    /// True for a simulator's full state recorded beside the observations — robomimic's
+    /// `states` (every MuJoCo `qpos`/`qvel`, the object's included) and its `next_obs.*` copies.
+    /// Privileged information no Diffusion Policy, robomimic or LeRobot config observes, so no
+    /// default puts it into a policy's observation (name it to get it).
+    pub fn is_simulator_state(&self) -> bool {
+        self.name == "states" || self.name.starts_with("next_obs.")
+    }
+
+    /// True for what a policy observes when none are named (`ptpdata sample`, the Python
+    /// `Windows`): a low-dim state feature that is not a simulator's state.
+    pub fn observed_by_default(&self) -> bool {
+        self.kind == FeatureKind::State && !self.is_image() && !self.is_simulator_state()
+    }
+
+    /// True for the features LeRobot's names concatenate into `observation.state` (float32, in
+    /// store order): the default observations that are numbers (boolean flags keep their name).
+    pub fn in_lerobot_state(&self) -> bool {
+        self.observed_by_default() && self.dtype != DType::Bool
+    }
+
+    /// Names of this feature's elements where they are concatenated with others (LeRobot's
+    /// `observation.state`): the short name for a scalar, `<short>_<j>` for element `j`.
+    pub fn element_names(&self) -> Vec<String> {
+        let (short, n) = (short_name(&self.name), self.elements());
+        if n == 1 {
+            return vec![short.to_string()];
+        }
+        (0..n).map(|j| format!("{short}_{j}")).collect()
     }
 
     /// The Arrow type of this feature's column (see the module docs).
@@ -225,7 +266,7 @@ impl Feature {
 
 #[cfg(test)]
 mod name_tests {
-    use super::name_problem;
+    use super::{name_problem, short_name, DType, Feature, FeatureKind};
 
     #[test]
     fn names_that_could_leave_a_folder_are_refused() {
@@ -253,5 +294,49 @@ mod name_tests {
         ] {
             assert!(name_problem(bad).is_some(), "{bad:?} should be refused");
         }
+    }
+
+    #[test]
+    fn simulator_state_is_not_observed_by_default_and_flags_stay_out_of_lerobots_state() {
+        let f = |name: &str, dtype, shape: Vec<usize>, kind| Feature {
+            name: name.into(),
+            dtype,
+            shape,
+            kind,
+        };
+        let states = f("states", DType::Float64, vec![45], FeatureKind::State);
+        let next = f(
+            "next_obs.object",
+            DType::Float64,
+            vec![10],
+            FeatureKind::State,
+        );
+        let eef = f(
+            "obs.robot0_eef_pos",
+            DType::Float32,
+            vec![3],
+            FeatureKind::State,
+        );
+        let zarr = f("state", DType::Float32, vec![5], FeatureKind::State);
+        let flag = f("obs.flag", DType::Bool, vec![], FeatureKind::State);
+        let cam = f(
+            "obs.agentview_image",
+            DType::Uint8,
+            vec![8, 8, 3],
+            FeatureKind::Image,
+        );
+        assert!(states.is_simulator_state() && !states.observed_by_default());
+        assert!(!next.observed_by_default());
+        assert!(eef.observed_by_default() && eef.in_lerobot_state());
+        assert!(zarr.observed_by_default() && zarr.in_lerobot_state());
+        assert!(flag.observed_by_default() && !flag.in_lerobot_state());
+        assert!(!cam.observed_by_default());
+        assert_eq!(short_name(&cam.name), "agentview");
+        assert_eq!(short_name("observation.images.top"), "top");
+        assert_eq!(
+            eef.element_names(),
+            ["robot0_eef_pos_0", "robot0_eef_pos_1", "robot0_eef_pos_2"]
+        );
+        assert_eq!(flag.element_names(), ["flag"]);
     }
 }

@@ -31,7 +31,8 @@ pub struct Args {
     /// train's, horizon - n_obs.
     #[arg(long)]
     pub pad_after: Option<usize>,
-    /// Observation features (default: every low-dim state feature).
+    /// Observation features (default: every low-dim state feature except a simulator's full
+    /// state, robomimic's `states`, which is privileged: name it to observe it).
     #[arg(long, num_args = 1.., value_delimiter = ',')]
     pub obs: Option<Vec<String>>,
     /// Observations from this embedding-cache entry (key or prefix, see `ptpdata cache list`)
@@ -128,15 +129,17 @@ impl Args {
         let obs_keys: Vec<String> = match (&self.obs, &self.cache) {
             (Some(k), _) => k.clone(),
             (None, Some(key)) => vec![format!("cache:{key}")],
+            // Not robomimic's `states`: the simulator's full state is privileged (name it).
             (None, None) => feats
                 .iter()
-                .filter(|f| f.kind == FeatureKind::State && !f.is_image())
+                .filter(|f| f.observed_by_default())
                 .map(|f| f.name.clone())
                 .collect(),
         };
         anyhow::ensure!(
             !obs_keys.is_empty(),
-            "the store has no low-dim state features; name some with --obs"
+            "the store has no low-dim observation features (simulator state such as `states` is \
+             not observed unless named); name some with --obs"
         );
         let action_key = match &self.action {
             Some(a) => a.clone(),
