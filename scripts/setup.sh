@@ -246,6 +246,16 @@ if [ ! -f "$lr_stamp" ]; then
   .cache/venv-lerobot/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "$LEROBOT_PKG" >&2
   touch "$lr_stamp"
 fi
+# On top of it, what LeRobot's Diffusion Policy needs (its `diffusion` extra: diffusers >= 0.38, < 0.40) for the
+# test that trains that policy on ptpdata batches (python/examples/lerobot_diffusion.py); a stamp
+# of its own, so that adding it does not rebuild the 5 GB venv.
+LEROBOT_EXTRA=("diffusers==0.39.0")
+lre_stamp=".cache/venv-lerobot/.ptpdata-extra-$(printf '%s ' "${LEROBOT_EXTRA[@]}" | sha256sum | cut -c1-16)"
+if [ ! -f "$lre_stamp" ]; then
+  echo "setup: adding ${LEROBOT_EXTRA[*]} to .cache/venv-lerobot" >&2
+  .cache/venv-lerobot/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "${LEROBOT_EXTRA[@]}" >&2
+  touch "$lre_stamp"
+fi
 # .cache/venv-zarr3/: zarr-python 3 (zarr v3 stores, its default format) for the zarr tests; it
 # cannot share .venv with the zarr 2 that Diffusion Policy writes with. ~140 MB, seconds.
 ZARR3_PACKAGES=("zarr==3.1.6" "numcodecs==0.16.6" "numpy==2.3.5")

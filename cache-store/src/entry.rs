@@ -321,6 +321,14 @@ pub struct EntryListing {
     pub encoder_kind: String,
     /// Checkpoint path, if any.
     pub encoder_path: Option<PathBuf>,
+    /// What the encoder is, in a word: its checkpoint path, or where its spec came from for an
+    /// encoder without a file (`python: mymodule.Encoder` for a `ptpdata.torch.build_cache`
+    /// module, `command line` for `identity`), with the checkpoint hash's first 12 digits.
+    pub encoder: String,
+    /// Where the input spec came from (the encoder manifest's `spec_source`).
+    pub spec_source: String,
+    /// blake3 of the checkpoint (of the module's weights and architecture for a Python one).
+    pub checkpoint_blake3: String,
     /// Embedding width.
     pub embedding_dim: usize,
     /// Storage dtype.
@@ -331,6 +339,21 @@ pub struct EntryListing {
     pub bytes: u64,
     /// When it was created.
     pub created_at: String,
+}
+
+/// [`EntryListing::encoder`]: the checkpoint's path, or for a file-less encoder where its spec came
+/// from, then the checkpoint hash's first 12 digits.
+fn describe_encoder(e: &crate::encoder::EncoderInfo) -> String {
+    let what = match &e.path {
+        Some(p) => p.display().to_string(),
+        None => e.spec_source.clone(),
+    };
+    let hash: String = e.checkpoint_blake3.chars().take(12).collect();
+    if hash.is_empty() {
+        what
+    } else {
+        format!("{what} ({hash})")
+    }
 }
 
 /// Lists the entries (and staging directories) of a store.
@@ -345,6 +368,9 @@ pub fn list(store: &Store) -> Result<Vec<EntryListing>> {
                 status: if stale { "stale" } else { "complete" }.into(),
                 encoder_kind: e.manifest.encoder.kind.clone(),
                 encoder_path: e.manifest.encoder.path.clone(),
+                encoder: describe_encoder(&e.manifest.encoder),
+                spec_source: e.manifest.encoder.spec_source.clone(),
+                checkpoint_blake3: e.manifest.encoder.checkpoint_blake3.clone(),
                 embedding_dim: e.manifest.embedding_dim,
                 dtype: Some(e.manifest.dtype),
                 frames: e.manifest.frames,
@@ -378,6 +404,18 @@ pub fn list(store: &Store) -> Result<Vec<EntryListing>> {
                 .map(|i| i.encoder.kind.clone())
                 .unwrap_or_default(),
             encoder_path: info.as_ref().and_then(|i| i.encoder.path.clone()),
+            encoder: info
+                .as_ref()
+                .map(|i| describe_encoder(&i.encoder))
+                .unwrap_or_default(),
+            spec_source: info
+                .as_ref()
+                .map(|i| i.encoder.spec_source.clone())
+                .unwrap_or_default(),
+            checkpoint_blake3: info
+                .as_ref()
+                .map(|i| i.encoder.checkpoint_blake3.clone())
+                .unwrap_or_default(),
             embedding_dim: info.as_ref().map(|i| i.embedding_dim).unwrap_or(0),
             dtype: info.as_ref().map(|i| i.preprocessing.dtype),
             frames,

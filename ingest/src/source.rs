@@ -110,6 +110,32 @@ static BUILTIN_SOURCES: &[&dyn Source] = &[
     &crate::source_zarr::ZarrSource,
 ];
 
+/// What to say about an input path that does not exist; a path shaped like a Hugging Face Hub
+/// id (`lerobot/pusht`: relative, two plain parts, no extension) gets a hint, since LeRobot users
+/// pass those to `LeRobotDataset`, which downloads them.
+fn missing_input(path: &Path) -> String {
+    let s = path.to_string_lossy();
+    let parts: Vec<&str> = s.split('/').collect();
+    let plain = |p: &str| {
+        !p.is_empty()
+            && !p.starts_with('.')
+            && !p.contains('.')
+            && p.chars()
+                .all(|c| c.is_ascii_alphanumeric() || "-_".contains(c))
+    };
+    if path.is_relative() && parts.len() == 2 && parts.iter().all(|p| plain(p)) {
+        format!(
+            "the input does not exist here; {s:?} looks like a Hugging Face Hub id, and ptpdata \
+             reads local files only (it downloads nothing): fetch the dataset first, e.g. \
+             `huggingface-cli download {s} --repo-type dataset --local-dir {}`, then ingest \
+             that folder",
+            parts[1]
+        )
+    } else {
+        "the input does not exist".into()
+    }
+}
+
 /// The source named `name`, or the first that can read `path` when `name` is `None`/`"auto"`.
 pub fn find_source(name: Option<&str>, path: &Path) -> Result<&'static dyn Source> {
     // Say what is wrong with the input itself before asking every source whether it reads it.
@@ -118,7 +144,7 @@ pub fn find_source(name: Option<&str>, path: &Path) -> Result<&'static dyn Sourc
             return Err(crate::Error::Io {
                 path: path.to_path_buf(),
                 source: if e.kind() == std::io::ErrorKind::NotFound {
-                    std::io::Error::new(e.kind(), "the input does not exist")
+                    std::io::Error::new(e.kind(), missing_input(path))
                 } else {
                     e
                 },

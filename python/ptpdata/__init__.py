@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Iterable, Mapping, Optional, Sequence
+from typing import Callable, Iterable, Mapping, Optional, Sequence
 
 from . import _native
 from ._native import PtpdataError
@@ -31,7 +31,7 @@ from ._native import PtpdataError
 __version__ = _native.__version__
 
 __all__ = ["Store", "Windows", "PtpdataError", "window_args_from_delta_timestamps", "image_array",
-           "__version__"]
+           "lerobot_meta", "LeRobotMeta", "__version__"]
 
 
 def _pyarrow():
@@ -190,6 +190,61 @@ def window_args_from_delta_timestamps(delta_timestamps: Mapping[str, Sequence[fl
             "history": {k: v for k, v in history.items() if v < n_obs} or None}
 
 
+class LeRobotMeta:
+    """What LeRobot's ``LeRobotDatasetMetadata`` gives a training script: ``features``,
+    ``stats``, ``fps`` (see :func:`lerobot_meta`)."""
+
+    def __init__(self, features: dict, stats: dict, fps: float):
+        self.features, self.stats, self.fps = features, stats, fps
+
+    def __repr__(self) -> str:
+        return f"LeRobotMeta(fps={self.fps}, features={sorted(self.features)})"
+
+
+def lerobot_meta(windows: "Windows | Store | str | os.PathLike[str]", **window_args) -> LeRobotMeta:
+    """The ``features``, ``stats`` and ``fps`` of LeRobot's dataset metadata for a
+    :class:`Windows` under ``names="lerobot"`` (a store or path is opened as ``Windows(store,
+    names="lerobot", **window_args)``), so that LeRobot's own
+    ``dataset_to_policy_features(meta.features)`` and ``make_pre_post_processors(cfg,
+    dataset_stats=meta.stats)`` take them where they take ``LeRobotDatasetMetadata(repo_id)``'s.
+
+    ``features``: ``observation.state`` and ``action`` as float32 vectors (with element names),
+    each image as ``{"dtype": "image", "shape": [H, W, C], "names": ["height", "width",
+    "channels"]}``. ``stats``: min, max, mean, std (and count) per key as numpy arrays from the
+    store's exact statistics, concatenated over ``observation.state``'s features; images per
+    channel in [0, 1] with shape ``(C, 1, 1)``, as LeRobot computes them."""
+    import numpy as np
+
+    w = windows if isinstance(windows, Windows) else Windows(windows, names="lerobot", **window_args)
+    if w.spec.get("names") != "lerobot":
+        raise ValueError("lerobot_meta needs windows made with names=\"lerobot\"")
+    d = w.describe()
+    st = w.store.stats()["features"]
+    feats = {f["name"]: f for f in w.store.info()["features"]}
+
+    def stat(fs, image=False):
+        out = {}
+        for k in ("min", "max", "mean", "std"):
+            v = np.concatenate([np.atleast_1d(np.asarray(st[f][k], dtype=np.float64)) for f in fs])
+            out[k] = v.reshape(-1, 1, 1) if image else v
+        out["count"] = np.array([st[fs[0]]["count"]])
+        return out
+
+    features, stats = {}, {}
+    for key, a in d["arrays"].items():
+        fs = a["features"]
+        if "shape" in a:  # an image
+            features[key] = {"dtype": "image", "shape": list(a["shape"]), "names": ["height", "width", "channels"]}
+            stats[key] = stat(fs, image=True)
+        else:
+            features[key] = {"dtype": "float32", "shape": [a["dim"]], "names": a.get("names")}
+            stats[key] = stat(fs)
+    act = feats[w.action_key]
+    features["action"] = {"dtype": "float32", "shape": [int(np.prod(act["shape"])) or 1], "names": None}
+    stats["action"] = stat([w.action_key])
+    return LeRobotMeta(features, stats, w.store.info()["fps"])
+
+
 class Windows:
     """Training windows exactly as ``ptpdata sample`` / ``ptpdata train`` make them.
 
@@ -218,6 +273,8 @@ class Windows:
         val_ratio: Optional[float] = None,
         split_seed: int = 42,
         val: bool = False,
+        episodes: Optional[Iterable[int]] = None,
+        where: Optional[Callable[[dict], bool]] = None,
         names: str = "store",
         rename: Optional[Mapping[str, str]] = None,
         history: Optional[Mapping[str, int]] = None,
@@ -244,6 +301,12 @@ class Windows:
             split: only the episodes of this split of the store (``"train"``, ``"valid"``, …).
             val_ratio: hold out this fraction of the episodes (seeded by ``split_seed``); the
                 windows are the training ones, or the held-out ones with ``val=True``.
+            episodes: only these episodes (``episode_index`` values, LeRobot's ``episodes=``);
+                ``split`` and ``val_ratio`` then select among them.
+            where: only the episodes for which ``where(record)`` is true, ``record`` being the
+                episode's row of :meth:`Store.episodes` as a dict (``episode_index``,
+                ``source_name``, ``length``, ``splits``, ``metadata`` parsed from JSON);
+                combined with ``episodes`` when both are given.
             names: ``"store"`` (the store's feature names, which depend on what made it:
                 ``obs.agentview_image``, ``observation.images.top``, ``img``) or ``"lerobot"``
                 (the same keys whatever the source, as ``ptpdata export --names lerobot`` writes:
@@ -285,11 +348,28 @@ class Windows:
                                  f"pass n_obs={top}")
         n_obs = 16 if n_obs is None and not history else n_obs
         self.store = store if isinstance(store, Store) else Store(store)
+        if where is not None:
+            chosen = set(int(e) for e in episodes) if episodes is not None else None
+            picked = []
+            for rec in self.store.episodes().to_pylist():
+                if chosen is not None and rec["episode_index"] not in chosen:
+                    continue
+                rec = dict(rec)
+                try:
+                    rec["metadata"] = json.loads(rec.get("metadata") or "{}")
+                except ValueError:
+                    pass
+                if where(rec):
+                    picked.append(rec["episode_index"])
+            if not picked:
+                raise ValueError(f"where= keeps no episode of {self.store.path}")
+            episodes = picked
         self.spec = dict(
             n_obs=n_obs, horizon=horizon, subsample=subsample, pad_before=pad_before,
             pad_after=pad_after, obs=None if obs is None else list(obs), cache=cache, action=action,
             images=None if images is None else list(images), split=split, val_ratio=val_ratio,
             split_seed=split_seed, val=val, names=names, rename=None if rename is None else dict(rename),
+            episodes=None if episodes is None else [int(e) for e in episodes],
         )
         self._w = _native.Windows(self.store._native, **self.spec)
         self._history = self._check_history(history)

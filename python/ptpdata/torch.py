@@ -42,6 +42,7 @@ __all__ = [
     "load_policy",
     "Normalizer",
     "normalizer",
+    "lerobot_images",
 ]
 
 
@@ -58,6 +59,18 @@ def images_to_float(x: torch.Tensor) -> torch.Tensor:
     """``uint8 [..., H, W, C]`` → ``float32 [..., C, H, W]`` in ``[0, 1]`` (torchvision's
     layout)."""
     return x.movedim(-1, -3).float().div_(255.0)
+
+
+def lerobot_images(batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """A ``transform=`` that gives images as LeRobot's datasets do: every
+    ``observation.images.*`` (or ``observation.image``) key ``uint8 [..., H, W, C]`` → ``float32
+    [..., C, H, W]`` in [0, 1]."""
+    out = dict(batch)
+    for k, v in batch.items():
+        if (k.startswith("observation.images.") or k == "observation.image") and not k.endswith("_is_pad") \
+                and v.dtype == torch.uint8:
+            out[k] = images_to_float(v)
+    return out
 
 
 def _windows(store, spec) -> "ptpdata.Windows":

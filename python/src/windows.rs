@@ -65,7 +65,8 @@ impl Windows {
     #[new]
     #[pyo3(signature = (store, n_obs=16, horizon=32, subsample=1, pad_before=None, pad_after=None,
                         obs=None, cache=None, action=None, images=None, split=None,
-                        val_ratio=None, split_seed=42, val=false, names=None, rename=None))]
+                        val_ratio=None, split_seed=42, val=false, names=None, rename=None,
+                        episodes=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -85,6 +86,7 @@ impl Windows {
         val: bool,
         names: Option<String>,
         rename: Option<std::collections::BTreeMap<String, String>>,
+        episodes: Option<Vec<u64>>,
     ) -> PyResult<Self> {
         let st = &store.inner;
         let feats = &st.manifest().features;
@@ -168,6 +170,13 @@ impl Windows {
                 seed: split_seed,
             },
             (None, None) => Selection::All,
+        };
+        let selection = match episodes {
+            Some(e) => Selection::Episodes {
+                episodes: e,
+                within: Box::new(selection),
+            },
+            None => selection,
         };
         for name in &images {
             match st.feature(name) {

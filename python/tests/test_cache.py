@@ -79,6 +79,15 @@ def test_build_cache_equals_encoding_by_hand_and_the_cli_uses_it(fresh_store):
     # other preprocessing: another key
     third = pt.build_cache(fresh_store, net, images=[img], preprocess=dict(crop=[26, 26]), progress=False)
     assert third["key"] not in (r["key"], other["key"]) and third["embedding_dim"] == 8
+    # the entries are told apart: by class and weights' hash, in `cache list` and caches()
+    mine = {e["key"]: e for e in ptpdata.Store(fresh_store).caches()}
+    for k in (r["key"], other["key"]):
+        assert mine[k]["spec_source"].startswith("python: ") and "TinyNet" in mine[k]["spec_source"]
+    assert mine[r["key"]]["checkpoint_blake3"] != mine[other["key"]]["checkpoint_blake3"]
+    table = cli("cache", "list", fresh_store).stdout
+    for k in (r["key"], other["key"]):
+        row = next(line for line in table.splitlines() if line.startswith(k))
+        assert "TinyNet (" + mine[k]["checkpoint_blake3"][:12] + ")" in row, row
 
 
 class Boom(torch.nn.Module):

@@ -119,3 +119,28 @@ def test_images_as_a_numpy_view(store_path):
     np.testing.assert_array_equal(im[2].reshape(-1), np.frombuffer(col[2].as_py(), dtype=np.uint8))
     with pytest.raises(ValueError, match="not an image feature"):
         st.images("actions")
+
+
+def test_episodes_and_where_select_as_the_cli_does(store_path):
+    from conftest import cli
+
+    want = cli("sample", store_path, "--n-obs", "2", "--horizon", "4", "--episodes", "3,0", "--all",
+               "--json", json_out=True)
+    w = ptpdata.Windows(store_path, n_obs=2, horizon=4, episodes=[3, 0])
+    assert len(w) == want["windows"]
+    got = [(w.window_info(i)["episode_index"], w.window_info(i)["t"]) for i in range(len(w))]
+    assert got == [(s["episode_index"], s["t"]) for s in want["shown"]]
+    assert {e for e, _ in got} == {0, 3}
+    lengths = {r["episode_index"]: r["length"] for r in ptpdata.Store(store_path).episodes().to_pylist()}
+    long = ptpdata.Windows(store_path, n_obs=2, horizon=4, where=lambda r: r["length"] >= 8)
+    assert {long.window_info(i)["episode_index"] for i in range(len(long))} == {e for e, n in lengths.items() if n >= 8}
+    # a held-out split drawn among the chosen episodes
+    tr = ptpdata.Windows(store_path, n_obs=2, horizon=4, episodes=[0, 1, 2, 3], val_ratio=0.25)
+    va = ptpdata.Windows(store_path, n_obs=2, horizon=4, episodes=[0, 1, 2, 3], val_ratio=0.25, val=True)
+    e_tr = {tr.window_info(i)["episode_index"] for i in range(len(tr))}
+    e_va = {va.window_info(i)["episode_index"] for i in range(len(va))}
+    assert e_tr | e_va == {0, 1, 2, 3} and not e_tr & e_va and len(e_va) == 1
+    with pytest.raises(ptpdata.PtpdataError, match="episode 9 is not in the store"):
+        ptpdata.Windows(store_path, episodes=[9])
+    with pytest.raises(ValueError, match="keeps no episode"):
+        ptpdata.Windows(store_path, where=lambda r: False)

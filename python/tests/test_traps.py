@@ -118,3 +118,38 @@ def test_windows_pickle_with_their_names(store_path):
     w = ptpdata.Windows(store_path, names="lerobot", **SPEC)
     w2 = pickle.loads(pickle.dumps(w))
     assert sorted(w2.get([0])) == sorted(w.get([0]))
+
+
+def test_the_stubs_name_what_the_extension_has_and_signatures_show_every_argument():
+    import ast
+    import inspect
+    import os
+
+    from ptpdata import _native
+
+    pkg = os.path.dirname(ptpdata.__file__)
+    assert os.path.isfile(os.path.join(pkg, "py.typed"))
+    tree = ast.parse(open(os.path.join(pkg, "_native.pyi")).read())
+    stubbed = {}
+    for node in tree.body:
+        if isinstance(node, ast.ClassDef):
+            stubbed[node.name] = {n.name for n in node.body if isinstance(n, ast.FunctionDef)}
+        elif isinstance(node, ast.FunctionDef):
+            stubbed[node.name] = None
+    public = {n for n in dir(_native) if not n.startswith("_")}
+    assert set(stubbed) == public, (set(stubbed) ^ public)
+    for cls, methods in stubbed.items():
+        if methods:
+            have = set(dir(getattr(_native, cls)))
+            assert methods <= have, (cls, methods - have)
+    # the native Windows' keyword arguments are the stub's
+    stub_args = next(n for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == "Windows")
+    init = next(n for n in stub_args.body if isinstance(n, ast.FunctionDef) and n.name == "__init__")
+    names = [a.arg for a in init.args.args][2:]
+    sig = _native.Windows.__text_signature__ or ""
+    for a in names:
+        assert a in sig, (a, sig)
+    for cls in (pt.WindowBatches, pt.WindowDataset):
+        params = inspect.signature(cls.__init__).parameters
+        assert {"n_obs", "horizon", "names", "history", "delta_timestamps", "transform"} <= set(params), cls
+        assert cls.__init__.__doc__

@@ -72,6 +72,20 @@ pub enum Error {
         /// Present.
         available: Vec<String>,
     },
+    /// An episode index the store does not have.
+    #[error(
+        "episode {episode} is not in the store (it has {count} episodes, indices {first}..={last})"
+    )]
+    UnknownEpisode {
+        /// Asked for.
+        episode: u64,
+        /// Episodes in the store.
+        count: usize,
+        /// Its smallest episode index.
+        first: u64,
+        /// Its largest.
+        last: u64,
+    },
     /// Store error.
     #[error(transparent)]
     Store(#[from] ptpdata_schemas::Error),
@@ -104,6 +118,14 @@ pub enum Selection {
         val_ratio: f64,
         /// Seed of the split.
         seed: u64,
+    },
+    /// Only the episodes with these `episode_index` values (LeRobot's `episodes=`), in store
+    /// order, and among them what `within` selects (a seeded split is then drawn over them).
+    Episodes {
+        /// Episode indices; each must exist.
+        episodes: Vec<u64>,
+        /// The selection applied to those episodes.
+        within: Box<Selection>,
     },
 }
 
@@ -201,8 +223,20 @@ pub struct Sampler {
 
 /// Chooses the episodes of `store` that `selection` names.
 pub fn select_episodes(store: &Store, selection: &Selection) -> Result<Vec<EpisodeRef>> {
-    let all: Vec<EpisodeRef> = store
+    select_among(store, selection, None)
+}
+
+fn select_among(
+    store: &Store,
+    selection: &Selection,
+    only: Option<&std::collections::BTreeSet<u64>>,
+) -> Result<Vec<EpisodeRef>> {
+    let records: Vec<&ptpdata_schemas::EpisodeRecord> = store
         .episodes()
+        .iter()
+        .filter(|e| only.is_none_or(|o| o.contains(&e.episode_index)))
+        .collect();
+    let all: Vec<EpisodeRef> = records
         .iter()
         .map(|e| EpisodeRef {
             episode_index: e.episode_index,
@@ -212,6 +246,23 @@ pub fn select_episodes(store: &Store, selection: &Selection) -> Result<Vec<Episo
         .collect();
     Ok(match selection {
         Selection::All => all,
+        Selection::Episodes { episodes, within } => {
+            let have: std::collections::BTreeSet<u64> =
+                store.episodes().iter().map(|e| e.episode_index).collect();
+            if let Some(&missing) = episodes.iter().find(|e| !have.contains(e)) {
+                return Err(Error::UnknownEpisode {
+                    episode: missing,
+                    count: have.len(),
+                    first: have.first().copied().unwrap_or(0),
+                    last: have.last().copied().unwrap_or(0),
+                });
+            }
+            let mut set: std::collections::BTreeSet<u64> = episodes.iter().copied().collect();
+            if let Some(o) = only {
+                set.retain(|e| o.contains(e));
+            }
+            select_among(store, within, Some(&set))?
+        }
         Selection::Split(s) => {
             if !store.manifest().splits.contains_key(s) {
                 return Err(Error::UnknownSplit {
@@ -219,11 +270,7 @@ pub fn select_episodes(store: &Store, selection: &Selection) -> Result<Vec<Episo
                     available: store.manifest().splits.keys().cloned().collect(),
                 });
             }
-            let keep: Vec<bool> = store
-                .episodes()
-                .iter()
-                .map(|e| e.splits.contains(s))
-                .collect();
+            let keep: Vec<bool> = records.iter().map(|e| e.splits.contains(s)).collect();
             all.into_iter()
                 .zip(keep)
                 .filter(|(_, k)| *k)

@@ -272,3 +272,40 @@ fn inputs_that_are_missing_empty_or_oddly_named_say_so() {
     );
     assert!(!out.exists());
 }
+
+/// A LeRobot user's Hub id is not downloaded: the message says so and how to fetch it, once.
+#[test]
+fn a_hub_id_is_not_downloaded_and_the_message_says_how_to_fetch_it() {
+    let d = tmp();
+    let o = run(std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
+        .current_dir(d.path())
+        .args(["ingest", "lerobot/pusht", "--out", "pusht", "-q"]));
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(
+        o.stderr.contains("looks like a Hugging Face Hub id")
+            && o.stderr
+                .contains("huggingface-cli download lerobot/pusht --repo-type dataset"),
+        "{}",
+        o.stderr
+    );
+    assert_eq!(
+        o.stderr.matches("does not exist").count(),
+        1,
+        "{}",
+        o.stderr
+    );
+    assert!(!d.path().join("pusht").exists());
+    // an ordinary missing path gets no such hint
+    let o = ptpdata(&[
+        "ingest",
+        "/nonexistent/demo.hdf5",
+        "--out",
+        "/tmp/never",
+        "-q",
+    ]);
+    assert!(
+        o.stderr.contains("the input does not exist") && !o.stderr.contains("Hub"),
+        "{}",
+        o.stderr
+    );
+}

@@ -112,6 +112,40 @@ fn pipeline_resume_after_kill_and_bad_input() {
     ))
     .ok();
 
+    // a second training into the same run without --resume is refused, not trained over
+    let again = train_args(&store, &key, &straight, &["--steps", "3"]);
+    let o = ptpdata(&again);
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(
+        o.stderr
+            .contains("already holds a run (checkpoint at step 300)")
+            && o.stderr.contains("--resume")
+            && o.stderr.contains("--overwrite"),
+        "{}",
+        o.stderr
+    );
+    let kept = std::fs::read(straight.join("checkpoint/weights.safetensors")).unwrap();
+    {
+        // --overwrite replaces it (into a copy: `straight` is compared below)
+        let copy = d.path().join("overwritten");
+        std::fs::create_dir_all(copy.join("checkpoint-7")).unwrap();
+        std::fs::copy(straight.join("metrics.csv"), copy.join("metrics.csv")).unwrap();
+        let mut over = train_args(&store, &key, &copy, &["--steps", "3", "--overwrite"]);
+        over.push(os("--json"));
+        let r: serde_json::Value = serde_json::from_str(&ptpdata(&over).ok().stdout).unwrap();
+        assert_eq!(r["resumed_from"], 0, "{r}");
+        assert!(
+            !copy.join("checkpoint-7").exists(),
+            "the old run's checkpoints are gone"
+        );
+        let rows = std::fs::read_to_string(copy.join("metrics.csv")).unwrap();
+        assert_eq!(rows.lines().count(), 1 + 3, "{rows}");
+    }
+    assert_eq!(
+        std::fs::read(straight.join("checkpoint/weights.safetensors")).unwrap(),
+        kept
+    );
+
     // killed after a checkpoint, then resumed
     let split = d.path().join("split");
     let args = train_args(

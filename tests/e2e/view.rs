@@ -174,3 +174,28 @@ fn png_summary_draws_cameras_and_curves() {
     assert_eq!(o.code, 2);
     assert!(o.stderr.contains("--episode"), "{}", o.stderr);
 }
+
+/// Without `--python` (and with no PTPDATA_PYTHON or active venv), `view` finds the `.venv`
+/// scripts/setup.sh made beside the binary's repository, not a bare `python3` without the package.
+#[test]
+fn view_finds_the_repositorys_venv_when_no_python_is_named() {
+    let d = tmp();
+    let src = fixture(d.path(), "good");
+    let store = d.path().join("s");
+    ingest(&src, &store, &[]).ok();
+    let rrd = d.path().join("ep0.rrd");
+    let o = run(std::process::Command::new(env!("CARGO_BIN_EXE_ptpdata"))
+        .current_dir(d.path())
+        .env_remove("PTPDATA_PYTHON")
+        .env_remove("VIRTUAL_ENV")
+        .env("PATH", "/usr/bin:/bin")
+        .args([
+            "view".as_ref(),
+            store.as_os_str(),
+            "--episode".as_ref(),
+            "0".as_ref(),
+        ])
+        .args(["--out".as_ref(), rrd.as_os_str(), "--json".as_ref()]));
+    assert_eq!(o.code, 0, "{}\n{}", o.stdout, o.stderr);
+    assert!(rrd.is_file());
+}

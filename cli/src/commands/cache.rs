@@ -292,9 +292,11 @@ impl Args {
                             e.dtype.map(|d| d.name()).unwrap_or("-"),
                             e.frames,
                             human_bytes(e.bytes),
-                            e.encoder_path
-                                .map(|p| p.display().to_string())
-                                .unwrap_or_else(|| "-".into())
+                            if e.encoder.is_empty() {
+                                "-"
+                            } else {
+                                &e.encoder
+                            }
                         );
                     }
                 }

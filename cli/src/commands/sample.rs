@@ -52,6 +52,10 @@ pub struct Args {
     /// Seed of the --val-ratio split.
     #[arg(long, default_value_t = 42)]
     pub split_seed: u64,
+    /// Only these episodes (episode_index values, comma-separated; --split / --val-ratio then
+    /// select among them).
+    #[arg(long, num_args = 1.., value_delimiter = ',')]
+    pub episodes: Option<Vec<u64>>,
     /// With --val-ratio: the held-out episodes.
     #[arg(long, requires = "val_ratio")]
     pub val: bool,
@@ -166,6 +170,13 @@ impl Args {
                 seed: self.split_seed,
             },
             (None, None) => Selection::All,
+        };
+        let selection = match &self.episodes {
+            Some(e) => Selection::Episodes {
+                episodes: e.clone(),
+                within: Box::new(selection),
+            },
+            None => selection,
         };
         let sampler = match &self.cache {
             Some(key) => ptpdata_cache_store::CacheEntry::open(&store, key).and_then(|entry| {

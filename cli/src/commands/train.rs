@@ -38,6 +38,12 @@ pub enum TrainCommand {
     Policy(PolicyArgs),
 }
 
+/// `--ptp`'s parser: `none`, `full` or a number (clap's possible-values list would name only the
+/// first two).
+fn parse_ptp(s: &str) -> Result<Ptp, String> {
+    s.parse()
+}
+
 /// Options every run shares.
 #[derive(clap::Args, Debug, Clone)]
 pub struct Common {
@@ -57,8 +63,10 @@ pub struct Common {
     /// + 1 steps; the future stays dense. Recorded in the checkpoint; eval and predict follow it.
     #[arg(long, default_value_t = 1)]
     pub subsample: usize,
-    /// Loss tokens: none (a_t and the future), full (all), or K past tokens.
-    #[arg(long, value_parser = choices::<Ptp>(Ptp::NAMES))]
+    /// Loss tokens: none (a_t and the future: no past-token prediction), full (every past token
+    /// too: PTP), or a number K (the K past tokens nearest a_t, then a_t and the future).
+    /// Default: full for a decoder, none for an encoder.
+    #[arg(long, value_name = "none|full|K", value_parser = parse_ptp)]
     pub ptp: Option<Ptp>,
     /// Optimisation steps.
     #[arg(long, default_value_t = 1000)]
@@ -99,8 +107,12 @@ pub struct Common {
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
     /// Continue the run in --out from its last checkpoint (bit-identical to not stopping).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "overwrite")]
     pub resume: bool,
+    /// Train a new run in --out where one already is (its checkpoints, metrics and plot are
+    /// removed first). Without this or --resume an existing run is refused, not trained over.
+    #[arg(long)]
+    pub overwrite: bool,
     /// Action feature (default: the store's first action feature).
     #[arg(long)]
     pub action: Option<String>,
@@ -275,6 +287,55 @@ impl Common {
         Ok(ptpdata_cache_store::encoder::parse_device(&self.device)?)
     }
 
+    /// Refuses to train over a run in `--out` unless `--resume` continues it or `--overwrite`
+    /// replaces it (then its checkpoints, metrics and plot go first, so that nothing of the old
+    /// run is mistaken for the new one's).
+    fn check_out(&self) -> anyhow::Result<()> {
+        if self.resume {
+            return Ok(());
+        }
+        let ours = |n: &str| {
+            n == "checkpoint"
+                || n.starts_with("checkpoint-")
+                || n == "metrics.csv"
+                || n == "loss.png"
+        };
+        let found: Vec<PathBuf> = std::fs::read_dir(&self.out)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| ours(&e.file_name().to_string_lossy()))
+            .map(|e| e.path())
+            .collect();
+        if found.is_empty() {
+            return Ok(());
+        }
+        if !self.overwrite {
+            let step = std::fs::read(self.out.join("checkpoint").join("train.json"))
+                .ok()
+                .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+                .and_then(|v| v.get("step").and_then(|s| s.as_u64()));
+            anyhow::bail!(
+                "{} already holds a run ({}): pass --resume to continue it or --overwrite to train \
+                 a new one in its place",
+                self.out.display(),
+                match step {
+                    Some(s) => format!("checkpoint at step {s}"),
+                    None => "metrics.csv or checkpoints".into(),
+                }
+            );
+        }
+        for p in found {
+            let r = if p.is_dir() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
+            r.with_context(|| format!("--overwrite: cannot remove {}", p.display()))?;
+        }
+        Ok(())
+    }
+
     /// Runs the loop with a progress bar, writes the plot, prints the report.
     fn train(
         &self,
@@ -285,6 +346,7 @@ impl Common {
         what: &str,
         color_jitter: bool,
     ) -> anyhow::Result<i32> {
+        self.check_out()?;
         let device = self.device()?;
         let mut opts = self.options(ptp);
         opts.color_jitter = color_jitter;

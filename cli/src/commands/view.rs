@@ -41,9 +41,11 @@ pub struct Args {
     #[arg(long)]
     pub png: Option<PathBuf>,
     /// Python with the ptpdata package and rerun-sdk (the recording is written by
-    /// `python -m ptpdata.view`; in this repository: .venv/bin/python, or activate .venv).
-    #[arg(long, env = "PTPDATA_PYTHON", default_value = "python3")]
-    pub python: PathBuf,
+    /// `python -m ptpdata.view`). Default: the first of the active virtual environment's, the
+    /// `.venv` of the repository this binary was built in (what scripts/setup.sh makes), a
+    /// `.venv` in the current directory, and `python3` that imports the package.
+    #[arg(long, env = "PTPDATA_PYTHON")]
+    pub python: Option<PathBuf>,
     /// Print what was written as JSON.
     #[arg(long)]
     pub json: bool,
@@ -114,16 +116,17 @@ impl Args {
         let hint = "the recording is written by the ptpdata Python package with rerun-sdk \
                     (scripts/setup.sh makes .venv with both: pass --python .venv/bin/python, \
                     set PTPDATA_PYTHON or activate .venv); --png draws a summary without Python";
-        let o = Command::new(&self.python)
+        let python = self.python.clone().unwrap_or_else(find_python);
+        let o = Command::new(&python)
             .args(&args)
             .output()
-            .with_context(|| format!("cannot run {}: {hint}", self.python.display()))?;
+            .with_context(|| format!("cannot run {}: {hint}", python.display()))?;
         let err = String::from_utf8_lossy(&o.stderr);
-        if err.contains("No module named ptpdata") || err.contains("needs the rerun-sdk") {
-            bail!(
-                "{} cannot write the recording: {hint}",
-                self.python.display()
-            );
+        if err.contains("No module named ptpdata")
+            || err.contains("No module named 'ptpdata'")
+            || err.contains("needs the rerun-sdk")
+        {
+            bail!("{} cannot write the recording: {hint}", python.display());
         }
         if !o.status.success() {
             bail!(
@@ -132,12 +135,8 @@ impl Args {
                 String::from_utf8_lossy(&o.stderr).trim()
             );
         }
-        let r: serde_json::Value = serde_json::from_slice(&o.stdout).with_context(|| {
-            format!(
-                "{} -m ptpdata.view printed no report",
-                self.python.display()
-            )
-        })?;
+        let r: serde_json::Value = serde_json::from_slice(&o.stdout)
+            .with_context(|| format!("{} -m ptpdata.view printed no report", python.display()))?;
         self.report(r)
     }
 
@@ -221,4 +220,34 @@ impl Args {
             "series": panels.iter().map(|(k, s)| (k.to_string(), s.len())).collect::<std::collections::BTreeMap<_, _>>(),
         }))
     }
+}
+
+/// The Python that `ptpdata view` runs when none is named: the first candidate that imports
+/// `ptpdata.view` — the active virtual environment's, the `.venv` of the repository this binary
+/// sits in (`target/<profile>/ptpdata`, as `cargo build` leaves it), a `.venv` in the current
+/// directory — else `python3` (whose failure then carries the hint).
+fn find_python() -> PathBuf {
+    let mut candidates: Vec<PathBuf> = Vec::new();
+    if let Some(v) = std::env::var_os("VIRTUAL_ENV") {
+        candidates.push(PathBuf::from(v).join("bin/python"));
+    }
+    if let Ok(exe) = std::env::current_exe() {
+        if let Some(repo) = exe.ancestors().nth(3) {
+            candidates.push(repo.join(".venv/bin/python"));
+        }
+    }
+    candidates.push(PathBuf::from(".venv/bin/python"));
+    for c in candidates {
+        let imports = c.is_file()
+            && Command::new(&c)
+                .args(["-c", "import ptpdata.view"])
+                .stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success());
+        if imports {
+            return c;
+        }
+    }
+    PathBuf::from("python3")
 }
