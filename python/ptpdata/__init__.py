@@ -31,7 +31,7 @@ from ._native import PtpdataError
 __version__ = _native.__version__
 
 __all__ = ["Store", "Windows", "PtpdataError", "window_args_from_delta_timestamps", "image_array",
-           "lerobot_meta", "LeRobotMeta", "__version__"]
+           "lerobot_meta", "LeRobotMeta", "preprocess", "__version__"]
 
 
 def _pyarrow():
@@ -188,6 +188,75 @@ def window_args_from_delta_timestamps(delta_timestamps: Mapping[str, Sequence[fl
         horizon = len(a)
     return {"n_obs": n_obs, "subsample": s, "horizon": horizon,
             "history": {k: v for k, v in history.items() if v < n_obs} or None}
+
+
+def _taps(src: int, resized: int, crop: int):
+    # cache-store/src/prep.rs `taps`, operation for operation in float32
+    import numpy as np
+
+    off = (resized - crop) // 2
+    r = np.arange(crop, dtype=np.int64) + off
+    if src == resized:
+        return r, r, np.zeros(crop, np.float32)
+    ratio = np.float32(src) / np.float32(resized)
+    x = np.maximum((r.astype(np.float32) + np.float32(0.5)) * ratio - np.float32(0.5), np.float32(0.0))
+    i0 = np.minimum(np.floor(x).astype(np.int64), src - 1)
+    i1 = np.minimum(i0 + 1, src - 1)
+    return i0, i1, (x - i0.astype(np.float32)).astype(np.float32)
+
+
+def preprocess(frames, resize: Optional[Sequence[int]] = None, crop: Optional[Sequence[int]] = None,
+               mean: Optional[Sequence[float]] = None, std: Optional[Sequence[float]] = None):
+    """The image preprocessing of ``ptpdata cache`` and ``pt.build_cache``, bit for bit:
+    ``uint8 [..., H, W, C]`` → ``float32 [..., C, h, w]`` (numpy; a torch tensor in gives a
+    tensor out).
+
+    Bilinear resize to ``resize=[h, w]`` with half-pixel centres (``align_corners=False``, no
+    antialiasing), then a centre crop ``crop=[h, w]`` with offsets rounded down, pixels / 255,
+    then ``(x - mean) / std`` per channel — the same float32 operations in the same order as the
+    Rust side (``cache-store/src/prep.rs``), so a policy deployed from Python sees exactly what its
+    cache was built from (tested against a cache's embeddings of the same frames). Use the
+    entry's own settings: ``ptpdata.Store(path).caches()`` and the entry's ``spec.json`` name them.
+    """
+    import numpy as np
+
+    is_torch = type(frames).__module__.startswith("torch")
+    x = frames.cpu().numpy() if is_torch else np.asarray(frames)
+    if x.dtype != np.uint8 or x.ndim < 3:
+        raise ValueError(f"preprocess takes uint8 frames [..., H, W, C], not {x.dtype} {x.shape}")
+    h, w, c = x.shape[-3:]
+    rh, rw = (int(v) for v in (resize if resize is not None else (h, w)))
+    ch, cw = (int(v) for v in (crop if crop is not None else (rh, rw)))
+    if ch > rh or cw > rw:
+        raise ValueError(f"crop {[ch, cw]} is larger than the (resized) image {[rh, rw]}")
+    m = np.asarray(mean if mean is not None else [0.0] * c, dtype=np.float32)
+    sd = np.asarray(std if std is not None else [1.0] * c, dtype=np.float32)
+    if m.shape != (c,) or sd.shape != (c,):
+        raise ValueError(f"mean and std need one value per channel ({c})")
+    scale = np.float32(1.0) / (np.float32(255.0) * sd)
+    bias = -m / sd
+    y0, y1, wy = _taps(h, rh, ch)
+    x0, x1, wx = _taps(w, rw, cw)
+    f = x.astype(np.float32)
+    wy = wy[:, None, None]
+    wx = wx[None, :, None]
+    p00 = f[..., y0[:, None], x0[None, :], :]
+    p01 = f[..., y0[:, None], x1[None, :], :]
+    p10 = f[..., y1[:, None], x0[None, :], :]
+    p11 = f[..., y1[:, None], x1[None, :], :]
+    one = np.float32(1.0)
+    top = p00 * (one - wx) + p01 * wx
+    bot = p10 * (one - wx) + p11 * wx
+    v = top * (one - wy) + bot * wy
+    plain = (wy == 0) & (wx == 0)
+    v = np.where(plain, p00, v)
+    out = v * scale + bias
+    out = np.ascontiguousarray(np.moveaxis(out, -1, -3)).astype(np.float32, copy=False)
+    if is_torch:
+        import torch
+
+        return torch.from_numpy(out)
+    return out
 
 
 class LeRobotMeta:

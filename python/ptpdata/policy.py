@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 __all__ = ["TransformerForDiffusion", "Normalizer", "Schedule", "PTPPolicy", "load_policy",
-           "read_safetensors"]
+           "read_safetensors", "FrameEncoder", "DeployedPolicy"]
 
 
 def read_safetensors(path: "str | os.PathLike[str]") -> Dict[str, torch.Tensor]:
@@ -350,9 +350,127 @@ class PTPPolicy(nn.Module):
         return {"actions": actions, "chosen": chosen, "scores": scores, "samples": n, "candidates": xs}
 
 
-def load_policy(run: "str | os.PathLike[str]", device: "str | torch.device" = "cpu") -> PTPPolicy:
+class FrameEncoder(nn.Module):
+    """The frame encoder of a cache entry, as the cache was built: each image feature through
+    :func:`ptpdata.preprocess` with the entry's settings (bit for bit the Rust side's), the
+    module (a stage-1 TorchScript export, a Python module of ``pt.build_cache``, or nothing for an
+    identity cache), then the ``append`` features concatenated. ``forward(observation)`` takes
+    a dict of store features — images ``uint8 [..., H, W, C]``, low-dim ``[..., d]`` — and
+    returns the embeddings ``[..., dim]`` the decoder was trained on."""
+
+    def __init__(self, spec: dict, module: Optional[nn.Module], kind: str):
+        super().__init__()
+        self.spec, self.kind = spec, kind
+        self.module = module
+        self.images = list(spec.get("images") or [])
+        self.lowdim = list(spec.get("lowdim") or [])
+        self.append = list(spec.get("append") or [])
+
+    def _features(self):
+        return [im["feature"] for im in self.images] + self.lowdim + self.append
+
+    @torch.no_grad()
+    def forward(self, observation: Dict[str, "np.ndarray | torch.Tensor"]) -> torch.Tensor:
+        import ptpdata
+
+        missing = [k for k in self._features() if k not in observation]
+        if missing:
+            raise KeyError(f"the observation lacks {missing}; this encoder takes {self._features()}")
+        device = next((p.device for p in self.module.parameters()), torch.device("cpu")) \
+            if isinstance(self.module, nn.Module) else torch.device("cpu")
+        lead = None
+        inputs = []
+        for im in self.images:
+            x = torch.as_tensor(np.asarray(observation[im["feature"]]))
+            lead = x.shape[:-3]
+            x = x.reshape(-1, *x.shape[-3:])
+            inputs.append(ptpdata.preprocess(x, resize=im.get("resize"), crop=im.get("crop"),
+                                             mean=im.get("mean"), std=im.get("std")).to(device))
+        flat = lambda k: torch.as_tensor(np.asarray(observation[k], dtype=np.float32))
+        if self.lowdim:
+            parts = [flat(k) for k in self.lowdim]
+            lead = parts[0].shape[:-1] if lead is None else lead
+            inputs.append(torch.cat([p.reshape(-1, p.shape[-1]) for p in parts], -1).to(device))
+        outs = []
+        if self.module is not None and inputs:
+            y = self.module(*inputs)
+            outs.append(y.reshape(y.shape[0], -1).float().cpu())
+        for k in self.append:
+            a = flat(k)
+            lead = a.shape[:-1] if lead is None else lead
+            outs.append(a.reshape(-1, a.shape[-1]))
+        z = torch.cat(outs, -1)
+        return z.reshape(*lead, z.shape[-1])
+
+
+class DeployedPolicy(nn.Module):
+    """A trained run and the frame encoder of its cache: raw camera frames and low-dim state in,
+    actions out (see :func:`load_policy` with ``store=``)."""
+
+    def __init__(self, policy: "PTPPolicy", encoder: FrameEncoder):
+        super().__init__()
+        self.policy, self.encoder = policy, encoder
+
+    def encode(self, observation: Dict[str, "np.ndarray | torch.Tensor"]) -> torch.Tensor:
+        """Embeddings ``[..., dim]`` of raw observations (images ``uint8 [..., H, W, C]``)."""
+        return self.encoder(observation)
+
+    @torch.no_grad()
+    def predict(self, observation_history: Dict[str, "np.ndarray | torch.Tensor"], executed_past=None,
+                **kwargs) -> dict:
+        """:meth:`PTPPolicy.predict` on raw observations: each feature ``[n_obs, ...]`` (or ``[B,
+        n_obs, ...]``), oldest first, at the run's history stride; the other arguments are
+        ``predict``'s (``samples``, ``steps``, ``sampler``, ``obs_is_pad``, ``past_is_pad``, …)."""
+        return self.policy.predict(self.encode(observation_history), executed_past, **kwargs)
+
+
+def _cache_encoder(store, key: str, encoder) -> FrameEncoder:
+    """The :class:`FrameEncoder` of cache entry ``key`` of ``store``."""
+    path = os.path.join(os.fspath(store), "cache", key, "manifest.json")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: the run was trained on cache {key}, which {store} does not have "
+                                "(pass the store the run was trained from)")
+    with open(path) as f:
+        m = json.load(f)
+    info, spec = m["encoder"], m["preprocessing"]["spec"]
+    kind = info["kind"]
+    module = None
+    if isinstance(encoder, nn.Module):
+        module = encoder
+        if kind == "pytorch":
+            from ptpdata.torch import module_hash
+
+            if module_hash(module) != info["checkpoint_blake3"]:
+                raise ValueError(f"the module given is not the one cache {key} was built with "
+                                 f"(module_hash differs from {info['checkpoint_blake3'][:12]}…)")
+    elif kind == "torchscript":
+        pt_path = os.fspath(encoder) if encoder is not None else info.get("path")
+        if not pt_path or not os.path.isfile(pt_path):
+            raise FileNotFoundError(f"cache {key}'s encoder {pt_path!r} is not there: pass encoder=PATH "
+                                    "(the stage-1 run's checkpoint/encoder.pt)")
+        module = torch.jit.load(pt_path, map_location="cpu").eval()
+    elif kind == "pytorch":
+        raise ValueError(f"cache {key} was built by a Python module ({info.get('spec_source')}): pass it "
+                         "as encoder=module")
+    elif kind != "identity":
+        raise ValueError(f"cache {key} has an encoder of kind {kind!r}, which Python cannot run")
+    if isinstance(module, nn.Module):
+        module.eval()
+    return FrameEncoder(spec, module, kind)
+
+
+def load_policy(run: "str | os.PathLike[str]", device: "str | torch.device" = "cpu", store=None,
+                encoder=None) -> "PTPPolicy | DeployedPolicy":
     """Loads a run of ``ptpdata train decoder`` (its directory or its ``checkpoint/``): the EMA
-    weights, the normalisers and the schedule, as a :class:`PTPPolicy` in eval mode."""
+    weights, the normalisers and the schedule, as a :class:`PTPPolicy` in eval mode, which acts
+    on embeddings.
+
+    With ``store=`` (the store the run was trained from, which holds its cache entry) it returns a
+    :class:`DeployedPolicy` that acts on raw observations: the entry's frame encoder — an
+    identity cache's feature concatenation, the stage-1 TorchScript export the entry names (or
+    ``encoder=PATH``), or for an entry ``pt.build_cache`` made the module itself
+    (``encoder=module``, checked against the entry's hash) — with the entry's image
+    preprocessing, bit for bit."""
     run = os.fspath(run)
     d = os.path.join(run, "checkpoint") if os.path.isfile(os.path.join(run, "checkpoint", "config.json")) else run
     cfg_path = os.path.join(d, "config.json")
@@ -364,4 +482,10 @@ def load_policy(run: "str | os.PathLike[str]", device: "str | torch.device" = "c
         raise ValueError(f"{cfg_path}: format {config.get('format')!r}, expected 'ptpdata-policy'")
     policy = PTPPolicy(config)
     policy.model.load_ptpdata_weights(read_safetensors(os.path.join(d, "weights.safetensors")))
-    return policy.to(device).eval()
+    policy = policy.to(device).eval()
+    if store is None:
+        return policy
+    key = config.get("cache_key")
+    if not key:
+        raise ValueError(f"{cfg_path} records no cache key: this run trains its own image encoder")
+    return DeployedPolicy(policy, _cache_encoder(store, key, encoder)).eval()

@@ -562,9 +562,9 @@ def build_cache(
     return json.loads(report)
 
 
-def load_policy(run, device="cpu"):
-    """A trained run of ``ptpdata train decoder`` as a ``torch.nn.Module``; see
-    :mod:`ptpdata.policy`."""
+def load_policy(run, device="cpu", store=None, encoder=None):
+    """A trained run of ``ptpdata train decoder`` as a ``torch.nn.Module`` — with ``store=``, one
+    that takes raw camera frames and low-dim state; see :func:`ptpdata.policy.load_policy`."""
     from ptpdata.policy import load_policy as _load
 
-    return _load(run, device)
+    return _load(run, device, store=store, encoder=encoder)

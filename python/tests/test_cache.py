@@ -210,3 +210,23 @@ def test_build_cache_by_shards_equals_one_build(tmp_path):
     assert shards(b) == shards(a)
     with pytest.raises(ValueError, match="below the count"):
         pt.build_cache(b, TinyNet(), images=[img], progress=False, shard=(2, 2))
+
+
+@pytest.mark.parametrize("prep", [dict(resize=[40, 36], crop=[34, 30], mean=[0.485, 0.456, 0.406],
+                                       std=[0.229, 0.224, 0.225]),
+                                  dict(resize=[21, 27]), dict(crop=[28, 28], mean=[0.5, 0.4, 0.3], std=[0.2, 0.25, 0.3]),
+                                  dict()])
+def test_preprocess_in_python_equals_the_caches_inputs_bit_for_bit(fresh_store, prep):
+    # an encoder that returns its input: the cache holds the Rust-preprocessed pixels
+    img = image_feature(fresh_store)
+    r = pt.build_cache(fresh_store, torch.nn.Flatten(), images=[img], preprocess=prep, progress=False)
+    s = ptpdata.Store(fresh_store)
+    w = s.windows(cache=r["key"], n_obs=1, horizon=1, pad_before=0, pad_after=0)
+    got = w.get(range(len(w)))["embedding"][:, 0, :]
+    rows = [w.window_info(i)["obs_rows"][0] for i in range(len(w))]
+    frames = s.images(img)
+    want = ptpdata.preprocess(frames, **prep)
+    assert want.dtype == np.float32 and want.shape[1] == 3
+    np.testing.assert_array_equal(got, want.reshape(len(frames), -1)[rows])
+    t = ptpdata.preprocess(torch.from_numpy(frames[:2]), **prep)
+    assert isinstance(t, torch.Tensor) and torch.equal(t, torch.from_numpy(want[:2]))

@@ -110,3 +110,70 @@ def test_predict_takes_batches_with_pad_masks(run, store_path):
     assert one["actions"].shape == (1, p.action_dim)
     with pytest.raises(ValueError, match=r"obs_history has shape \(7,\); expected \[n_obs=3, obs_dim=13\] or \[B, 3, 13\]"):
         p.predict(torch.zeros(7))
+
+
+def test_a_deployed_policy_takes_raw_observations(run):
+    store, rundir = run
+    p = pt.load_policy(rundir, store=store)
+    assert isinstance(p, ptpdata.policy.DeployedPolicy)
+    s = ptpdata.Store(store)
+    w = s.windows(cache=p.policy.config["cache_key"], n_obs=p.policy.n_obs, horizon=p.policy.horizon)
+    b = w.get([4])
+    rows = w.window_info(4)["obs_rows"]
+    t = s.frames(columns=["obs.robot0_eef_pos", "obs.object"])
+    raw = {k: np.asarray(t[k].to_pylist(), np.float32)[rows] for k in ("obs.robot0_eef_pos", "obs.object")}
+    emb = p.encode(raw)
+    np.testing.assert_array_equal(emb.numpy(), b["embedding"][0])
+    past = torch.zeros(2, p.policy.action_dim)
+    a = p.predict(raw, past, samples=3, steps=3, seed=4)
+    e = p.policy.predict(torch.from_numpy(b["embedding"][0]), past, samples=3, steps=3, seed=4)
+    assert torch.equal(a["actions"], e["actions"])
+    with pytest.raises(KeyError, match="lacks"):
+        p.encode({"obs.object": raw["obs.object"]})
+
+
+def test_a_deployed_policy_runs_the_python_encoder_its_cache_was_built_with(fresh_store, tmp_path):
+    from test_cache import TinyNet, image_feature
+
+    img = image_feature(fresh_store)
+    prep = dict(resize=[36, 36], crop=[30, 30], mean=[0.5, 0.4, 0.3], std=[0.2, 0.25, 0.3])
+    r = pt.build_cache(fresh_store, TinyNet(), images=[img], preprocess=prep, append=["obs.robot0_eef_pos"],
+                       progress=False)
+    rundir = tmp_path / "run"
+    cli("train", "decoder", fresh_store, "--cache", r["key"], "--out", rundir, "--steps", "3", "--n-obs", "2",
+        "--horizon", "4", "--layers", "1", "--width", "16", "--heads", "2", "--batch", "4", "--threads", "1",
+        "--val-ratio", "0", "--json")
+    with pytest.raises(ValueError, match="pass it as encoder=module"):
+        pt.load_policy(rundir, store=fresh_store)
+    other = TinyNet()
+    with torch.no_grad():
+        other.fc.bias[0] += 1.0
+    with pytest.raises(ValueError, match="not the one cache"):
+        pt.load_policy(rundir, store=fresh_store, encoder=other)
+    p = pt.load_policy(rundir, store=fresh_store, encoder=TinyNet())
+    s = ptpdata.Store(fresh_store)
+    w = s.windows(cache=r["key"], n_obs=2, horizon=4)
+    rows = w.window_info(3)["obs_rows"]
+    raw = {img: s.images(img)[rows],
+           "obs.robot0_eef_pos": np.asarray(s.frames(columns=["obs.robot0_eef_pos"]).column(0).to_pylist(), np.float32)[rows]}
+    np.testing.assert_allclose(p.encode(raw).numpy(), w.get([3])["embedding"][0], rtol=1e-5, atol=1e-6)
+    out = p.predict({k: v[None] for k, v in raw.items()}, None, samples=2, steps=2)
+    assert out["actions"].shape == (1, 1, p.policy.action_dim)
+
+
+def test_a_deployed_image_policy_runs_its_stage1_torchscript_encoder(tmp_path):
+    # the demo: stage 1 (a TorchScript export), its cache, stage 2
+    demo = tmp_path / "demo"
+    cli("demo", "--out", demo, "--episodes", "6", "--encoder-steps", "4", "--decoder-steps", "4")
+    store = demo / "store"
+    p = pt.load_policy(demo / "runs" / "ptp", store=store)
+    assert p.encoder.kind == "torchscript" and p.encoder.images
+    s = ptpdata.Store(store)
+    key = p.policy.config["cache_key"]
+    w = s.windows(cache=key, n_obs=p.policy.n_obs, horizon=p.policy.horizon)
+    rows = w.window_info(7)["obs_rows"]
+    feats = [im["feature"] for im in p.encoder.images] + p.encoder.lowdim + p.encoder.append
+    t = s.frames(columns=[f for f in feats if f not in [im["feature"] for im in p.encoder.images]])
+    raw = {im["feature"]: s.images(im["feature"])[rows] for im in p.encoder.images}
+    raw.update({k: np.asarray(t[k].to_pylist(), np.float32)[rows] for k in t.column_names})
+    np.testing.assert_allclose(p.encode(raw).numpy(), w.get([7])["embedding"][0], rtol=1e-4, atol=1e-5)
