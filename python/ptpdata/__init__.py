@@ -348,6 +348,8 @@ class Windows:
         rename: Optional[Mapping[str, str]] = None,
         history: Optional[Mapping[str, int]] = None,
         delta_timestamps: Optional[Mapping[str, Sequence[float]]] = None,
+        timestamps: bool = False,
+        tasks: bool = False,
     ):
         """
         Args:
@@ -394,6 +396,10 @@ class Windows:
                 turned into ``n_obs``, ``subsample``, ``horizon`` and ``history`` at the store's
                 fps (:func:`window_args_from_delta_timestamps`); what a ptpdata window cannot
                 hold is an error that says what it can.
+            timestamps: add ``timestamp`` ``[B]`` float64 to each batch: the store's timestamp of
+                the window's current frame (LeRobot's ``timestamp``; MCAP stores keep real ones).
+            tasks: add ``task_index`` ``[B]`` int64 (into :attr:`tasks`, the episodes' task
+                strings: LeRobot's tasks, a collector's task name, else the dataset's name).
         """
         if delta_timestamps is not None:
             given = {k: v for k, v in dict(n_obs=n_obs, horizon=horizon, subsample=subsample,
@@ -442,6 +448,8 @@ class Windows:
         )
         self._w = _native.Windows(self.store._native, **self.spec)
         self._history = self._check_history(history)
+        self._extras = (bool(timestamps), bool(tasks))
+        self._tables = None
 
     def _check_history(self, history):
         if not history:
@@ -454,8 +462,60 @@ class Windows:
         n_obs = self.spec["n_obs"]
         return {k: v for k, v in history.items() if v < n_obs} or None
 
+    def _episode_tables(self):
+        """Per episode (by ``episode_index``): its first global row and its task's index; the
+        store's timestamps by global row; the task strings. Read once, when first asked."""
+        if self._tables is None:
+            import numpy as np
+
+            eps = self.store.episodes().to_pylist()
+            top = max(e["episode_index"] for e in eps) + 1
+            from_row = np.zeros(top, dtype=np.int64)
+            task_of = np.zeros(top, dtype=np.int64)
+            names: list = []
+            for e in eps:
+                from_row[e["episode_index"]] = e["from_row"]
+                try:
+                    meta = json.loads(e.get("metadata") or "{}")
+                except ValueError:
+                    meta = {}
+                t = meta.get("tasks") if isinstance(meta, dict) else None
+                task = (t[0] if isinstance(t, list) and t else None) or (
+                    meta.get("task") if isinstance(meta, dict) else None) or self.store.info().get("dataset_name", "")
+                task = str(task)
+                if task not in names:
+                    names.append(task)
+                task_of[e["episode_index"]] = names.index(task)
+            ts = None
+            if self._extras[0]:
+                import pyarrow.compute  # noqa: F401  (pyarrow is a dependency)
+
+                col = self.store.frames(columns=["timestamp"]).column(0)
+                ts = col.to_numpy().astype(np.float64)
+                # frames() returns episodes in index order: map global rows onto that order
+                order = np.concatenate([np.arange(e["from_row"], e["from_row"] + e["length"])
+                                        for e in sorted(eps, key=lambda e: e["episode_index"])])
+                by_row = np.empty(len(ts), dtype=np.float64)
+                by_row[order] = ts
+                ts = by_row
+            self._tables = (from_row, task_of, ts, names)
+        return self._tables
+
+    @property
+    def tasks(self) -> list:
+        """The task strings ``task_index`` points into (see ``tasks=``)."""
+        return list(self._episode_tables()[3])
+
     def _shape(self, batch: dict) -> dict:
-        """Applies ``history``: each key's last ``k`` observations, and its own pad mask."""
+        """Applies ``history`` (each key's last ``k`` observations and its own pad mask) and the
+        ``timestamps`` / ``tasks`` extras."""
+        if self._extras[0] or self._extras[1]:
+            from_row, task_of, ts, _ = self._episode_tables()
+            ep = batch["episode_index"]
+            if self._extras[0]:
+                batch["timestamp"] = ts[from_row[ep] + batch["t"]]
+            if self._extras[1]:
+                batch["task_index"] = task_of[ep]
         if self._history:
             pad = batch["obs_is_pad"]
             for k, n in self._history.items():
@@ -473,13 +533,15 @@ class Windows:
 
     def __getstate__(self):
         # Spawned workers (and pickles) reopen the store in their own process.
-        return {"path": self.store.path, "spec": self.spec, "history": self._history}
+        return {"path": self.store.path, "spec": self.spec, "history": self._history, "extras": self._extras}
 
     def __setstate__(self, state):
         self.store = Store(state["path"])
         self.spec = state["spec"]
         self._w = _native.Windows(self.store._native, **self.spec)
         self._history = state.get("history")
+        self._extras = state.get("extras", (False, False))
+        self._tables = None
 
     def __len__(self) -> int:
         return len(self.native)

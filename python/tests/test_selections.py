@@ -144,3 +144,28 @@ def test_episodes_and_where_select_as_the_cli_does(store_path):
         ptpdata.Windows(store_path, episodes=[9])
     with pytest.raises(ValueError, match="keeps no episode"):
         ptpdata.Windows(store_path, where=lambda r: False)
+
+
+def test_timestamps_and_tasks_in_batches(store_path):
+    w = ptpdata.Windows(store_path, n_obs=2, horizon=4, timestamps=True, tasks=True)
+    b = w.get(range(len(w)))
+    t = ptpdata.Store(store_path).frames(columns=["episode_index", "frame_index", "timestamp"]).to_pylist()
+    stamp = {(r["episode_index"], r["frame_index"]): r["timestamp"] for r in t}
+    assert b["timestamp"].dtype == np.float64
+    for e, step, ts in zip(b["episode_index"], b["t"], b["timestamp"]):
+        assert ts == stamp[(int(e), int(step))]
+    name = ptpdata.Store(store_path).info()["dataset_name"]
+    assert w.tasks == [name] and set(b["task_index"].tolist()) == {0}  # no task recorded: the dataset's name
+    batch = next(iter(pt.WindowBatches(w, batch_size=4, seed=0)))
+    assert batch["timestamp"].dtype == torch.float64 and batch["task_index"].dtype == torch.int64
+    assert "timestamp" not in ptpdata.Windows(store_path, n_obs=2, horizon=4).get([0])
+
+
+def test_lerobot_tasks_reach_the_batches(tmp_path):
+    from conftest import REPO, cli
+
+    store = tmp_path / "g1"
+    cli("ingest", REPO.parent / "shared/testdata/lerobot/v21-g1", "--out", store, "--no-video", "-q")
+    w = ptpdata.Windows(store, n_obs=2, horizon=4, tasks=True)
+    assert w.tasks == ["Pick up the yellow bottle on the table."]
+    assert set(w.get([0, len(w) - 1])["task_index"].tolist()) == {0}
