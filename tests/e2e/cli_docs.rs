@@ -69,7 +69,9 @@ fn help_lists_enum_values_and_input_formats() {
         (
             &["train", "decoder", "--help"],
             &[
-                "[possible values: none, full]",
+                // --ptp also takes a number: its value name says so, not a closed list
+                "--ptp <none|full|K>",
+                "or a number K",
                 "[possible values: dp, minmax]",
             ],
         ),

@@ -372,7 +372,16 @@ fn readers_refuse_corrupt_stores_instead_of_serving_them() {
     let s = store.as_os_str();
     // a bit flip in the frame part: sample and export fail, naming the file
     flip(&store.join("frames/part-00000.parquet"));
-    let o = ptpdata(&["sample".as_ref(), s, "--show".as_ref(), "1".as_ref()]);
+    // (a raw robosuite demo records only the simulator's `states`, which is observed only
+    // when named)
+    let o = ptpdata(&[
+        "sample".as_ref(),
+        s,
+        "--obs".as_ref(),
+        "states".as_ref(),
+        "--show".as_ref(),
+        "1".as_ref(),
+    ]);
     assert_eq!(o.code, 2, "{}", o.stdout);
     assert!(
         o.stderr.contains("frames/part-00000.parquet"),

@@ -7,8 +7,12 @@
 //! times as soon as anything else runs) and so that each is exactly what a user would type
 //! (`DIR/commands.txt` lists them). Every finished step leaves `DIR/done/NAME.json` (its report,
 //! wall time and peak RSS); a rerun skips those, and a training that was interrupted continues
-//! from its last checkpoint with the trainer's exact resume. The offline decision accuracy and
-//! the tables are computed in this process from the runs' checkpoints.
+//! from its last checkpoint with the trainer's exact resume. Each step starts as soon as the
+//! steps it is made from have finished and a slot is free — a policy's closed-loop evaluations
+//! while the other variants still train — so no slot waits for a whole phase (the runner used to
+//! evaluate only once every training had finished, leaving a core idle for the length of the
+//! slowest one). The offline decision accuracy (under a minute) and the tables are computed in
+//! this process from the runs' checkpoints.
 //!
 //! With `--obs image` the end-to-end baseline (`h16-e2e`: the h16 PTP policy with its encoder in
 //! the loop, `train policy --end-to-end`) gets the wall time that the cached pipeline took for
@@ -203,6 +207,19 @@ struct Job {
     /// `--resume` continues; an evaluation's folder): moved aside to `DIR/stale/`, never
     /// deleted, when the step is redone.
     output: Option<PathBuf>,
+    /// Asked once the steps it comes after have finished: whether it is to run at all (the
+    /// best-validation checkpoint's evaluations, which exist only when that checkpoint is not
+    /// the last one — known when its training has finished).
+    when: Option<std::sync::Arc<dyn Fn() -> bool + Send + Sync>>,
+}
+
+/// Where a step of [`Runner::run_all`] stands.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum State {
+    Waiting,
+    Running,
+    Finished,
+    Failed,
 }
 
 impl Job {
@@ -212,7 +229,13 @@ impl Job {
             args,
             after: Vec::new(),
             output: None,
+            when: None,
         }
+    }
+
+    fn when(mut self, f: impl Fn() -> bool + Send + Sync + 'static) -> Job {
+        self.when = Some(std::sync::Arc::new(f));
+        self
     }
 
     fn after<S: AsRef<str>>(mut self, steps: &[S]) -> Job {
@@ -469,7 +492,49 @@ impl Args {
                     .output(run),
             );
         }
-        runner.run_all(train, plan.jobs)?;
+        // 3 + 4b. the trainings and the closed-loop evaluations of their checkpoints in one
+        // schedule: each evaluation starts when its training has finished, while the others
+        // still train (the offline measure, in this process and under a minute, follows)
+        let run_ptp = dir.join("runs/h16-ptp");
+        let mut planned: Vec<Checkpoint> = variants
+            .iter()
+            .map(|v| Checkpoint {
+                name: v.name.to_string(),
+                variant: v.name,
+                dir: dir.join("runs").join(v.name).join("checkpoint"),
+                steps: plan.steps,
+            })
+            .collect();
+        if variants.iter().any(|v| v.name == "h16-ptp") {
+            planned.push(Checkpoint {
+                name: format!("h16-ptp{QUARTER}"),
+                variant: "h16-ptp",
+                dir: run_ptp.join(format!("checkpoint-{}", plan.steps / 4)),
+                steps: plan.steps / 4,
+            });
+            planned.push(Checkpoint {
+                name: format!("h16-ptp{BEST}"),
+                variant: "h16-ptp",
+                dir: run_ptp.join(format!("{}-best", ptpdata_trainer::train::CHECKPOINT_DIR)),
+                steps: 0,
+            });
+        }
+        let mut schedule = train;
+        if !self.offline_only {
+            let best = format!("eval-h16-ptp{BEST}-");
+            for j in self.eval_jobs(&plan, &planned, &store) {
+                if j.name.starts_with(&best) {
+                    // evaluated only when the lowest validation loss was not at the last step
+                    let (run, steps) = (run_ptp.clone(), plan.steps);
+                    schedule.push(j.when(move || {
+                        best_checkpoint_of(&run, steps).is_ok_and(|(c, _)| c.is_some())
+                    }));
+                } else {
+                    schedule.push(j);
+                }
+            }
+        }
+        runner.run_all(schedule, plan.jobs)?;
         let mut checkpoints: Vec<Checkpoint> = variants
             .iter()
             .map(|v| Checkpoint {
@@ -561,9 +626,20 @@ impl Args {
                 json!("not run: --variants left it (or h16-ptp, whose wall time it gets) out");
         }
 
-        // 4b. closed loop, on seeds neither training nor the offline measure saw
+        // 4b. closed loop, on seeds neither training nor the offline measure saw: the cached
+        // variants' ran with their trainings above; the end-to-end baseline's now
         if !self.offline_only {
-            runner.run_all(self.eval_jobs(&plan, &checkpoints, &store), plan.jobs)?;
+            let late: Vec<Checkpoint> = checkpoints
+                .iter()
+                .filter(|c| c.variant == E2E)
+                .map(|c| Checkpoint {
+                    name: c.name.clone(),
+                    variant: c.variant,
+                    dir: c.dir.clone(),
+                    steps: c.steps,
+                })
+                .collect();
+            runner.run_all(self.eval_jobs(&plan, &late, &store), plan.jobs)?;
         }
 
         // 5. results
@@ -1286,41 +1362,86 @@ impl Runner {
         Ok(false)
     }
 
-    /// Runs the unfinished ones of `jobs`, `n` at a time.
+    /// Runs the unfinished ones of `jobs`, `n` at a time, each as soon as the steps it comes
+    /// after (those of `jobs`; any others have finished before) have finished — so an
+    /// evaluation starts while other trainings still run, and no slot waits for a whole phase.
+    /// Whether a step is done (and not stale) is decided when it becomes ready, after what it is
+    /// made from has run; a step whose input failed fails too, without running.
     fn run_all(&self, jobs: Vec<Job>, n: usize) -> anyhow::Result<()> {
-        let mut todo = Vec::new();
-        for j in jobs {
-            if !self.is_done(&j)? {
-                todo.push(j);
-            }
-        }
-        if todo.is_empty() {
+        use std::sync::{Condvar, Mutex};
+        if jobs.is_empty() {
             return Ok(());
         }
-        {
-            let mut f = std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(self.dir.join("commands.txt"))?;
-            for j in &todo {
-                writeln!(f, "ptpdata {}", shell_words(&j.args))?;
+        let names: Vec<&str> = jobs.iter().map(|j| j.name.as_str()).collect();
+        // indices of each step's inputs within this call
+        let deps: Vec<Vec<usize>> = jobs
+            .iter()
+            .map(|j| {
+                j.after
+                    .iter()
+                    .filter_map(|a| names.iter().position(|n| n == a))
+                    .collect()
+            })
+            .collect();
+        let state = Mutex::new(vec![State::Waiting; jobs.len()]);
+        let changed = Condvar::new();
+        let errors = Mutex::new(Vec::new());
+        let slots = n.clamp(1, self.jobs.max(1)).min(jobs.len());
+        let next_ready = |st: &mut Vec<State>| -> Option<Result<usize, usize>> {
+            for i in 0..jobs.len() {
+                if st[i] != State::Waiting {
+                    continue;
+                }
+                if deps[i].iter().any(|&d| st[d] == State::Failed) {
+                    return Some(Err(i));
+                }
+                if deps[i].iter().all(|&d| st[d] == State::Finished) {
+                    return Some(Ok(i));
+                }
             }
-        }
-        let next = std::sync::atomic::AtomicUsize::new(0);
-        let errors = std::sync::Mutex::new(Vec::new());
+            None
+        };
         std::thread::scope(|s| {
-            for _ in 0..n.clamp(1, self.jobs.max(1)).min(todo.len()) {
+            for _ in 0..slots {
                 s.spawn(|| loop {
-                    let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                    let Some(j) = todo.get(i) else { return };
-                    eprintln!("experiment: {} …", j.name);
-                    if let Err(e) = self.run_one(j) {
-                        eprintln!("experiment: {} failed", j.name);
-                        errors
-                            .lock()
-                            .expect("not poisoned")
-                            .push(format!("{}: {e:#}", j.name));
-                    }
+                    let i = {
+                        let mut st = state.lock().expect("not poisoned");
+                        loop {
+                            match next_ready(&mut st) {
+                                Some(Ok(i)) => {
+                                    st[i] = State::Running;
+                                    break i;
+                                }
+                                Some(Err(i)) => {
+                                    st[i] = State::Failed;
+                                    errors.lock().expect("not poisoned").push(format!(
+                                        "{}: not run, a step it is made from failed",
+                                        jobs[i].name
+                                    ));
+                                    changed.notify_all();
+                                }
+                                None if st.iter().any(|&x| x == State::Running) => {
+                                    st = changed.wait(st).expect("not poisoned");
+                                }
+                                None => return,
+                            }
+                        }
+                    };
+                    let j = &jobs[i];
+                    let outcome = self.start(j);
+                    let mut st = state.lock().expect("not poisoned");
+                    st[i] = match outcome {
+                        Ok(()) => State::Finished,
+                        Err(e) => {
+                            eprintln!("experiment: {} failed", j.name);
+                            errors
+                                .lock()
+                                .expect("not poisoned")
+                                .push(format!("{}: {e:#}", j.name));
+                            State::Failed
+                        }
+                    };
+                    changed.notify_all();
                 });
             }
         });
@@ -1334,6 +1455,23 @@ impl Runner {
             );
         }
         Ok(())
+    }
+
+    /// Runs `j` unless it is done (or its `when` says it is not to run), recording its command
+    /// in `commands.txt` first.
+    fn start(&self, j: &Job) -> anyhow::Result<()> {
+        if self.is_done(j)? || j.when.as_ref().is_some_and(|w| !w()) {
+            return Ok(());
+        }
+        {
+            let mut f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(self.dir.join("commands.txt"))?;
+            writeln!(f, "ptpdata {}", shell_words(&j.args))?;
+        }
+        eprintln!("experiment: {} …", j.name);
+        self.run_one(j)
     }
 
     fn run_one(&self, j: &Job) -> anyhow::Result<()> {
@@ -1987,5 +2125,72 @@ mod tests {
                 "{note}"
             );
         }
+    }
+
+    /// The runner starts a step as soon as its inputs have finished — not when every step of its
+    /// phase has — and a step whose input failed does not run.
+    #[test]
+    fn a_step_starts_when_its_inputs_have_finished_not_when_its_phase_has() {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(d.path().join("done")).unwrap();
+        std::fs::create_dir_all(d.path().join("logs")).unwrap();
+        let runner = Runner {
+            exe: PathBuf::from("/bin/sh"),
+            dir: d.path().to_path_buf(),
+            jobs: 2,
+        };
+        let sh = |script: &str| strs(&["-c", script]);
+        let stamp =
+            |name: &str| format!("date +%s.%N > {}/{name}.t; echo {{}}", d.path().display());
+        let jobs = vec![
+            Job::new("train-slow", sh(&format!("sleep 1.5; {}", stamp("slow")))),
+            Job::new("train-fast", sh(&format!("sleep 0.1; {}", stamp("fast")))),
+            Job::new("eval-fast", sh(&format!("sleep 0.1; {}", stamp("eval"))))
+                .after(&["train-fast"]),
+            Job::new("eval-skipped", sh("echo {}"))
+                .after(&["train-fast"])
+                .when(|| false),
+            // waits for its own input, though a slot is free long before
+            Job::new("eval-slow", sh(&stamp("eval-slow"))).after(&["train-slow"]),
+        ];
+        runner.run_all(jobs, 2).unwrap();
+        let t = |n: &str| -> f64 {
+            std::fs::read_to_string(d.path().join(format!("{n}.t")))
+                .unwrap()
+                .trim()
+                .parse()
+                .unwrap()
+        };
+        assert!(
+            t("eval") < t("slow"),
+            "the evaluation waited for the slow training"
+        );
+        assert!(
+            t("eval-slow") >= t("slow"),
+            "an evaluation started before its training had finished"
+        );
+        assert!(runner.marker("eval-fast").is_file());
+        assert!(!runner.marker("eval-skipped").is_file());
+        // a failed input: its dependants fail without running; the rest still run
+        let jobs = vec![
+            Job::new("train-bad", sh("exit 3")),
+            Job::new("eval-bad", sh(&stamp("never"))).after(&["train-bad"]),
+            Job::new("other", sh("echo {}")),
+        ];
+        let e = runner.run_all(jobs, 2).unwrap_err().to_string();
+        assert!(
+            e.contains("2 step(s) failed") && e.contains("eval-bad: not run"),
+            "{e}"
+        );
+        assert!(!d.path().join("never.t").exists() && runner.marker("other").is_file());
+        // a rerun runs nothing that is done
+        let before = std::fs::read_to_string(d.path().join("commands.txt")).unwrap();
+        runner
+            .run_all(vec![Job::new("train-fast", sh("exit 1"))], 2)
+            .unwrap();
+        assert_eq!(
+            std::fs::read_to_string(d.path().join("commands.txt")).unwrap(),
+            before
+        );
     }
 }
