@@ -1420,7 +1420,7 @@ impl Runner {
                                     ));
                                     changed.notify_all();
                                 }
-                                None if st.iter().any(|&x| x == State::Running) => {
+                                None if st.contains(&State::Running) => {
                                     st = changed.wait(st).expect("not poisoned");
                                 }
                                 None => return,
