@@ -6,6 +6,7 @@ Usage: python bench/paired.py A_DIR B_DIR [--json]   (each an `ptpdata eval --ou
 episodes.jsonl; the evaluations must share their seeds)
 """
 import argparse
+import signal
 import collections
 import json
 import math
@@ -65,6 +66,7 @@ def compare(a_dir: Path, b_dir: Path) -> dict:
 
 
 def main():
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `| head` ends it quietly
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("a", type=Path)
     ap.add_argument("b", type=Path)
