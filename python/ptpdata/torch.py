@@ -50,7 +50,7 @@ def to_torch(batch: Dict[str, Any]) -> Dict[str, torch.Tensor]:
     """numpy arrays of a batch dict → tensors sharing their memory; ints (a batch's ``epoch`` and
     ``batch_index``) → 0-dim ``int64`` tensors, so that every value moves with ``.to(device)``."""
     return {
-        k: torch.from_numpy(v) if isinstance(v, np.ndarray) else torch.tensor(v, dtype=torch.int64)
+        k: torch.from_numpy(v) if isinstance(v, np.ndarray) else torch.scalar_tensor(v, dtype=torch.int64)
         for k, v in batch.items()
     }
 
@@ -251,7 +251,7 @@ class WindowBatches(torch.utils.data.IterableDataset):
             depth=self.depth,
         )
         for b in it:
-            self._next = (b["epoch"], b["batch_index"] + 1)
+            self._next = (epoch, int(b["batch_index"]) + 1)
             t = to_torch(self.windows._shape(b))
             yield self.transform(t) if self.transform is not None else t
 

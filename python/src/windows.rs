@@ -591,8 +591,11 @@ impl Windows {
         d.set_item("episode_index", PyArray1::from_vec(py, ep))?;
         d.set_item("t", PyArray1::from_vec(py, t))?;
         if let Some(e) = epoch {
-            d.set_item("epoch", e)?;
-            d.set_item("batch_index", index)?;
+            // 0-dim int64 arrays: `torch.from_numpy` makes them tensors in a microsecond, so a
+            // batch holds only tensors (`.to(device)` over the dict) at no cost to the loader
+            let scalar = |v: i64| PyArray1::from_vec(py, vec![v]).reshape(Vec::<usize>::new());
+            d.set_item("epoch", scalar(e as i64)?)?;
+            d.set_item("batch_index", scalar(index as i64)?)?;
         }
         Ok(d)
     }
