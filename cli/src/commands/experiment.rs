@@ -196,6 +196,29 @@ struct Checkpoint {
     steps: u64,
 }
 
+/// Each variant's final checkpoint and, when h16 PTP is trained, its checkpoint at a quarter of
+/// the steps: what both the schedule and the results list, in that order.
+fn final_and_quarter_checkpoints(variants: &[Variant], dir: &Path, steps: u64) -> Vec<Checkpoint> {
+    let mut out: Vec<Checkpoint> = variants
+        .iter()
+        .map(|v| Checkpoint {
+            name: v.name.to_string(),
+            variant: v.name,
+            dir: dir.join("runs").join(v.name).join("checkpoint"),
+            steps,
+        })
+        .collect();
+    if variants.iter().any(|v| v.name == "h16-ptp") {
+        out.push(Checkpoint {
+            name: format!("h16-ptp{QUARTER}"),
+            variant: "h16-ptp",
+            dir: dir.join(format!("runs/h16-ptp/checkpoint-{}", steps / 4)),
+            steps: steps / 4,
+        });
+    }
+    out
+}
+
 /// One step of the experiment.
 struct Job {
     name: String,
@@ -496,22 +519,8 @@ impl Args {
         // schedule: each evaluation starts when its training has finished, while the others
         // still train (the offline measure, in this process and under a minute, follows)
         let run_ptp = dir.join("runs/h16-ptp");
-        let mut planned: Vec<Checkpoint> = variants
-            .iter()
-            .map(|v| Checkpoint {
-                name: v.name.to_string(),
-                variant: v.name,
-                dir: dir.join("runs").join(v.name).join("checkpoint"),
-                steps: plan.steps,
-            })
-            .collect();
+        let mut planned = final_and_quarter_checkpoints(&variants, dir, plan.steps);
         if variants.iter().any(|v| v.name == "h16-ptp") {
-            planned.push(Checkpoint {
-                name: format!("h16-ptp{QUARTER}"),
-                variant: "h16-ptp",
-                dir: run_ptp.join(format!("checkpoint-{}", plan.steps / 4)),
-                steps: plan.steps / 4,
-            });
             planned.push(Checkpoint {
                 name: format!("h16-ptp{BEST}"),
                 variant: "h16-ptp",
@@ -535,26 +544,7 @@ impl Args {
             }
         }
         runner.run_all(schedule, plan.jobs)?;
-        let mut checkpoints: Vec<Checkpoint> = variants
-            .iter()
-            .map(|v| Checkpoint {
-                name: v.name.to_string(),
-                variant: v.name,
-                dir: dir.join("runs").join(v.name).join("checkpoint"),
-                steps: plan.steps,
-            })
-            .collect();
-        let quarter = plan.steps / 4;
-        if variants.iter().any(|v| v.name == "h16-ptp") {
-            checkpoints.push(Checkpoint {
-                name: format!("h16-ptp{QUARTER}"),
-                variant: "h16-ptp",
-                dir: dir
-                    .join("runs/h16-ptp")
-                    .join(format!("checkpoint-{quarter}")),
-                steps: quarter,
-            });
-        }
+        let mut checkpoints = final_and_quarter_checkpoints(&variants, dir, plan.steps);
         let mut best_checkpoint = Value::Null;
         if variants.iter().any(|v| v.name == "h16-ptp") {
             let (c, note) = best_checkpoint_of(&dir.join("runs/h16-ptp"), plan.steps)?;
