@@ -133,6 +133,16 @@ pub struct Args {
     /// see docs/results.md; the paper's is 1e-4, for a larger decoder and more epochs).
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Observation normalisation of every variant, passed to `train decoder --obs-norm` (auto:
+    /// max-abs for the low-dim caches, as Diffusion Policy's low-dim workspaces; hybrid: range
+    /// for positions, quaternions unchanged; minmax: every dimension by its own range; none).
+    #[arg(long, default_value = "auto", value_parser = ["auto", "none", "maxabs", "hybrid", "minmax"])]
+    pub obs_norm: String,
+    /// Leave out h16 PTP's verified closed-loop rows (8 samples per plan, keeping the one whose
+    /// predicted past best matches the executed actions): a diagnostic run's closed loop in
+    /// about half the time.
+    #[arg(long)]
+    pub no_verify: bool,
     /// Seed of the held-out demonstrations (default 100000). Choose settings on another range
     /// (say 300000) and report on the default one, so that nothing is tuned on what is reported.
     #[arg(long, default_value_t = TEST_SEED)]
@@ -173,6 +183,8 @@ struct Plan {
     seed: u64,
     lr: f64,
     dropout: f64,
+    obs_norm: String,
+    verified_rows: bool,
     held_out_seed: u64,
 }
 
@@ -331,6 +343,8 @@ impl Args {
             seed: self.seed,
             lr: self.lr.unwrap_or(1e-3),
             dropout: self.dropout.unwrap_or(if lowdim_quick { 0.1 } else { 0.3 }),
+            obs_norm: self.obs_norm.clone(),
+            verified_rows: !self.no_verify,
             held_out_seed: self.held_out_seed,
         }
     }
@@ -473,42 +487,7 @@ impl Args {
         let mut train = Vec::new();
         for v in &variants {
             let run = dir.join("runs").join(v.name);
-            let mut a = strs(&[
-                "train",
-                "decoder",
-                &path(&store),
-                "--cache",
-                &key,
-                "--out",
-                &path(&run),
-                "--n-obs",
-                &v.n_obs.to_string(),
-                "--horizon",
-                &v.horizon.to_string(),
-                "--subsample",
-                &v.subsample.to_string(),
-                "--ptp",
-                v.ptp,
-                "--steps",
-                &plan.steps.to_string(),
-                "--ckpt-every",
-                &(plan.steps / 10).max(100).to_string(),
-                "--threads",
-                "1",
-                "--resume",
-                "--json",
-                "--quiet",
-            ]);
-            a.extend(plan.recipe_args());
-            if v.name == "h16-ptp" {
-                a.push("--keep-checkpoint-at".into());
-                a.push((plan.steps / 4).to_string());
-                // the checkpoint at its lowest validation loss (the collection's --val-ratio
-                // episodes, never the evaluation seeds): PTP's eval-mode loss can turn up long
-                // before the last step (aloha-return with the cube's pose, docs/results.md), and
-                // this is the row that shows what stopping there would give
-                a.push("--keep-best".into());
-            }
+            let a = decoder_train_args(&plan, v, &store, &key, &run);
             train.push(
                 Job::new(format!("train-{}", v.name), a)
                     .after(&["cache"])
@@ -702,7 +681,7 @@ impl Args {
     fn eval_jobs(&self, plan: &Plan, checkpoints: &[Checkpoint], store: &Path) -> Vec<Job> {
         let mut evals = Vec::new();
         for c in checkpoints {
-            let samples: &[usize] = if c.variant == "h16-ptp" {
+            let samples: &[usize] = if c.variant == "h16-ptp" && plan.verified_rows {
                 &[1, 8]
             } else {
                 &[1]
@@ -1241,6 +1220,56 @@ fn variants(stride: usize) -> Vec<Variant> {
             ptp: "full",
         },
     ]
+}
+
+/// `ptpdata train decoder` for variant `v` on cache `key` of `store`, writing `run`: the plan's
+/// recipe and observation normaliser; h16 PTP also keeps its checkpoint at a quarter of the
+/// steps and the one at its lowest validation loss.
+fn decoder_train_args(
+    plan: &Plan,
+    v: &Variant,
+    store: &Path,
+    key: &str,
+    run: &Path,
+) -> Vec<String> {
+    let mut a = strs(&[
+        "train",
+        "decoder",
+        &path(store),
+        "--cache",
+        key,
+        "--out",
+        &path(run),
+        "--n-obs",
+        &v.n_obs.to_string(),
+        "--horizon",
+        &v.horizon.to_string(),
+        "--subsample",
+        &v.subsample.to_string(),
+        "--ptp",
+        v.ptp,
+        "--steps",
+        &plan.steps.to_string(),
+        "--ckpt-every",
+        &(plan.steps / 10).max(100).to_string(),
+        "--threads",
+        "1",
+        "--resume",
+        "--json",
+        "--quiet",
+    ]);
+    a.extend(plan.recipe_args());
+    a.extend(strs(&["--obs-norm", &plan.obs_norm]));
+    if v.name == "h16-ptp" {
+        a.push("--keep-checkpoint-at".into());
+        a.push((plan.steps / 4).to_string());
+        // the checkpoint at its lowest validation loss (the collection's --val-ratio
+        // episodes, never the evaluation seeds): PTP's eval-mode loss can turn up long
+        // before the last step (aloha-return with the cube's pose, docs/results.md), and
+        // this is the row that shows what stopping there would give
+        a.push("--keep-best".into());
+    }
+    a
 }
 
 fn strs(v: &[&str]) -> Vec<String> {
@@ -1816,8 +1845,9 @@ pub fn results_md(r: &Value) -> String {
         }
     );
     s += &format!(
-        "Decoder {} layers × width {}, batch {}, {} steps; closed loop: {} episodes per row (seeds {}), {} {} steps, {} actions per plan. Held-out demonstrations: seeds {}.\n\n",
-        plan["layers"], plan["width"], plan["batch"], plan["steps"], plan["eval_episodes"],
+        "Decoder {} layers × width {}, batch {}, {} steps, observations normalised {}; closed loop: {} episodes per row (seeds {}), {} {} steps, {} actions per plan. Held-out demonstrations: seeds {}.\n\n",
+        plan["layers"], plan["width"], plan["batch"], plan["steps"],
+        plan["obs_norm"].as_str().unwrap_or("auto"), plan["eval_episodes"],
         r["seeds"]["closed_loop"].as_str().unwrap_or(""), plan["eval_sampler"].as_str().unwrap_or(""),
         plan["denoise_steps"], plan["action_steps"], r["seeds"]["held_out_demonstrations"].as_str().unwrap_or("")
     );
@@ -2119,6 +2149,86 @@ mod tests {
 
     /// The runner starts a step as soon as its inputs have finished — not when every step of its
     /// phase has — and a step whose input failed does not run.
+    /// The experiment's arguments as `ptpdata experiment ARGS…` would give them.
+    fn try_parse(args: &[&str]) -> Result<Args, clap::Error> {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            a: Args,
+        }
+        let mut v = vec!["experiment"];
+        v.extend(args);
+        <Cli as clap::Parser>::try_parse_from(v).map(|c| c.a)
+    }
+
+    fn parse(args: &[&str]) -> Args {
+        try_parse(args).unwrap()
+    }
+
+    #[test]
+    fn the_observation_normaliser_reaches_every_training_and_no_verify_drops_the_verified_rows() {
+        let (store, run) = (Path::new("/s"), Path::new("/r"));
+        let ptp = variants(4).pop().unwrap();
+        let after = |a: &[String], flag: &str| {
+            a.iter()
+                .position(|x| x == flag)
+                .map(|i| a[i + 1].clone())
+                .unwrap()
+        };
+        // the default: auto, which `train decoder` resolves per cache kind; verified rows kept
+        let d = parse(&["aloha-return", "--out", "/x"]);
+        let plan = d.plan();
+        assert_eq!(
+            after(
+                &decoder_train_args(&plan, &ptp, store, "k", run),
+                "--obs-norm"
+            ),
+            "auto"
+        );
+        let ck = |v: &'static str| Checkpoint {
+            name: v.into(),
+            variant: v,
+            dir: run.into(),
+            steps: 1,
+        };
+        let names = |a: &Args, plan: &Plan| -> Vec<String> {
+            a.eval_jobs(plan, &[ck("h16-ptp"), ck("h16-noptp")], store)
+                .into_iter()
+                .map(|j| j.name)
+                .collect()
+        };
+        assert_eq!(
+            names(&d, &plan),
+            ["eval-h16-ptp-s1", "eval-h16-ptp-s8", "eval-h16-noptp-s1"]
+        );
+        // chosen: every variant trains with it, and the plan (results.json) records it
+        let h = parse(&[
+            "aloha-return",
+            "--out",
+            "/x",
+            "--obs-norm",
+            "hybrid",
+            "--no-verify",
+        ]);
+        let plan = h.plan();
+        for v in variants(4) {
+            let a = decoder_train_args(&plan, &v, store, "k", run);
+            assert_eq!(after(&a, "--obs-norm"), "hybrid", "{}", v.name);
+            assert_eq!(
+                after(&a, "--subsample"),
+                if v.name == "h2" { "1" } else { "4" }
+            );
+        }
+        let j = serde_json::to_value(&plan).unwrap();
+        assert_eq!(
+            (j["obs_norm"].as_str(), j["verified_rows"].as_bool()),
+            (Some("hybrid"), Some(false))
+        );
+        assert_eq!(names(&h, &plan), ["eval-h16-ptp-s1", "eval-h16-noptp-s1"]);
+        // a rule train decoder does not know is refused before anything runs
+        assert!(try_parse(&["aloha-return", "--out", "/x", "--obs-norm", "gauss"]).is_err());
+    }
+
     #[test]
     fn a_step_starts_when_its_inputs_have_finished_not_when_its_phase_has() {
         let d = tempfile::tempdir().unwrap();
