@@ -1845,9 +1845,11 @@ pub fn results_md(r: &Value) -> String {
         }
     );
     s += &format!(
-        "Decoder {} layers × width {}, batch {}, {} steps, observations normalised {}; closed loop: {} episodes per row (seeds {}), {} {} steps, {} actions per plan. Held-out demonstrations: seeds {}.\n\n",
+        "Decoder {} layers × width {}, batch {}, {} steps{}; closed loop: {} episodes per row (seeds {}), {} {} steps, {} actions per plan. Held-out demonstrations: seeds {}.\n\n",
         plan["layers"], plan["width"], plan["batch"], plan["steps"],
-        plan["obs_norm"].as_str().unwrap_or("auto"), plan["eval_episodes"],
+        // recorded since --obs-norm (2026-12-22); older plans trained with that day's auto
+        plan["obs_norm"].as_str().map(|n| format!(", observations normalised {n}")).unwrap_or_default(),
+        plan["eval_episodes"],
         r["seeds"]["closed_loop"].as_str().unwrap_or(""), plan["eval_sampler"].as_str().unwrap_or(""),
         plan["denoise_steps"], plan["action_steps"], r["seeds"]["held_out_demonstrations"].as_str().unwrap_or("")
     );
@@ -2149,6 +2151,38 @@ mod tests {
 
     /// The runner starts a step as soon as its inputs have finished — not when every step of its
     /// phase has — and a step whose input failed does not run.
+    #[test]
+    fn every_committed_experiment_renders_to_its_committed_results_md() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/runs");
+        let mut found = Vec::new();
+        let mut stack = vec![root];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap() {
+                let p = e.unwrap().path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else if p.file_name().is_some_and(|n| n == "results.json") {
+                    found.push(p);
+                }
+            }
+        }
+        assert!(found.len() >= 10, "{found:?}");
+        let mut differ = Vec::new();
+        for p in &found {
+            let r: Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+            let md = std::fs::read_to_string(p.with_file_name("results.md")).unwrap();
+            if results_md(&r) != md {
+                differ.push(p.display().to_string());
+            }
+        }
+        assert!(
+            differ.is_empty(),
+            "{} of {} differ: {differ:#?}",
+            differ.len(),
+            found.len()
+        );
+    }
+
     /// The experiment's arguments as `ptpdata experiment ARGS…` would give them.
     fn try_parse(args: &[&str]) -> Result<Args, clap::Error> {
         #[derive(clap::Parser)]
