@@ -212,7 +212,7 @@ fn rollout<E: Task>(env: &mut E, seed: u64, noise: f64, record: bool) -> Result<
             states.push(
                 o.lowdim
                     .iter()
-                    .filter(|(n, _)| n != crate::OBJECT_KEY)
+                    .filter(|(n, _)| n != crate::OBJECT_KEY && n != crate::PAST_ACT_KEY)
                     .flat_map(|(_, v)| v.iter().copied())
                     .collect(),
             );
@@ -366,6 +366,14 @@ impl Task for SquareEnv {
                 DType::Float32,
                 vec![7],
                 FeatureKind::State,
+            ),
+            // kind `other`, not `state`: no default observation (`sample`, the Python
+            // `Windows`, stage 1's low-dim inputs) takes past actions unasked
+            feature(
+                crate::PAST_ACT_KEY,
+                DType::Float32,
+                vec![crate::square::ACTION_DIM],
+                FeatureKind::Other,
             ),
         ];
         f.extend(image_features(cameras, crate::square::IMAGE));

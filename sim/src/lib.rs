@@ -92,6 +92,14 @@ pub fn assets_dir() -> PathBuf {
 /// decision), as a camera sees it in the paper.
 pub const OBJECT_KEY: &str = "observation.object";
 
+/// square-long's low-dim feature holding the action executed before each frame (zeros at the
+/// first): ldp's `past_act` observation. Like [`OBJECT_KEY`] it is not the robot's state (the
+/// memory statistic leaves it out); it is stored as kind `other`, so that no default observation
+/// takes it (name it to get it), and the experiment observes it only with `--past-act`:
+/// past actions as an input can let a policy copy its last action instead of reading the scene
+/// (the copycat problem the PTP paper discusses), so it is measured, not assumed.
+pub const PAST_ACT_KEY: &str = "observation.past_act";
+
 /// The object pose as [`OBJECT_KEY`] stores it, from a body's position and MuJoCo's wxyz
 /// quaternion (MuJoCo keeps a free body's quaternion continuous in time, so no sign flips).
 pub(crate) fn object_pose(pos: [f64; 3], wxyz: [f64; 4]) -> Vec<f32> {

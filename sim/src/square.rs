@@ -27,7 +27,9 @@
 //! Observations: `agentview` and `robot0_eye_in_hand` RGB 84×84, `observation.eef_pos` (3),
 //! `observation.eef_quat` (4, xyzw, sign kept continuous within an episode) and
 //! `observation.gripper_qpos` (2), like robomimic's, and the nut's pose `observation.object`
-//! (position 3 + quaternion xyzw 4; robomimic's `object` key has these and their relative forms).
+//! (position 3 + quaternion xyzw 4; robomimic's `object` key has these and their relative forms),
+//! and `observation.past_act` (10): the action executed before the frame, zeros at the first —
+//! ldp's `past_act` observation, which the experiment observes only with `--past-act`.
 //!
 //! Success (robosuite's `on_peg`): the nut's centre within 3 cm of the target peg in x and y, and
 //! lower than 5 cm above the table.
@@ -246,6 +248,8 @@ pub struct SquareEnv {
     t: usize,
     /// The gripper's state, −1 open .. 1 closed (robosuite's `current_action`).
     grip: f64,
+    /// The action of the last step (zeros after a reset): [`crate::PAST_ACT_KEY`].
+    past_act: Vec<f32>,
     /// The nut's start (centre xyz) and yaw.
     pub start: [f64; 3],
     /// The nut's start yaw.
@@ -315,6 +319,7 @@ impl SquareEnv {
             last_quat: [1.0, 0.0, 0.0, 0.0],
             t: 0,
             grip: -1.0,
+            past_act: vec![0.0; ACTION_DIM],
             start: [0.0; 3],
             start_yaw: 0.0,
             target: 0,
@@ -444,6 +449,7 @@ impl Env for SquareEnv {
             self.data.ctrl_mut()[self.finger_ctrl[k]] = v;
         }
         self.grip = -1.0;
+        self.past_act = vec![0.0; ACTION_DIM];
         let x = rng.uniform(NUT_X.0, NUT_X.1);
         let y = rng.uniform(NUT_Y.0, NUT_Y.1);
         // drawn in both modes, so that x and y of a seed do not depend on the mode
@@ -484,6 +490,7 @@ impl Env for SquareEnv {
                 want: ACTION_DIM,
             });
         }
+        self.past_act.copy_from_slice(action);
         let a: Vec<f64> = action.iter().map(|&v| v as f64).collect();
         let rot = from_rot6(&a[3..9]);
         let q1 = self.ik([a[0], a[1], a[2]], &rot);
@@ -537,6 +544,7 @@ impl Env for SquareEnv {
                     crate::OBJECT_KEY.into(),
                     crate::object_pose(self.nut(), self.data.xquat()[self.nut_body]),
                 ),
+                (crate::PAST_ACT_KEY.into(), self.past_act.clone()),
             ],
             images,
         })

@@ -234,3 +234,69 @@ fn gripper_commands_act_by_their_sign_as_robosuite_has_it() {
         "0 holds a partly closed gripper at 0.03: {held:?}"
     );
 }
+
+#[test]
+fn each_frame_carries_the_action_executed_before_it_as_past_act() {
+    use ptpdata_sim::collect::{collect, CollectOptions};
+    use ptpdata_sim::PAST_ACT_KEY;
+    let past = |env: &mut SquareEnv| -> Vec<f32> {
+        let o = env.obs().unwrap();
+        o.lowdim
+            .into_iter()
+            .find(|(n, _)| n == PAST_ACT_KEY)
+            .expect("square-long observes past_act")
+            .1
+    };
+    let mut env = SquareEnv::new(&[]).expect("scene loads");
+    env.reset(5).unwrap();
+    assert_eq!(
+        past(&mut env),
+        vec![0.0; ACTION_DIM],
+        "zeros at the first frame"
+    );
+    let p = env.eef_pos();
+    let a: Vec<f32> = p
+        .iter()
+        .chain(&ptpdata_sim::square::rot6(&env.down))
+        .map(|&v| v as f32)
+        .chain([0.25])
+        .collect();
+    env.step(&a).unwrap();
+    assert_eq!(past(&mut env), a);
+    env.reset(6).unwrap();
+    assert_eq!(past(&mut env), vec![0.0; ACTION_DIM], "a reset forgets it");
+
+    // in a collected store: the action column shifted down by one frame, zeros first
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("store");
+    let opts = CollectOptions {
+        episodes: 1,
+        seed: 11,
+        noise: 0.0,
+        workers: 1,
+        only_success: false,
+        cameras: vec![],
+        mode: ptpdata_schemas::writer::WriteMode::CreateNew,
+        scene: Default::default(),
+    };
+    collect::<SquareEnv>(&out, &opts, &|_, _| {}).unwrap();
+    let s = ptpdata_schemas::Store::open(&out).unwrap();
+    let (pi, f) = s.feature(PAST_ACT_KEY).unwrap();
+    assert!(
+        !f.observed_by_default(),
+        "no default observation takes past actions unasked"
+    );
+    let (ai, _) = s.feature("action").unwrap();
+    let v = s.read_episode_values(0, &[pi, ai]).unwrap();
+    let (
+        ptpdata_schemas::values::Values::Float32(past),
+        ptpdata_schemas::values::Values::Float32(act),
+    ) = (&v[0], &v[1])
+    else {
+        panic!("float32 columns");
+    };
+    let n = act.len() / ACTION_DIM;
+    assert!(n > 100 && past.len() == act.len());
+    assert!(past[..ACTION_DIM].iter().all(|&x| x == 0.0));
+    assert_eq!(&past[ACTION_DIM..], &act[..(n - 1) * ACTION_DIM]);
+}

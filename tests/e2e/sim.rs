@@ -220,6 +220,7 @@ fn collect_validate_and_evaluate_square_long() {
         ("observation.eef_quat", serde_json::json!([4])),
         ("observation.gripper_qpos", serde_json::json!([2])),
         ("observation.object", serde_json::json!([7])),
+        ("observation.past_act", serde_json::json!([10])),
         (
             "observation.images.agentview",
             serde_json::json!([84, 84, 3]),

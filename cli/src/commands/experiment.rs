@@ -67,6 +67,10 @@ pub struct Args {
     /// (stage-1 encoder + its cache).
     #[arg(long, default_value = "lowdim", value_parser = ["lowdim", "lowdim-object", "image"])]
     pub obs: String,
+    /// square-long: also observe the action executed before each frame (`observation.past_act`,
+    /// ldp's `past_act`) in the low-dim observation.
+    #[arg(long)]
+    pub past_act: bool,
     /// Experiment directory (stores, runs, evaluations, results.{json,md,png}).
     #[arg(long)]
     pub out: PathBuf,
@@ -185,6 +189,7 @@ struct Plan {
     dropout: f64,
     obs_norm: String,
     verified_rows: bool,
+    past_act: bool,
     held_out_seed: u64,
 }
 
@@ -345,6 +350,7 @@ impl Args {
             dropout: self.dropout.unwrap_or(if lowdim_quick { 0.1 } else { 0.3 }),
             obs_norm: self.obs_norm.clone(),
             verified_rows: !self.no_verify,
+            past_act: self.past_act,
             held_out_seed: self.held_out_seed,
         }
     }
@@ -364,8 +370,19 @@ impl Args {
                 bail!("--variants: unknown variant {o:?}; expected h2, h16-noptp, h16-ptp or (with --obs image) {E2E}");
             }
         }
+        if self.past_act && (self.task != "square-long" || self.obs == "image") {
+            bail!("--past-act: only square-long's low-dim observations (--obs lowdim or lowdim-object) have observation.past_act");
+        }
         if let Some(st) = &self.store {
-            check_task(st, &self.task)?;
+            let s = check_task(st, &self.task)?;
+            if self.past_act && s.feature(ptpdata_sim::PAST_ACT_KEY).is_none() {
+                bail!(
+                    "--store {}: --past-act needs the feature {}, which this store lacks (collected before it was recorded); collect it again with `ptpdata collect {}`",
+                    st.display(),
+                    ptpdata_sim::PAST_ACT_KEY,
+                    self.task
+                );
+            }
         }
         let dir = &self.out;
         std::fs::create_dir_all(dir.join("done"))
@@ -863,6 +880,9 @@ impl Args {
         };
         if self.obs == "lowdim-object" {
             keys.push(ptpdata_sim::OBJECT_KEY.into());
+        }
+        if self.past_act {
+            keys.push(ptpdata_sim::PAST_ACT_KEY.into());
         }
         keys
     }
@@ -1835,9 +1855,14 @@ pub fn results_md(r: &Value) -> String {
     let mut s = String::new();
     let plan = &r["plan"];
     s += &format!(
-        "# {} ({} observations{})\n\n",
+        "# {} ({}{} observations{})\n\n",
         r["task"].as_str().unwrap_or(""),
         r["obs"].as_str().unwrap_or(""),
+        if plan["past_act"].as_bool() == Some(true) {
+            " + past_act"
+        } else {
+            ""
+        },
         if plan["quick"].as_bool() == Some(true) {
             ", --quick"
         } else {
@@ -2259,6 +2284,33 @@ mod tests {
             (Some("hybrid"), Some(false))
         );
         assert_eq!(names(&h, &plan), ["eval-h16-ptp-s1", "eval-h16-noptp-s1"]);
+        // --past-act: square-long's low-dim observation gains the action executed before
+        // each frame; refused where there is none, before anything is written
+        let p = parse(&[
+            "square-long",
+            "--obs",
+            "lowdim-object",
+            "--past-act",
+            "--out",
+            "/x",
+        ]);
+        assert_eq!(
+            p.lowdim_keys().last().map(String::as_str),
+            Some(ptpdata_sim::PAST_ACT_KEY)
+        );
+        assert!(serde_json::to_value(p.plan()).unwrap()["past_act"] == true);
+        assert!(!parse(&["square-long", "--out", "/x"])
+            .lowdim_keys()
+            .iter()
+            .any(|k| k == ptpdata_sim::PAST_ACT_KEY));
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("x");
+        let o = out.to_str().unwrap();
+        let e = parse(&["aloha-return", "--past-act", "--out", o])
+            .run()
+            .unwrap_err();
+        assert!(e.to_string().contains("--past-act"), "{e}");
+        assert!(!out.exists());
         // a rule train decoder does not know is refused before anything runs
         assert!(try_parse(&["aloha-return", "--out", "/x", "--obs-norm", "gauss"]).is_err());
     }
