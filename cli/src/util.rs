@@ -191,16 +191,6 @@ impl ptpdata_ingest::Progress for EpisodeBar {
     }
 }
 
-/// `ru_maxrss` in bytes: Linux reports KiB, macOS bytes.
-pub(crate) fn maxrss_bytes(ru_maxrss: libc::c_long) -> u64 {
-    let v = ru_maxrss.max(0) as u64;
-    if cfg!(target_os = "macos") {
-        v
-    } else {
-        v * 1024
-    }
-}
-
 /// This process's peak resident set size so far, MiB: `VmHWM` of /proc/self/status where there
 /// is one (Linux), `getrusage`'s `ru_maxrss` elsewhere (macOS).
 pub fn peak_rss_mib() -> Option<f64> {
@@ -226,7 +216,7 @@ fn rusage_peak_rss_mib() -> Option<f64> {
     if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
         return None;
     }
-    Some(maxrss_bytes(usage.ru_maxrss) as f64 / (1024.0 * 1024.0))
+    Some(ptpdata_bench::process::maxrss_bytes(usage.ru_maxrss) as f64 / (1024.0 * 1024.0))
 }
 
 #[cfg(test)]

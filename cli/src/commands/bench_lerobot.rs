@@ -185,7 +185,7 @@ impl LerobotBench {
                     peak = peak.max(timed(&mut cmd)?.0.peak_rss_bytes);
                 }
             } else {
-                let runs: Vec<anyhow::Result<Run>> = std::thread::scope(|s| {
+                let runs: Vec<ptpdata_bench::Result<Run>> = std::thread::scope(|s| {
                     let hs: Vec<_> = videos
                         .iter()
                         .map(|v| {
