@@ -39,7 +39,8 @@ fn scene_loads_and_renders_non_blank_images() {
             ("observation.eef_pos", 3),
             ("observation.eef_quat", 4),
             ("observation.gripper_qpos", 2),
-            ("observation.object", 7)
+            ("observation.object", 7),
+            ("observation.past_act", ACTION_DIM)
         ]
     );
     let q = &obs.lowdim[1].1;
