@@ -139,7 +139,7 @@ pub struct Args {
     /// Observation normalisation of every variant, passed to `train decoder --obs-norm` (auto:
     /// max-abs for the low-dim caches, as Diffusion Policy's low-dim workspaces; hybrid: range
     /// for positions, quaternions unchanged; minmax: every dimension by its own range; none).
-    #[arg(long, default_value = "auto", value_parser = ["auto", "none", "maxabs", "hybrid", "minmax"])]
+    #[arg(long, default_value = "auto", value_parser = clap::builder::PossibleValuesParser::new(super::train::OBS_NORMS))]
     pub obs_norm: String,
     /// Leave out h16 PTP's verified closed-loop rows (8 samples per plan, keeping the one whose
     /// predicted past best matches the executed actions): a diagnostic run's closed loop in

@@ -193,9 +193,12 @@ pub struct DecoderArgs {
     /// the entry records: DP's and ldp's image workspaces); minmax (every dimension to [-1, 1]
     /// by its own range — a dimension with a small range, a carried object's tilt, gets a large
     /// scale); none.
-    #[arg(long, default_value = "auto", value_parser = ["auto", "none", "maxabs", "hybrid", "minmax"])]
+    #[arg(long, default_value = "auto", value_parser = clap::builder::PossibleValuesParser::new(OBS_NORMS))]
     obs_norm: String,
 }
+
+/// The observation normalisation rules `--obs-norm` takes (`train decoder`, `experiment`).
+pub const OBS_NORMS: [&str; 5] = ["auto", "none", "maxabs", "hybrid", "minmax"];
 
 /// `train policy` options.
 #[derive(clap::Args, Debug)]
