@@ -58,6 +58,10 @@ pub use source::{
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum Error {
+    /// This worker stopped because another one failed; that worker's error is the one to report
+    /// (a multi-worker ingest returns it, never this one, unless nothing else failed).
+    #[error("ingest aborted: another worker failed")]
+    Aborted,
     /// I/O on a path.
     #[error("{}: {source}", path.display())]
     Io {
@@ -399,10 +403,7 @@ fn write_part(
         );
         if written != episodes.len() {
             // aborted by another worker's error
-            return Err(Error::Io {
-                path: PathBuf::from("."),
-                source: std::io::Error::other("ingest aborted"),
-            });
+            return Err(Error::Aborted);
         }
         Ok(pw.finish(stats)?)
     })
@@ -828,7 +829,9 @@ fn write_parts(
     });
     let mut errors = errors.into_inner().expect("not poisoned");
     if !errors.is_empty() {
-        errors.sort_by_key(|(k, _)| *k);
+        // The first part's own failure: a part that only stopped because another failed says
+        // nothing of why (the disk that filled up, say), so it comes last.
+        errors.sort_by_key(|(k, e)| (matches!(e, Error::Aborted), *k));
         return Err(errors.remove(0).1);
     }
     let mut outputs = outputs.into_inner().expect("not poisoned");
