@@ -114,3 +114,52 @@ pub fn maxrss_bytes(ru_maxrss: libc::c_long) -> u64 {
         v * 1024
     }
 }
+
+/// This process's peak resident set size so far, MiB: `VmHWM` of /proc/self/status where there
+/// is one (Linux), `getrusage`'s `ru_maxrss` elsewhere (macOS).
+pub fn peak_rss_mib() -> Option<f64> {
+    proc_peak_rss_mib().or_else(rusage_peak_rss_mib)
+}
+
+fn proc_peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb: f64 = s
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb / 1024.0)
+}
+
+fn rusage_peak_rss_mib() -> Option<f64> {
+    // SAFETY: rusage is plain old data that getrusage fills.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
+        return None;
+    }
+    Some(maxrss_bytes(usage.ru_maxrss) as f64 / (1024.0 * 1024.0))
+}
+
+#[cfg(test)]
+mod tests {
+    /// Both ways of reading the peak RSS agree (the second is what macOS takes).
+    #[test]
+    fn peak_rss_from_proc_and_from_getrusage_agree() {
+        // Large enough to dominate both: getrusage's peak also counts what the kernel charged the
+        // process before exec (the forking parent's pages: ~110 MiB under `cargo test` here, which
+        // made a 64 MiB buffer read 67 vs 110 MiB once this test ran in a binary of its own).
+        let big: Vec<u8> = vec![1; 512 << 20];
+        std::hint::black_box(&big);
+        let (a, b) = (
+            super::proc_peak_rss_mib().unwrap(),
+            super::rusage_peak_rss_mib().unwrap(),
+        );
+        assert!(
+            a >= 512.0 && b >= 512.0 && (a - b).abs() < 0.25 * a,
+            "{a} vs {b}"
+        );
+    }
+}

@@ -1,4 +1,5 @@
-//! Options whose values are a library type's names (`--backbone`, `--sampler`, `--ptp`, …).
+//! Options whose values are a library type's names (`--backbone`, `--sampler`, `--ptp`, …), and
+//! the `HxW` sizes of `--crop` / `--resize`.
 //!
 //! The types live in the libraries, which do not depend on clap, so they cannot derive
 //! `ValueEnum`; each has a `FromStr` and a `NAMES` list instead. [`choices`] turns the pair into a
@@ -65,6 +66,15 @@ where
     fn possible_values(&self) -> Option<Box<dyn Iterator<Item = PossibleValue> + '_>> {
         Some(Box::new(self.names.iter().copied().map(PossibleValue::new)))
     }
+}
+
+/// `--crop` / `--resize`'s `HxW` (`x` or `X`).
+pub fn parse_hw(s: &str) -> Result<[usize; 2], String> {
+    let (h, w) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{s:?} is not HxW"))?;
+    let p = |v: &str| v.trim().parse::<usize>().map_err(|e| format!("{s:?}: {e}"));
+    Ok([p(h)?, p(w)?])
 }
 
 #[cfg(test)]

@@ -6,7 +6,6 @@
 
 mod choices;
 mod commands;
-mod plot;
 mod util;
 
 use clap::Parser;

@@ -4,7 +4,6 @@ use std::io::IsTerminal;
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::Serialize;
 
 /// True when the error chain ends in a broken pipe (`ptpdata info | head`), which is not a failure.
 pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
@@ -58,30 +57,7 @@ pub fn die_of_sigpipe() -> ! {
     std::process::exit(141)
 }
 
-/// Bytes as `12.3 MiB`.
-pub fn human_bytes(n: u64) -> String {
-    const UNITS: [&str; 5] = ["B", "KiB", "MiB", "GiB", "TiB"];
-    let mut v = n as f64;
-    let mut u = 0;
-    while v >= 1024.0 && u + 1 < UNITS.len() {
-        v /= 1024.0;
-        u += 1;
-    }
-    if u == 0 {
-        format!("{n} B")
-    } else {
-        format!("{v:.1} {}", UNITS[u])
-    }
-}
-
-/// Writes `v` as pretty JSON to stdout.
-pub fn print_json<T: Serialize>(v: &T) -> anyhow::Result<()> {
-    use std::io::Write;
-    let mut out = std::io::stdout().lock();
-    serde_json::to_writer_pretty(&mut out, v)?;
-    writeln!(out)?;
-    Ok(())
-}
+pub use ptpdata_bench::output::{human_bytes, print_json};
 
 /// A progress bar on stderr counting bytes (validate, cache verify, mcap info), with the rate.
 /// Drawn only when stderr is a terminal, so scripts and logs see no `\r` lines.
@@ -188,53 +164,5 @@ impl ptpdata_ingest::Progress for EpisodeBar {
             "demos  {f} frames  {:.0} frames/s",
             f as f64 / secs
         ));
-    }
-}
-
-/// This process's peak resident set size so far, MiB: `VmHWM` of /proc/self/status where there
-/// is one (Linux), `getrusage`'s `ru_maxrss` elsewhere (macOS).
-pub fn peak_rss_mib() -> Option<f64> {
-    proc_peak_rss_mib().or_else(rusage_peak_rss_mib)
-}
-
-fn proc_peak_rss_mib() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let kb: f64 = s
-        .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))?
-        .trim()
-        .trim_end_matches("kB")
-        .trim()
-        .parse()
-        .ok()?;
-    Some(kb / 1024.0)
-}
-
-fn rusage_peak_rss_mib() -> Option<f64> {
-    // SAFETY: rusage is plain old data that getrusage fills.
-    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
-    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
-        return None;
-    }
-    Some(ptpdata_bench::process::maxrss_bytes(usage.ru_maxrss) as f64 / (1024.0 * 1024.0))
-}
-
-#[cfg(test)]
-mod tests {
-    /// Both ways of reading the peak RSS agree (the second is what macOS takes).
-    #[test]
-    fn peak_rss_from_proc_and_from_getrusage_agree() {
-        let big: Vec<u8> = vec![1; 64 << 20];
-        std::hint::black_box(&big);
-        let (a, b) = (
-            super::proc_peak_rss_mib().unwrap(),
-            super::rusage_peak_rss_mib().unwrap(),
-        );
-        // Both see the 64 MiB; they count the rest of the process (the test harness's threads,
-        // what the kernel charged before exec) a little differently.
-        assert!(
-            a >= 64.0 && b >= 64.0 && (a - b).abs() < 0.25 * a,
-            "{a} vs {b}"
-        );
     }
 }

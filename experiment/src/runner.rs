@@ -12,16 +12,7 @@ use ptpdata_bench::process::timed;
 use serde::Serialize;
 use serde_json::{json, Value};
 
-use crate::{Error, Result};
-
-/// An I/O error on `path`, saying what was being done.
-fn io<'a>(path: &'a Path, what: &'a str) -> impl FnOnce(std::io::Error) -> Error + 'a {
-    move |source| Error::Io {
-        path: path.into(),
-        what: what.into(),
-        source,
-    }
-}
+use crate::{io, Error, Result};
 
 /// One step of the experiment.
 pub struct Job {

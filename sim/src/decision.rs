@@ -19,10 +19,10 @@
 //! is then scored on whether its predicted future chooses the demonstration's target. The
 //! demonstrations' own choice at their decision steps is the ceiling of that score.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// What the decision is measured on for a task.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct DecisionSpec {
     /// Action dimensions that place the gripper (square-long: the grip-site x, y; aloha-return:
     /// the six joint targets).

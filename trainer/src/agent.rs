@@ -15,7 +15,7 @@
 //! actions in the store's units, so any closed loop (MuJoCo here, a robot elsewhere) can drive it.
 
 use std::collections::VecDeque;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use ptpdata_cache_store::{CacheEntry, LiveEncoder};
 use ptpdata_schemas::Store;
@@ -131,13 +131,7 @@ pub fn policy_encoder(
             run.display()
         )));
     }
-    let inner = run.join(crate::train::CHECKPOINT_DIR);
-    let dir = if inner.is_dir() {
-        inner
-    } else {
-        run.to_path_buf()
-    };
-    let pt = dir.join("encoder_ema.pt");
+    let pt = encoder_export(run);
     if !pt.is_file() {
         return Err(Error::Input(format!(
             "{}: this policy was trained with its encoder in the loop, but its checkpoint has no {} (written by every checkpoint of ptpdata train policy --end-to-end)",
@@ -147,6 +141,18 @@ pub fn policy_encoder(
     }
     let e = LiveEncoder::from_export(&pt, device)?;
     Ok((e, format!("the policy's encoder {}", pt.display())))
+}
+
+/// Where a run trained with its encoder in the loop keeps that encoder's EMA export:
+/// `RUN/checkpoint/encoder_ema.pt` (`RUN/encoder_ema.pt` when `run` is the checkpoint itself).
+pub fn encoder_export(run: &Path) -> PathBuf {
+    let inner = run.join(crate::train::CHECKPOINT_DIR);
+    if inner.is_dir() {
+        inner
+    } else {
+        run.to_path_buf()
+    }
+    .join("encoder_ema.pt")
 }
 
 /// The episode so far as a policy trained on windows of `n_obs` observations `stride` steps apart

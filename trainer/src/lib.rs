@@ -10,6 +10,9 @@
 //! - [`optim`]: AdamW, cosine schedule with warm-up, clipping, EMA — all state as named tensors.
 //! - [`train`]: stage 2 — the decoder on cached embeddings, checkpoints and exact resume.
 //! - [`policy`]: a trained policy: sampling and self-verified inference.
+//! - [`predict`]: self-verified inference at one recorded step (`ptpdata predict`).
+//! - [`setup`]: what a run is made from — its windows, normalisers and decoder shape — as
+//!   `ptpdata train` chooses them.
 //! - [`augment`]: ldp's colour jitter on image models' training windows.
 //! - [`stage1`]: the cache store's hook for stage-1 run directories.
 //! - [`agent`]: a stage-2 policy in closed loop: live frames through its cache entry's encoder,
@@ -22,7 +25,9 @@ pub mod diffusion;
 pub mod models;
 pub mod optim;
 pub mod policy;
+pub mod predict;
 pub mod ptp;
+pub mod setup;
 pub mod stage1;
 pub mod train;
 pub mod transformer;

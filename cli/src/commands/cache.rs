@@ -105,10 +105,10 @@ struct BuildArgs {
     #[arg(long, value_delimiter = ',')]
     append_keys: Vec<String>,
     /// Resize images to HxW (bilinear) before cropping.
-    #[arg(long, value_parser = parse_hw)]
+    #[arg(long, value_parser = crate::choices::parse_hw)]
     resize: Option<[usize; 2]>,
     /// Centre-crop images to HxW.
-    #[arg(long, value_parser = parse_hw)]
+    #[arg(long, value_parser = crate::choices::parse_hw)]
     crop: Option<[usize; 2]>,
     /// Pixel normalisation after scaling to [0, 1]: none or imagenet.
     #[arg(long, default_value = "none", value_parser = ["none", "imagenet"])]
@@ -139,14 +139,6 @@ struct BuildArgs {
     /// No progress bar.
     #[arg(long, short)]
     quiet: bool,
-}
-
-fn parse_hw(s: &str) -> Result<[usize; 2], String> {
-    let (h, w) = s
-        .split_once(['x', 'X'])
-        .ok_or_else(|| format!("{s:?} is not HxW"))?;
-    let p = |v: &str| v.trim().parse::<usize>().map_err(|e| format!("{s:?}: {e}"));
-    Ok([p(h)?, p(w)?])
 }
 
 impl BuildArgs {

@@ -4,14 +4,14 @@
 
 use crate::choices::choices;
 use ptpdata_sim::{NoiseMode, NutYaw};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
+use ptpdata_experiment::closed_loop;
 use ptpdata_sim::aloha::AlohaEnv;
 use ptpdata_sim::collect::Task;
-use ptpdata_sim::eval::{evaluate, EvalOptions, EvalReport, Policy, Replay, Scripted};
+use ptpdata_sim::eval::{evaluate, EvalOptions, EvalReport, Policy, Scripted};
 use ptpdata_sim::square::SquareEnv;
-use ptpdata_sim::Obs;
 use ptpdata_trainer::agent::Agent;
 use ptpdata_trainer::diffusion::SamplerKind;
 use ptpdata_trainer::policy::SampleOptions;
@@ -77,70 +77,13 @@ pub struct Args {
     pub json: bool,
 }
 
-/// A trained policy through the trainer's agent, and what its plans scored this episode.
-struct Trained {
-    agent: Agent,
-    seen: u64,
-    /// Per verified plan: (the chosen sample's score, the mean score of all samples).
-    scores: Vec<(f32, f32)>,
-}
-
-impl<E> Policy<E> for Trained {
-    fn reset(&mut self, _env: &E, _seed: u64) {
-        self.agent.reset();
-        self.scores.clear();
-    }
-
-    fn episode_info(&mut self) -> serde_json::Value {
-        let n = self.scores.len().max(1) as f64;
-        let chosen = self.scores.iter().map(|s| s.0 as f64).sum::<f64>() / n;
-        let mean = self.scores.iter().map(|s| s.1 as f64).sum::<f64>() / n;
-        serde_json::json!({
-            "verified_plans": self.scores.len(),
-            "mean_chosen_score": chosen,
-            "mean_sample_score": mean,
-        })
-    }
-    fn act(&mut self, _env: &mut E, obs: &Obs, _t: usize) -> ptpdata_sim::Result<Vec<f32>> {
-        let images: Vec<(&str, &[u8], [usize; 3])> = obs
-            .images
-            .iter()
-            .map(|(n, px)| {
-                let side = ((px.len() / 3) as f64).sqrt() as usize;
-                (n.as_str(), px.as_slice(), [side, side, 3])
-            })
-            .collect();
-        let lowdim: Vec<(&str, &[f32])> = obs
-            .lowdim
-            .iter()
-            .map(|(n, v)| (n.as_str(), v.as_slice()))
-            .collect();
-        let frame = ptpdata_trainer::agent::LiveFrame {
-            images: &images,
-            lowdim: &lowdim,
-        };
-        let a = self
-            .agent
-            .act(&frame)
-            .map_err(|e| ptpdata_sim::Error::Policy(e.to_string()))?;
-        if self.agent.plans() != self.seen {
-            self.seen = self.agent.plans();
-            if let Some(p) = self.agent.last.as_ref().filter(|p| p.samples > 1) {
-                let mean = p.scores.iter().sum::<f32>() / p.scores.len() as f32;
-                self.scores.push((p.scores[p.chosen], mean));
-            }
-        }
-        Ok(a)
-    }
-}
-
 impl Args {
     fn evaluate<E: Task>(&self) -> anyhow::Result<EvalReport> {
         let trained = self.policy != "scripted" && !self.policy.starts_with("replay:");
         let mut policy: Box<dyn Policy<E>> = if self.policy == "scripted" {
             Box::new(Scripted::<E>::new(self.noise))
         } else if let Some(store) = self.policy.strip_prefix("replay:") {
-            Box::new(replay(store)?)
+            Box::new(closed_loop::replay(Path::new(store))?)
         } else {
             let run = std::path::Path::new(&self.policy);
             if !run.exists() {
@@ -169,11 +112,7 @@ impl Args {
             };
             let agent = Agent::open(run, store, opts, ptpdata_trainer::tch::Device::Cpu)
                 .with_context(|| format!("cannot load the policy {}", run.display()))?;
-            Box::new(Trained {
-                agent,
-                seen: 0,
-                scores: Vec::new(),
-            })
+            Box::new(closed_loop::Trained::new(agent))
         };
         // Scripted and replayed policies need only the strip's camera; a trained one sees all.
         let cameras = if trained {
@@ -242,21 +181,7 @@ impl Args {
             .clone()
             .or_else(|| self.policy.strip_prefix("replay:").map(PathBuf::from));
         let mut scene = match store {
-            Some(p) => {
-                let s = ptpdata_schemas::Store::open(&p)
-                    .with_context(|| format!("cannot open the store {}", p.display()))?;
-                let sim = &s.manifest().env["sim"];
-                match sim.get("scene") {
-                    Some(v) => serde_json::from_value(v.clone()).with_context(|| {
-                        format!("{}: env.sim.scene is not a scene description", p.display())
-                    })?,
-                    None if sim.is_object() => ptpdata_sim::SceneOptions {
-                        nut_yaw: ptpdata_sim::NutYaw::Random,
-                        noise: ptpdata_sim::NoiseMode::PerWaypoint,
-                    },
-                    None => ptpdata_sim::SceneOptions::default(),
-                }
-            }
+            Some(p) => closed_loop::scene_of(&p)?,
             None => ptpdata_sim::SceneOptions::default(),
         };
         if let Some(y) = self.nut_yaw {
@@ -267,24 +192,4 @@ impl Args {
         }
         Ok(scene)
     }
-}
-
-/// The recorded actions of every episode of `store`.
-fn replay(store: &str) -> anyhow::Result<Replay> {
-    let s = ptpdata_schemas::Store::open(std::path::Path::new(store))
-        .with_context(|| format!("cannot open the store {store}"))?;
-    let (ai, f) = s
-        .feature("action")
-        .with_context(|| format!("{store}: no feature \"action\" to replay"))?;
-    let dim = f.elements();
-    let mut eps = Vec::new();
-    for k in 0..s.episodes().len() {
-        let mut v = Vec::new();
-        s.read_episode_values(k, &[ai])?[0].extend_f32(&mut v);
-        eps.push(v.chunks(dim).map(|c| c.to_vec()).collect::<Vec<_>>());
-    }
-    if eps.is_empty() {
-        bail!("{store}: no episodes to replay");
-    }
-    Ok(Replay::new(eps))
 }

@@ -85,7 +85,7 @@ pub fn print_info(store: &Store, json: bool) -> anyhow::Result<()> {
         env: &m.env,
     };
     if json {
-        return print_json(&info);
+        return Ok(print_json(&info)?);
     }
     use std::io::Write;
     let mut o = std::io::stdout().lock();

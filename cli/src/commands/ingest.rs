@@ -275,7 +275,7 @@ impl Args {
                 frames_per_second: report.frames_added as f64 / secs.max(1e-9),
                 content_hash: &m.content_hash,
                 warnings: &report.warnings,
-                peak_rss_mib: crate::util::peak_rss_mib(),
+                peak_rss_mib: ptpdata_bench::process::peak_rss_mib(),
                 sync_report: m.env.pointer("/mcap/sync_report"),
             })?;
         } else {

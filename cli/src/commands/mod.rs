@@ -1,15 +1,6 @@
 //! One module per subcommand; each has an `Args` struct with `run(&self) -> anyhow::Result<i32>`.
 
 mod bench;
-mod bench_cache;
-mod bench_collect;
-mod bench_lerobot;
-mod bench_mcap;
-mod bench_s3;
-mod bench_sampler;
-mod bench_threads;
-mod bench_train;
-mod bench_zarr;
 mod cache;
 mod collect;
 mod commit;

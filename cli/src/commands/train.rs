@@ -5,17 +5,13 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
-use ptpdata_cache_store::{cached_sampler, Access, CacheEntry};
-use ptpdata_sampler::{
-    select_episodes, Frames, ImageFrames, InMemoryFrames, Sampler, Selection, StackedFrames,
-    WindowSpec,
-};
-use ptpdata_schemas::{FeatureKind, Store};
-use ptpdata_trainer::models::{Backbone, EncoderConfig};
-use ptpdata_trainer::policy::{ActionNorm, Normalizer};
+use ptpdata_sampler::WindowSpec;
+use ptpdata_schemas::Store;
+use ptpdata_trainer::models::Backbone;
+use ptpdata_trainer::policy::ActionNorm;
 use ptpdata_trainer::ptp::Ptp;
-use ptpdata_trainer::train::{train_model, DecoderData, ImageModel, StepLog, TrainOptions};
-use ptpdata_trainer::transformer::DecoderConfig;
+use ptpdata_trainer::setup::{ImageInputs, Prepared, Recipe};
+use ptpdata_trainer::train::{train_model, StepLog, TrainOptions};
 
 use crate::util::print_json;
 
@@ -166,7 +162,7 @@ pub struct ImageArgs {
     #[arg(long, default_value = "resnet18", value_parser = choices::<Backbone>(Backbone::NAMES))]
     backbone: Backbone,
     /// Random crop at training, centre crop at eval (default: 90 % of the image, 84 → 76).
-    #[arg(long, value_parser = parse_hw)]
+    #[arg(long, value_parser = crate::choices::parse_hw)]
     crop: Option<[usize; 2]>,
     /// Feature per camera.
     #[arg(long, default_value_t = 64)]
@@ -198,7 +194,7 @@ pub struct DecoderArgs {
 }
 
 /// The observation normalisation rules `--obs-norm` takes (`train decoder`, `experiment`).
-pub const OBS_NORMS: [&str; 5] = ["auto", "none", "maxabs", "hybrid", "minmax"];
+pub use ptpdata_trainer::setup::OBS_NORMS;
 
 /// `train policy` options.
 #[derive(clap::Args, Debug)]
@@ -211,16 +207,6 @@ pub struct PolicyArgs {
     end_to_end: bool,
 }
 
-fn parse_hw(s: &str) -> Result<[usize; 2], String> {
-    let (h, w) = s
-        .split_once('x')
-        .ok_or_else(|| format!("{s:?} is not HxW"))?;
-    Ok([
-        h.parse().map_err(|e| format!("{s:?}: {e}"))?,
-        w.parse().map_err(|e| format!("{s:?}: {e}"))?,
-    ])
-}
-
 impl TrainCommand {
     pub fn run(self) -> anyhow::Result<i32> {
         match self {
@@ -231,24 +217,21 @@ impl TrainCommand {
     }
 }
 
-/// The store's default action feature.
-pub fn action_key(store: &Store, given: &Option<String>) -> anyhow::Result<String> {
-    match given {
-        Some(a) => Ok(a.clone()),
-        None => store
-            .manifest()
-            .features
-            .iter()
-            .find(|f| f.kind == FeatureKind::Action)
-            .map(|f| f.name.clone())
-            .context("the store has no action feature; name one with --action"),
-    }
-}
-
 impl Common {
-    fn spec(&self, n_obs: usize, horizon: usize) -> WindowSpec {
+    /// The data and model options of this run, with the command's window defaults.
+    fn recipe(&self, n_obs: usize, horizon: usize) -> Recipe {
         let (n_obs, horizon) = (self.n_obs.unwrap_or(n_obs), self.horizon.unwrap_or(horizon));
-        WindowSpec::training(n_obs, horizon, self.subsample)
+        Recipe {
+            spec: WindowSpec::training(n_obs, horizon, self.subsample),
+            val_ratio: self.val_ratio,
+            seed: self.seed,
+            action: self.action.clone(),
+            action_norm: self.action_norm,
+            layers: self.layers,
+            heads: self.heads,
+            width: self.width,
+            dropout: self.dropout,
+        }
     }
 
     fn options(&self, ptp: Ptp) -> TrainOptions {
@@ -269,19 +252,6 @@ impl Common {
         }
     }
 
-    fn selections(&self) -> (Selection, Selection) {
-        (
-            Selection::Train {
-                val_ratio: self.val_ratio,
-                seed: self.seed,
-            },
-            Selection::Val {
-                val_ratio: self.val_ratio,
-                seed: self.seed,
-            },
-        )
-    }
-
     fn device(&self) -> anyhow::Result<ptpdata_trainer::tch::Device> {
         let threads = self
             .threads
@@ -290,66 +260,15 @@ impl Common {
         Ok(ptpdata_cache_store::encoder::parse_device(&self.device)?)
     }
 
-    /// Refuses to train over a run in `--out` unless `--resume` continues it or `--overwrite`
-    /// replaces it (then its checkpoints, metrics and plot go first, so that nothing of the old
-    /// run is mistaken for the new one's).
-    fn check_out(&self) -> anyhow::Result<()> {
-        if self.resume {
-            return Ok(());
-        }
-        let ours = |n: &str| {
-            n == "checkpoint"
-                || n.starts_with("checkpoint-")
-                || n == "metrics.csv"
-                || n == "loss.png"
-        };
-        let found: Vec<PathBuf> = std::fs::read_dir(&self.out)
-            .into_iter()
-            .flatten()
-            .flatten()
-            .filter(|e| ours(&e.file_name().to_string_lossy()))
-            .map(|e| e.path())
-            .collect();
-        if found.is_empty() {
-            return Ok(());
-        }
-        if !self.overwrite {
-            let step = std::fs::read(self.out.join("checkpoint").join("train.json"))
-                .ok()
-                .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
-                .and_then(|v| v.get("step").and_then(|s| s.as_u64()));
-            anyhow::bail!(
-                "{} already holds a run ({}): pass --resume to continue it or --overwrite to train \
-                 a new one in its place",
-                self.out.display(),
-                match step {
-                    Some(s) => format!("checkpoint at step {s}"),
-                    None => "metrics.csv or checkpoints".into(),
-                }
-            );
-        }
-        for p in found {
-            let r = if p.is_dir() {
-                std::fs::remove_dir_all(&p)
-            } else {
-                std::fs::remove_file(&p)
-            };
-            r.with_context(|| format!("--overwrite: cannot remove {}", p.display()))?;
-        }
-        Ok(())
-    }
-
     /// Runs the loop with a progress bar, writes the plot, prints the report.
     fn train(
         &self,
-        data: &DecoderData,
-        cfg: DecoderConfig,
-        image: Option<ImageModel>,
+        prepared: &Prepared,
         ptp: Ptp,
         what: &str,
         color_jitter: bool,
     ) -> anyhow::Result<i32> {
-        self.check_out()?;
+        ptpdata_trainer::setup::claim_run_dir(&self.out, self.resume, self.overwrite)?;
         let device = self.device()?;
         let mut opts = self.options(ptp);
         opts.color_jitter = color_jitter;
@@ -369,9 +288,9 @@ impl Common {
         };
         let mut last_val = None;
         let report = train_model(
-            data,
-            cfg,
-            image,
+            &prepared.data(),
+            prepared.config.clone(),
+            prepared.image.clone(),
             opts,
             device,
             &self.out,
@@ -392,7 +311,7 @@ impl Common {
         bar.finish_and_clear();
         let report = report.with_context(|| format!("training into {}", self.out.display()))?;
         let plot = self.out.join("loss.png");
-        crate::plot::loss_plot(&self.out.join("metrics.csv"), &plot)
+        ptpdata_experiment::plot::loss_plot(&self.out.join("metrics.csv"), &plot)
             .with_context(|| format!("cannot draw {}", plot.display()))?;
         if self.json {
             print_json(&report)?;
@@ -424,272 +343,31 @@ impl Common {
     }
 }
 
-fn normalizer(store: &Store, action: &str, rule: ActionNorm) -> anyhow::Result<Normalizer> {
-    let st = store.stats()?;
-    let a = st
-        .features
-        .get(action)
-        .with_context(|| format!("stats.json has no {action:?}"))?;
-    Ok(Normalizer::from_stats(rule, &a.min, &a.max))
-}
-
 impl DecoderArgs {
     fn run(&self) -> anyhow::Result<i32> {
         let c = &self.common;
         let store = Store::open(&c.store)?;
-        let action = action_key(&store, &c.action)?;
-        let entry = CacheEntry::open(&store, &self.cache)?;
-        let spec = c.spec(16, 32);
-        let (tr, va) = c.selections();
-        let train = cached_sampler(&store, &entry, spec, &action, &tr, Access::Mmap)?;
-        let val = if c.val_ratio > 0.0 {
-            Some(cached_sampler(
-                &store,
-                &entry,
-                spec,
-                &action,
-                &va,
-                Access::Mmap,
-            )?)
-        } else {
-            None
-        };
-        let (dims, action_dim) = train.dims();
-        let cfg = DecoderConfig {
-            layers: c.layers,
-            heads: c.heads,
-            width: c.width,
-            dropout: c.dropout,
-            ..DecoderConfig::paper(action_dim, dims[0], spec.n_obs, spec.horizon)
-        };
-        let rule = match self.obs_norm.as_str() {
-            "auto" if entry.manifest.encoder.kind == "identity" => "maxabs",
-            "auto" => "none",
-            m => m,
-        };
-        let obs_normalizer = match rule {
-            "none" => None,
-            r => Some(obs_normalizer(&entry, &store, r)?),
-        };
-        let data = DecoderData {
-            train: &train,
-            val: val.as_ref(),
-            normalizer: normalizer(&store, &action, c.action_norm)?,
-            obs_normalizer,
-            action_key: action,
-            cache_key: Some(entry.manifest.key.clone()),
-            store_content_hash: store.manifest().content_hash.clone(),
-        };
-        c.train(&data, cfg, None, Ptp::Full, "stage 2", false)
+        let prepared = c
+            .recipe(16, 32)
+            .decoder(&store, &self.cache, &self.obs_norm)?;
+        c.train(&prepared, Ptp::Full, "stage 2", false)
     }
-}
-
-/// The observation normaliser `rule` (`maxabs`, `hybrid`, `minmax`) over every embedding of a
-/// cache entry of `store`.
-fn obs_normalizer(entry: &CacheEntry, store: &Store, rule: &str) -> anyhow::Result<Normalizer> {
-    let (lo, hi) = obs_range(entry)?;
-    Ok(match rule {
-        "maxabs" => Normalizer::from_max_abs(&lo, &hi),
-        "minmax" => Normalizer::from_range(&lo, &hi),
-        "hybrid" => {
-            // The entry's rows: the module's output (unchanged: an encoder's features), then
-            // the appended store features by name.
-            let spec = &entry.manifest.preprocessing.spec;
-            let mut dims = vec![true; spec.output_dim.unwrap_or(0)];
-            let mut feats = Vec::new();
-            for name in &spec.append {
-                let (_, f) = store.feature(name).ok_or_else(|| {
-                    anyhow::anyhow!(
-                        "cache entry {} appends feature {name:?}, which the store lacks",
-                        entry.manifest.key
-                    )
-                })?;
-                feats.push((name.clone(), f.elements()));
-            }
-            dims.extend(ptpdata_trainer::policy::quaternion_dims(&feats));
-            anyhow::ensure!(
-                dims.len() == lo.len(),
-                "cache entry {}: its spec describes {} dimensions, its rows have {}",
-                entry.manifest.key,
-                dims.len(),
-                lo.len()
-            );
-            Normalizer::hybrid(&lo, &hi, &dims)
-        }
-        other => anyhow::bail!("unknown observation normalisation {other:?}"),
-    })
-}
-
-/// Per-dimension minima and maxima over every embedding of a cache entry.
-fn obs_range(entry: &CacheEntry) -> anyhow::Result<(Vec<f64>, Vec<f64>)> {
-    use ptpdata_sampler::Frames;
-    let frames = ptpdata_cache_store::CachedFrames::open(entry, Access::Mmap)?;
-    let d = frames.embedding_dim();
-    let (mut lo, mut hi) = (vec![f64::INFINITY; d], vec![f64::NEG_INFINITY; d]);
-    let n = entry.manifest.frames;
-    let mut buf = Vec::new();
-    for start in (0..n).step_by(4096) {
-        let rows: Vec<u64> = (start..(start + 4096).min(n)).collect();
-        buf.resize(rows.len() * d, 0.0);
-        frames.gather(0, &rows, &mut buf);
-        for row in buf.chunks_exact(d) {
-            for (k, &v) in row.iter().enumerate() {
-                lo[k] = lo[k].min(f64::from(v));
-                hi[k] = hi[k].max(f64::from(v));
-            }
-        }
-    }
-    anyhow::ensure!(n > 0, "cache entry {} has no frames", entry.manifest.key);
-    Ok((lo, hi))
-}
-
-/// The image model of a store and the frames it samples from: the cameras (`uint8` in memory)
-/// then the low-dim observations, then the action column last.
-pub fn image_model(
-    store: &Store,
-    image_keys: Option<Vec<String>>,
-    lowdim_keys: Option<Vec<String>>,
-    backbone: Backbone,
-    crop: Option<[usize; 2]>,
-    feature_dim: usize,
-    action: &str,
-) -> anyhow::Result<(ImageModel, std::sync::Arc<dyn Frames>, Vec<usize>)> {
-    let feats = &store.manifest().features;
-    let image_keys = image_keys.unwrap_or_else(|| {
-        feats
-            .iter()
-            .filter(|f| f.is_image())
-            .map(|f| f.name.clone())
-            .collect()
-    });
-    anyhow::ensure!(!image_keys.is_empty(), "the store has no image features");
-    let lowdim_keys = lowdim_keys.unwrap_or_else(|| {
-        feats
-            .iter()
-            .filter(|f| {
-                // robomimic's `obs.*`, LeRobot's and the collectors' `observation.*` (not the
-                // raw simulator `states`, nor the collectors' object pose: robomimic's and
-                // Diffusion Policy's image configs observe the robot and the cameras only)
-                !f.is_image()
-                    && f.kind == FeatureKind::State
-                    && (f.name.starts_with("obs.") || f.name.starts_with("observation."))
-                    && f.name != ptpdata_sim::OBJECT_KEY
-            })
-            .map(|f| f.name.clone())
-            .collect()
-    });
-    let shape = store
-        .feature(&image_keys[0])
-        .map(|(_, f)| f.shape.clone())
-        .with_context(|| format!("no image feature {:?}", image_keys[0]))?;
-    anyhow::ensure!(shape.len() == 3, "{} is not [H, W, C]", image_keys[0]);
-    let crop = crop.unwrap_or([
-        (shape[0] as f64 * 0.9).round() as usize,
-        (shape[1] as f64 * 0.9).round() as usize,
-    ]);
-    let cams: std::sync::Arc<dyn Frames> =
-        std::sync::Arc::new(ImageFrames::load(store, &image_keys)?);
-    let mut cols = lowdim_keys.clone();
-    cols.push(action.to_string());
-    let low = InMemoryFrames::load(store, &cols)?;
-    let lowdim_dims: Vec<usize> = (0..lowdim_keys.len()).map(|i| low.dim(i)).collect();
-    let frames: std::sync::Arc<dyn Frames> =
-        std::sync::Arc::new(StackedFrames::new(vec![cams, std::sync::Arc::new(low)]));
-    // the low-dim observations are normalised to [-1, 1] from the store's statistics (DP)
-    let stats = store.stats()?;
-    let (mut lo, mut hi) = (Vec::new(), Vec::new());
-    for k in &lowdim_keys {
-        let f = stats
-            .features
-            .get(k)
-            .with_context(|| format!("stats.json has no {k:?}"))?;
-        lo.extend_from_slice(&f.min);
-        hi.extend_from_slice(&f.max);
-    }
-    let norm = ptpdata_trainer::policy::Normalizer::from_min_max(&lo, &hi);
-    let encoder = EncoderConfig {
-        backbone,
-        cameras: image_keys.len(),
-        image: [shape[2], crop[0], crop[1]],
-        keypoints: 32,
-        feature_dim,
-        lowdim_dim: lowdim_dims.iter().sum(),
-        lowdim_scale: norm.scale,
-        lowdim_offset: norm.offset,
-        signed_images: true,
-    };
-    let obs_cols: Vec<usize> = (0..image_keys.len() + lowdim_keys.len()).collect();
-    Ok((
-        ImageModel {
-            encoder,
-            store_image: [shape[0], shape[1], shape[2]],
-            image_keys,
-            lowdim_keys,
-            lowdim_dims,
-        },
-        frames,
-        obs_cols,
-    ))
 }
 
 impl ImageArgs {
     fn run(&self, n_obs: usize, horizon: usize, ptp: Ptp, what: &str) -> anyhow::Result<i32> {
         let c = &self.common;
         let store = Store::open(&c.store)?;
-        let action = action_key(&store, &c.action)?;
-        let spec = c.spec(n_obs, horizon);
-        let (model, frames, obs_cols) = image_model(
-            &store,
-            self.image_keys.clone(),
-            self.lowdim_keys.clone(),
-            self.backbone,
-            self.crop,
-            self.feature_dim,
-            &action,
-        )?;
-        let action_col = obs_cols.len();
-        let (tr, va) = c.selections();
-        let train = Sampler::new(
-            spec,
-            select_episodes(&store, &tr)?,
-            frames.clone(),
-            obs_cols.clone(),
-            action_col,
-        )?;
-        let val = if c.val_ratio > 0.0 {
-            Some(Sampler::new(
-                spec,
-                select_episodes(&store, &va)?,
-                frames,
-                obs_cols,
-                action_col,
-            )?)
-        } else {
-            None
+        let inputs = ImageInputs {
+            image_keys: self.image_keys.clone(),
+            lowdim_keys: self.lowdim_keys.clone(),
+            skip: &[ptpdata_sim::OBJECT_KEY],
+            backbone: self.backbone,
+            crop: self.crop,
+            feature_dim: self.feature_dim,
         };
-        let action_dim = train.dims().1;
-        let cfg = DecoderConfig {
-            layers: c.layers,
-            heads: c.heads,
-            width: c.width,
-            dropout: c.dropout,
-            ..DecoderConfig::paper(
-                action_dim,
-                model.encoder.output_dim(),
-                spec.n_obs,
-                spec.horizon,
-            )
-        };
-        let data = DecoderData {
-            train: &train,
-            val: val.as_ref(),
-            normalizer: normalizer(&store, &action, c.action_norm)?,
-            obs_normalizer: None,
-            action_key: action,
-            cache_key: None,
-            store_content_hash: store.manifest().content_hash.clone(),
-        };
-        let code = c.train(&data, cfg, Some(model), ptp, what, self.color_jitter)?;
+        let prepared = c.recipe(n_obs, horizon).image(&store, &inputs)?;
+        let code = c.train(&prepared, ptp, what, self.color_jitter)?;
         if what == "stage 1" && !c.json {
             eprintln!(
                 "encode the store with it: ptpdata cache --encoder {} {}",
@@ -699,23 +377,4 @@ impl ImageArgs {
         }
         Ok(code)
     }
-}
-
-/// End-to-end windows over a store (all cameras, `obs.*` low-dim), for `ptpdata bench train`.
-pub fn image_sampler(
-    store: &Store,
-    spec: WindowSpec,
-    backbone: Backbone,
-) -> anyhow::Result<(ImageModel, Sampler)> {
-    let action = action_key(store, &None)?;
-    let (model, frames, obs_cols) = image_model(store, None, None, backbone, None, 64, &action)?;
-    let n = obs_cols.len();
-    let s = Sampler::new(
-        spec,
-        select_episodes(store, &Selection::All)?,
-        frames,
-        obs_cols,
-        n,
-    )?;
-    Ok((model, s))
 }

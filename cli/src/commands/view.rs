@@ -8,14 +8,13 @@
 //! arrow 60 — a second arrow build in every cold build.
 //! The PNG is drawn here, in Rust.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
 use anyhow::{bail, Context};
-use ptpdata_schemas::{FeatureKind, Store, Values};
 
-use crate::plot::{episode_plot, CameraFrames, Series};
 use crate::util::print_json;
+use ptpdata_experiment::plot::store_episode_plot;
 
 /// Arguments of `ptpdata view`.
 #[derive(clap::Args, Debug)]
@@ -59,7 +58,7 @@ impl Args {
                 bail!("--png draws a store's episode; for a cache entry or an eval run write a recording (leave out --png)");
             }
             let episode = self.episode.context("--episode N: which episode to draw")?;
-            let r = self.episode_png(episode, png)?;
+            let r = store_episode_plot(&self.target, episode, png)?;
             return self.report(r);
         }
         let mut args: Vec<std::ffi::OsString> = vec!["-m".into(), "ptpdata.view".into()];
@@ -155,70 +154,6 @@ impl Args {
             }
         }
         Ok(0)
-    }
-
-    fn episode_png(&self, episode: usize, png: &Path) -> anyhow::Result<serde_json::Value> {
-        let store = Store::open(&self.target)
-            .with_context(|| format!("cannot open store {}", self.target.display()))?;
-        let n_eps = store.episodes().len();
-        if episode >= n_eps {
-            bail!(
-                "{}: episode {episode} does not exist (the store has {n_eps})",
-                self.target.display()
-            );
-        }
-        let feats = store.manifest().features.clone();
-        let all: Vec<usize> = (0..feats.len()).collect();
-        let vals = store.read_episode_values(episode, &all)?;
-        let n = store.episodes()[episode].length as usize;
-        let mut cameras = Vec::new();
-        let (mut actions, mut state) = (Vec::new(), Vec::new());
-        for (f, v) in feats.iter().zip(&vals) {
-            if f.is_image() {
-                if let Values::Uint8(px) = v {
-                    cameras.push(CameraFrames {
-                        name: f.name.clone(),
-                        h: f.shape[0],
-                        w: f.shape[1],
-                        c: f.shape[2],
-                        px,
-                    });
-                }
-                continue;
-            }
-            let d = f.elements().max(1);
-            let target = match f.kind {
-                FeatureKind::Action => &mut actions,
-                FeatureKind::State => &mut state,
-                _ => continue,
-            };
-            for j in 0..d {
-                target.push(Series {
-                    name: if d == 1 {
-                        f.name.clone()
-                    } else {
-                        format!("{}[{j}]", f.name)
-                    },
-                    values: (0..n).map(|t| v.get_f64(t * d + j)).collect(),
-                });
-            }
-        }
-        let title = format!(
-            "{} episode {episode} ({})  {n} frames",
-            store.manifest().dataset_name,
-            store.episodes()[episode].source_name
-        );
-        let panels = [("actions", actions), ("state", state)];
-        let panels: Vec<(&str, Vec<Series>)> =
-            panels.into_iter().filter(|(_, s)| !s.is_empty()).collect();
-        episode_plot(&title, n, &cameras, &panels, png)?;
-        Ok(serde_json::json!({
-            "png": png.display().to_string(),
-            "episode": episode,
-            "frames": n,
-            "cameras": cameras.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
-            "series": panels.iter().map(|(k, s)| (k.to_string(), s.len())).collect::<std::collections::BTreeMap<_, _>>(),
-        }))
     }
 }
 

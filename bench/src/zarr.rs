@@ -9,13 +9,13 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-use anyhow::{bail, Context};
+use crate::{bail, Context};
 use serde::Serialize;
 
-use super::bench::{median, timed, Run};
-use crate::util::print_json;
+use crate::output::print_json;
+use crate::process::{median, timed, Run};
 
-const MAKE_PY: &str = include_str!("../../../bench/make_pusht_shaped.py");
+const MAKE_PY: &str = include_str!("../make_pusht_shaped.py");
 
 #[derive(clap::Args, Debug)]
 pub struct ZarrBench {
@@ -25,7 +25,7 @@ pub struct ZarrBench {
     /// Where the generated data and the stores go (the data is reused between runs).
     #[arg(long, default_value = ".cache/bench")]
     pub dir: PathBuf,
-    /// Python with zarr + h5py (default: .venv/bin/python, made by scripts/setup.sh).
+    /// Python with zarr + h5py (default: .venv/bin/python, made by scripts/setup.sh --dev).
     #[arg(long, env = "PTPDATA_PYTHON", default_value = ".venv/bin/python")]
     pub python: PathBuf,
     /// Runs of each; medians are reported.
@@ -50,10 +50,10 @@ struct ZarrResult {
 }
 
 impl ZarrBench {
-    pub fn run(&self) -> anyhow::Result<i32> {
+    pub fn run(&self) -> crate::Result<i32> {
         if !self.python.exists() {
             bail!(
-                "{} not found: run scripts/setup.sh (it makes the project venv with zarr and h5py) or pass --python",
+                "{} not found: run scripts/setup.sh --dev (it makes the project venv with zarr and h5py) or pass --python",
                 self.python.display()
             );
         }
@@ -85,7 +85,7 @@ impl ZarrBench {
         }
         let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&marker)?)?;
         let exe = std::env::current_exe()?;
-        let ingest = |src: &str, out: &str| -> anyhow::Result<Run> {
+        let ingest = |src: &str, out: &str| -> crate::Result<Run> {
             let mut cmd = Command::new(&exe);
             cmd.args(["ingest", "--overwrite", "--quiet", "--out"])
                 .arg(dir.join(out))

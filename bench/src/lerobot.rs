@@ -9,12 +9,12 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-use anyhow::{bail, Context};
+use crate::{bail, Context};
 use ptpdata_ingest::synth::{write_robomimic, SynthSpec};
 use serde::Serialize;
 
-use super::bench::{median, pin_to_one_cpu, timed, Run};
-use crate::util::{human_bytes, print_json};
+use crate::output::{human_bytes, print_json};
+use crate::process::{median, pin_to_one_cpu, timed, Run};
 
 #[derive(clap::Args, Debug)]
 pub struct LerobotBench {
@@ -78,10 +78,10 @@ impl LerobotBench {
         cmd
     }
 
-    pub fn run(&self) -> anyhow::Result<i32> {
+    pub fn run(&self) -> crate::Result<i32> {
         if Command::new(&self.ffmpeg).arg("-version").output().is_err() {
             bail!(
-                "{} not found: run scripts/setup.sh (it installs Debian's ffmpeg) or pass --ffmpeg",
+                "{} not found: run scripts/setup.sh --dev (it installs Debian's ffmpeg) or pass --ffmpeg",
                 self.ffmpeg.display()
             );
         }
@@ -132,7 +132,7 @@ impl LerobotBench {
                 ],
             ] {
                 let st = Command::new(&exe).args(&args).status()?;
-                anyhow::ensure!(st.success(), "{args:?} failed");
+                crate::ensure!(st.success(), "{args:?} failed");
             }
             let _ = std::fs::remove_file(&h5);
             let _ = std::fs::remove_dir_all(&store);
@@ -156,7 +156,7 @@ impl LerobotBench {
             .sum();
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let store = self.dir.join("lerobot-bench.store");
-        let ours = |threads: usize| -> anyhow::Result<Run> {
+        let ours = |threads: usize| -> crate::Result<Run> {
             let mut cmd = Command::new(&exe);
             if threads == 1 {
                 pin_to_one_cpu(&mut cmd);
@@ -175,7 +175,7 @@ impl LerobotBench {
         };
         // The floor: every camera decoded to raw RGB and thrown away — all cameras at once with
         // FFmpeg's own threading, or one after another on one pinned core with one thread.
-        let floor = |one_core: bool| -> anyhow::Result<Run> {
+        let floor = |one_core: bool| -> crate::Result<Run> {
             let t0 = std::time::Instant::now();
             let mut peak = 0;
             if one_core {
@@ -185,7 +185,7 @@ impl LerobotBench {
                     peak = peak.max(timed(&mut cmd)?.0.peak_rss_bytes);
                 }
             } else {
-                let runs: Vec<ptpdata_bench::Result<Run>> = std::thread::scope(|s| {
+                let runs: Vec<crate::Result<Run>> = std::thread::scope(|s| {
                     let hs: Vec<_> = videos
                         .iter()
                         .map(|v| {
@@ -214,7 +214,7 @@ impl LerobotBench {
             fo.push(floor(true)?);
         }
         let check = ptpdata_schemas::Store::open(&store)?;
-        anyhow::ensure!(
+        crate::ensure!(
             check.manifest().num_frames == frames,
             "store has {} frames, expected {frames}",
             check.manifest().num_frames

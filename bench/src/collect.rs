@@ -11,7 +11,7 @@ use ptpdata_sim::collect::{collect, CollectOptions, CollectReport, Task};
 use ptpdata_sim::square::SquareEnv;
 use serde::Serialize;
 
-use crate::util::print_json;
+use crate::output::print_json;
 
 /// Which tasks to time.
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
@@ -54,8 +54,8 @@ struct Result {
 }
 
 impl CollectBench {
-    fn bench<E: Task>(&self, camera: &'static str, cores: usize) -> anyhow::Result<Result> {
-        let run = |workers: usize| -> anyhow::Result<CollectReport> {
+    fn bench<E: Task>(&self, camera: &'static str, cores: usize) -> crate::Result<Result> {
+        let run = |workers: usize| -> crate::Result<CollectReport> {
             let opts = CollectOptions {
                 episodes: self.episodes,
                 seed: 0,
@@ -97,7 +97,7 @@ impl CollectBench {
         })
     }
 
-    pub fn run(&self) -> anyhow::Result<i32> {
+    pub fn run(&self) -> crate::Result<i32> {
         std::fs::create_dir_all(&self.dir)?;
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let mut results = Vec::new();

@@ -1,11 +1,11 @@
 //! `ptpdata bench cache`: the full cache build against the bare encoder forward on the same
 //! batches, bytes on disk, and how the sampler reads the result (mmap vs decoded shards).
 
-use crate::choices::choices;
+use clap::builder::TypedValueParser as _;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::Context;
+use crate::Context;
 use ptpdata_cache_store::tch::{self, nn};
 use ptpdata_cache_store::{
     build, for_each_batch, Access, BuildOptions, CacheEntry, EncoderSpec, ImageInput,
@@ -17,7 +17,7 @@ use ptpdata_schemas::{Store, WriteMode};
 use ptpdata_trainer::models::{Backbone, EncoderConfig, ObsEncoder};
 use serde::Serialize;
 
-use crate::util::{human_bytes, print_json};
+use crate::output::{human_bytes, print_json};
 
 /// Arguments of `ptpdata bench cache`.
 #[derive(clap::Args, Debug)]
@@ -26,7 +26,7 @@ pub struct CacheBench {
     #[arg(long, default_value_t = 2000)]
     pub frames: usize,
     /// Encoder trunk: resnet18 (the paper's) or small-cnn.
-    #[arg(long, default_value = "resnet18", value_parser = choices::<Backbone>(Backbone::NAMES))]
+    #[arg(long, default_value = "resnet18", value_parser = clap::builder::PossibleValuesParser::new(Backbone::NAMES).try_map(|s| s.parse::<Backbone>()))]
     pub backbone: Backbone,
     /// Frames per forward pass.
     #[arg(long, default_value_t = 64)]
@@ -105,7 +105,7 @@ fn drop_page_cache(entry: &CacheEntry) {
 
 /// The generated store of the cache and train benchmarks: `frames` frames of two 84x84 cameras
 /// and low-dim observations (robomimic layout, 100-frame demos), in `dir/store` (reused).
-pub(crate) fn bench_store(dir: &std::path::Path, frames: usize) -> anyhow::Result<Store> {
+pub(crate) fn bench_store(dir: &std::path::Path, frames: usize) -> crate::Result<Store> {
     let store_dir = dir.join("store");
     if let Ok(s) = Store::open(&store_dir) {
         if s.manifest().num_frames as usize == frames {
@@ -163,7 +163,7 @@ impl CacheBench {
         store: &Store,
         entry: &CacheEntry,
         what: &str,
-    ) -> anyhow::Result<Vec<SamplerRead>> {
+    ) -> crate::Result<Vec<SamplerRead>> {
         let order = Order {
             batch_size: 64,
             seed: Some(1),
@@ -186,7 +186,7 @@ impl CacheBench {
                 access,
             )?;
             let open_seconds = t.elapsed().as_secs_f64();
-            let (n, secs) = super::bench_sampler::one_thread(&s, order, self.seconds);
+            let (n, secs) = crate::sampler::one_thread(&s, order, self.seconds);
             out.push(SamplerRead {
                 access: format!("{name}{what}"),
                 open_seconds,
@@ -196,7 +196,7 @@ impl CacheBench {
         Ok(out)
     }
 
-    pub fn run(&self) -> anyhow::Result<i32> {
+    pub fn run(&self) -> crate::Result<i32> {
         let threads = self
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
@@ -259,7 +259,7 @@ impl CacheBench {
         let entry = CacheEntry::open(&store, &report.key)?;
         let mut sampler = self.sampler_reads(&store, &entry, "")?;
         let big_dir = self.dir.join("sampler-store");
-        let big_frames = (super::bench_sampler::EPISODES * super::bench_sampler::LEN) as u64;
+        let big_frames = (crate::sampler::EPISODES * crate::sampler::LEN) as u64;
         if Store::open(&big_dir)
             .map(|s| s.manifest().num_frames != big_frames)
             .unwrap_or(true)
@@ -268,7 +268,7 @@ impl CacheBench {
                 "generating {} ({big_frames} frames of 137-d embeddings) …",
                 big_dir.display()
             );
-            super::bench_sampler::make_store(&big_dir)?;
+            crate::sampler::make_store(&big_dir)?;
         }
         let big = Store::open(&big_dir)?;
         let mut id = ptpdata_cache_store::open_encoder(

@@ -1,19 +1,20 @@
 //! `ptpdata bench s3`: a store on S3-compatible object storage against the same store on local
 //! disk, in one run: windows per second streamed (the streaming sampler, ranged Parquet reads)
 //! and embedding-cache builds with one and two shards. Without `--endpoint` it starts moto's
-//! server on loopback (`.venv/bin/moto_server`, installed by scripts/setup.sh), as the tests do.
+//! server on loopback (`.venv/bin/moto_server`, installed by scripts/setup.sh --dev), as the tests do.
 
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context};
+use crate::{bail, Context};
 use ptpdata_sampler::{Selection, StreamingSampler, WindowSpec};
 use ptpdata_schemas::Store;
 use serde::Serialize;
 
-use crate::util::{peak_rss_mib, print_json};
+use crate::output::print_json;
+use crate::process::peak_rss_mib;
 
 #[derive(clap::Args, Debug)]
 pub struct S3Bench {
@@ -87,10 +88,10 @@ impl Drop for Moto {
     }
 }
 
-fn start_moto(bin: &Path, bucket: &str) -> anyhow::Result<(Moto, String)> {
+fn start_moto(bin: &Path, bucket: &str) -> crate::Result<(Moto, String)> {
     if !bin.exists() {
         bail!(
-            "{} not found: run scripts/setup.sh (it installs moto[server] into .venv), or pass --endpoint",
+            "{} not found: run scripts/setup.sh --dev (it installs moto[server] into .venv), or pass --endpoint",
             bin.display()
         );
     }
@@ -125,7 +126,7 @@ fn start_moto(bin: &Path, bucket: &str) -> anyhow::Result<(Moto, String)> {
     }
 }
 
-fn stream(store: &Store, seconds: f64) -> anyhow::Result<Streamed> {
+fn stream(store: &Store, seconds: f64) -> crate::Result<Streamed> {
     let s = StreamingSampler::new(
         store,
         WindowSpec::PTP_LONG,
@@ -160,10 +161,10 @@ fn stream(store: &Store, seconds: f64) -> anyhow::Result<Streamed> {
 }
 
 impl S3Bench {
-    pub fn run(&self) -> anyhow::Result<i32> {
+    pub fn run(&self) -> crate::Result<i32> {
         std::fs::create_dir_all(&self.dir)?;
         let store_dir = self.dir.join("sampler-store");
-        use super::bench_sampler::{make_store, EPISODES, LEN};
+        use crate::sampler::{make_store, EPISODES, LEN};
         if Store::open(&store_dir)
             .map(|s| s.manifest().num_frames as usize != EPISODES * LEN)
             .unwrap_or(true)
@@ -236,7 +237,7 @@ impl S3Bench {
                     }
                     c.spawn().context("cannot start a cache build")
                 })
-                .collect::<anyhow::Result<_>>()?;
+                .collect::<crate::Result<_>>()?;
             for c in children {
                 let o = c.wait_with_output()?;
                 if !o.status.success() {
@@ -286,8 +287,8 @@ impl S3Bench {
                 "  s3 loopback  {:>10.0} windows/s  ({:.2}x local; {} fetched, store {})",
                 res.s3.windows_per_second,
                 res.ratio_s3_vs_local,
-                crate::util::human_bytes(res.s3.bytes_fetched.unwrap_or(0)),
-                crate::util::human_bytes(res.store_bytes)
+                crate::output::human_bytes(res.s3.bytes_fetched.unwrap_or(0)),
+                crate::output::human_bytes(res.store_bytes)
             );
             for c in &res.cache_build {
                 println!(

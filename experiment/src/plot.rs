@@ -1,9 +1,12 @@
-//! `loss.png`: training and validation loss against step, log-scale, drawn straight into an RGB
-//! buffer (a plotting library would be most of this binary's dependencies for one chart).
+//! The PNG charts ptpdata writes — `loss.png` of a training run, the episode summary of `ptpdata
+//! view --png`, and (in [`crate::report`]) `results.png` of an experiment — drawn straight into
+//! an RGB buffer: a plotting library would be most of the binary's dependencies for three charts.
 
 use std::path::Path;
 
-use anyhow::Context;
+use ptpdata_schemas::{FeatureKind, Store, Values};
+
+use crate::{io, Error, Result};
 
 const W: usize = 720;
 const H: usize = 400;
@@ -68,14 +71,14 @@ fn glyph(c: char) -> [u8; 5] {
     }
 }
 
-struct Canvas {
+pub(crate) struct Canvas {
     px: Vec<u8>,
     w: usize,
     h: usize,
 }
 
 impl Canvas {
-    fn new(w: usize, h: usize) -> Canvas {
+    pub(crate) fn new(w: usize, h: usize) -> Canvas {
         Canvas {
             px: vec![255; w * h * 3],
             w,
@@ -83,14 +86,14 @@ impl Canvas {
         }
     }
 
-    fn set(&mut self, x: i64, y: i64, c: [u8; 3]) {
+    pub(crate) fn set(&mut self, x: i64, y: i64, c: [u8; 3]) {
         if x >= 0 && y >= 0 && (x as usize) < self.w && (y as usize) < self.h {
             let i = (y as usize * self.w + x as usize) * 3;
             self.px[i..i + 3].copy_from_slice(&c);
         }
     }
 
-    fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), c: [u8; 3]) {
+    pub(crate) fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), c: [u8; 3]) {
         let n = ((x1 - x0).abs().max((y1 - y0).abs()) as usize).max(1);
         for i in 0..=n {
             let t = i as f64 / n as f64;
@@ -102,7 +105,7 @@ impl Canvas {
         }
     }
 
-    fn text(&mut self, x: i64, y: i64, s: &str, c: [u8; 3]) {
+    pub(crate) fn text(&mut self, x: i64, y: i64, s: &str, c: [u8; 3]) {
         for (k, ch) in s.chars().enumerate() {
             for (r, bits) in glyph(ch).iter().enumerate() {
                 for b in 0..3 {
@@ -120,9 +123,8 @@ impl Canvas {
 }
 
 /// Reads `metrics.csv` (step, lr, loss, grad_norm, val_loss, …) and writes the plot.
-pub fn loss_plot(metrics: &Path, out: &Path) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(metrics)
-        .with_context(|| format!("cannot read {}", metrics.display()))?;
+pub fn loss_plot(metrics: &Path, out: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(metrics).map_err(io(metrics, "cannot read"))?;
     let (mut train, mut val) = (Vec::new(), Vec::new());
     for line in text.lines().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
@@ -207,19 +209,22 @@ pub fn loss_plot(metrics: &Path, out: &Path) -> anyhow::Result<()> {
     write_png(out, &c)
 }
 
-fn write_png(path: &Path, c: &Canvas) -> anyhow::Result<()> {
+pub(crate) fn write_png(path: &Path, c: &Canvas) -> Result<()> {
     let rgb = &c.px;
-    let f =
-        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    let f = std::fs::File::create(path).map_err(io(path, "cannot create"))?;
     let mut enc = png::Encoder::new(std::io::BufWriter::new(f), c.w as u32, c.h as u32);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
-    let mut w = enc.write_header()?;
-    w.write_image_data(rgb)?;
+    let png_error = |source| Error::Png {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut w = enc.write_header().map_err(png_error)?;
+    w.write_image_data(rgb).map_err(png_error)?;
     Ok(())
 }
 
-const PALETTE: [[u8; 3]; 6] = [
+pub(crate) const PALETTE: [[u8; 3]; 6] = [
     [31, 119, 180],
     [255, 127, 14],
     [44, 160, 44],
@@ -229,186 +234,13 @@ const PALETTE: [[u8; 3]; 6] = [
 ];
 
 impl Canvas {
-    fn rect(&mut self, x0: f64, y0: f64, x1: f64, y1: f64, c: [u8; 3]) {
+    pub(crate) fn rect(&mut self, x0: f64, y0: f64, x1: f64, y1: f64, c: [u8; 3]) {
         for y in y0.min(y1).round() as i64..=y0.max(y1).round() as i64 {
             for x in x0.min(x1).round() as i64..=x0.max(x1).round() as i64 {
                 self.set(x, y, c);
             }
         }
     }
-}
-
-/// `results.png` of `ptpdata experiment`: left, decision accuracy and closed-loop success (1 and
-/// 8 samples) per policy with their 95 % intervals; right, the held-out validation loss of each
-/// run against its training wall time (from the runs' `metrics.csv`).
-pub fn results_plot(r: &serde_json::Value, out: &Path) -> anyhow::Result<()> {
-    let (w, h) = (1000usize, 440usize);
-    let mut c = Canvas::new(w, h);
-    let ink = [40, 40, 40];
-    let grey = [225, 225, 225];
-    let rows: Vec<&serde_json::Value> = r["variants"].as_array().into_iter().flatten().collect();
-    // left panel
-    let (x0, x1, y0, y1) = (50.0, 560.0, 40.0, 380.0);
-    let y = |v: f64| y1 - v.clamp(0.0, 1.0) * (y1 - y0);
-    for k in 0..=4 {
-        let v = k as f64 / 4.0;
-        c.line((x0, y(v)), (x1, y(v)), grey);
-        c.text(8, y(v) as i64 - 5, &format!("{:.0}%", 100.0 * v), ink);
-    }
-    c.line((x0, y0), (x0, y1), ink);
-    c.line((x0, y1), (x1, y1), ink);
-    let measures: [(&str, [u8; 3]); 3] = [
-        ("decision acc", PALETTE[1]),
-        ("success 1 sample", PALETTE[0]),
-        ("success 8 samples", PALETTE[2]),
-    ];
-    let group = (x1 - x0) / rows.len().max(1) as f64;
-    let bw = group / 4.5;
-    for (i, row) in rows.iter().enumerate() {
-        let gx = x0 + i as f64 * group + group * 0.12;
-        let vals = [
-            (
-                &row["offline"]["decision_accuracy"],
-                &row["offline"]["ci95"],
-            ),
-            (
-                &row["closed_loop"]["samples_1"]["success"],
-                &row["closed_loop"]["samples_1"]["ci95"],
-            ),
-            (
-                &row["closed_loop"]["samples_8"]["success"],
-                &row["closed_loop"]["samples_8"]["ci95"],
-            ),
-        ];
-        for (m, (v, ci)) in vals.iter().enumerate() {
-            let Some(v) = v.as_f64() else { continue };
-            let bx = gx + m as f64 * bw;
-            c.rect(bx, y(v), bx + bw - 3.0, y1, measures[m].1);
-            if let (Some(lo), Some(hi)) = (ci[0].as_f64(), ci[1].as_f64()) {
-                let cx = bx + bw / 2.0 - 1.5;
-                c.line((cx, y(lo)), (cx, y(hi)), ink);
-                c.line((cx - 4.0, y(lo)), (cx + 4.0, y(lo)), ink);
-                c.line((cx - 4.0, y(hi)), (cx + 4.0, y(hi)), ink);
-            }
-        }
-        let name = row["name"].as_str().unwrap_or("");
-        // every other name a line lower, so that long neighbours do not overlap
-        c.text(
-            gx as i64,
-            (y1 + 10.0) as i64 + (i % 2) as i64 * 14,
-            name,
-            ink,
-        );
-    }
-    for (m, (label, col)) in measures.iter().enumerate() {
-        let lx = 60 + m as i64 * 170;
-        c.rect(lx as f64, 12.0, lx as f64 + 10.0, 22.0, *col);
-        c.text(lx + 14, 12, label, ink);
-    }
-    // right panel: validation loss against wall time
-    let (px0, px1) = (640.0, 980.0);
-    let mut curves = Vec::new();
-    for row in &rows {
-        if row["name"]
-            .as_str()
-            .is_some_and(|n| n.ends_with("quarter") || n.ends_with("-best"))
-        {
-            // kept copies of h16-ptp's run: the same curve
-            continue;
-        }
-        let Some(ck) = row["checkpoint"].as_str() else {
-            continue;
-        };
-        let metrics = Path::new(ck).parent().map(|p| p.join("metrics.csv"));
-        let Some(text) = metrics.and_then(|m| std::fs::read_to_string(m).ok()) else {
-            continue;
-        };
-        // cached image variants start after stage 1 and the cache
-        let t0 = row["time_offset_seconds"].as_f64().unwrap_or(0.0);
-        let mut pts = Vec::new();
-        for line in text.lines().skip(1) {
-            let f: Vec<&str> = line.split(',').collect();
-            let step = f.first().and_then(|s| s.parse::<f64>().ok());
-            let val = f.get(4).and_then(|s| s.parse::<f64>().ok());
-            let sps = f.get(5).and_then(|s| s.parse::<f64>().ok());
-            if let (Some(st), Some(v), Some(sps)) = (step, val, sps) {
-                if v > 0.0 && sps > 0.0 {
-                    pts.push((t0 + st / sps, v.log10()));
-                }
-            }
-        }
-        curves.push((row["name"].as_str().unwrap_or("").to_string(), pts));
-    }
-    let tmax = curves
-        .iter()
-        .flat_map(|c| c.1.iter().map(|p| p.0))
-        .fold(1.0, f64::max);
-    let ls: Vec<f64> = curves
-        .iter()
-        .flat_map(|c| c.1.iter().map(|p| p.1))
-        .collect();
-    let (lo, hi) = ls
-        .iter()
-        .fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
-    let (lo, hi) = if ls.is_empty() {
-        (-2.0, 0.0)
-    } else {
-        (lo.floor(), hi.ceil().max(lo.floor() + 1.0))
-    };
-    let xy = |t: f64, v: f64| {
-        (
-            px0 + t / tmax * (px1 - px0),
-            y0 + (hi - v) / (hi - lo) * (y1 - y0),
-        )
-    };
-    let mut e = lo;
-    while e <= hi + 1e-9 {
-        let yy = y0 + (hi - e) / (hi - lo) * (y1 - y0);
-        c.line((px0, yy), (px1, yy), grey);
-        c.text(
-            px0 as i64 - 40,
-            yy as i64 - 5,
-            &format!("1e{}", e as i64),
-            ink,
-        );
-        e += 1.0;
-    }
-    c.line((px0, y0), (px0, y1), ink);
-    c.line((px0, y1), (px1, y1), ink);
-    for k in 0..=4 {
-        let t = tmax * k as f64 / 4.0;
-        c.text(
-            xy(t, lo).0 as i64 - 8,
-            (y1 + 10.0) as i64,
-            &format!("{}", t.round() as u64),
-            ink,
-        );
-    }
-    c.text(
-        px0 as i64 + 60,
-        (y1 + 30.0) as i64,
-        "train wall time (s)",
-        ink,
-    );
-    c.text(px0 as i64, 12, "val loss", ink);
-    for (i, (name, pts)) in curves.iter().enumerate() {
-        let col = PALETTE[(i + 3) % PALETTE.len()];
-        for p in pts.windows(2) {
-            c.line(xy(p[0].0, p[0].1), xy(p[1].0, p[1].1), col);
-        }
-        if let [p] = pts.as_slice() {
-            // a run validated once (the end-to-end baseline stopped by its time limit early)
-            let (x, y) = xy(p.0, p.1);
-            c.rect(x - 3.0, y - 3.0, x + 3.0, y + 3.0, col);
-        }
-        // three names a row, so that four or more runs stay on the canvas
-        let (lx, ly) = (
-            px0 as i64 + 90 + (i % 3) as i64 * 90,
-            12 + (i / 3) as i64 * 14,
-        );
-        c.text(lx, ly, name, col);
-    }
-    write_png(out, &c)
 }
 
 /// One series of [`episode_plot`]: a name and a value per frame.
@@ -435,7 +267,7 @@ pub fn episode_plot(
     cameras: &[CameraFrames<'_>],
     panels: &[(&str, Vec<Series>)],
     out: &Path,
-) -> anyhow::Result<()> {
+) -> Result<()> {
     const PW: usize = 1000;
     const THUMB: usize = 96;
     const PANEL: usize = 220;
@@ -546,4 +378,70 @@ pub fn episode_plot(
         y0 = bottom + 30 + rows * 16 + 20;
     }
     write_png(out, &c)
+}
+
+/// `ptpdata view --png`'s chart of episode `episode` of the store in `store`: its cameras and its
+/// action and state curves, written to `png`; what was drawn, as JSON.
+pub fn store_episode_plot(store: &Path, episode: usize, png: &Path) -> Result<serde_json::Value> {
+    let path = store;
+    let store = Store::open(path)?;
+    let n_eps = store.episodes().len();
+    if episode >= n_eps {
+        return Err(Error::Json {
+            path: path.to_path_buf(),
+            what: format!("episode {episode} does not exist (the store has {n_eps})"),
+        });
+    }
+    let feats = store.manifest().features.clone();
+    let all: Vec<usize> = (0..feats.len()).collect();
+    let vals = store.read_episode_values(episode, &all)?;
+    let n = store.episodes()[episode].length as usize;
+    let mut cameras = Vec::new();
+    let (mut actions, mut state) = (Vec::new(), Vec::new());
+    for (f, v) in feats.iter().zip(&vals) {
+        if f.is_image() {
+            if let Values::Uint8(px) = v {
+                cameras.push(CameraFrames {
+                    name: f.name.clone(),
+                    h: f.shape[0],
+                    w: f.shape[1],
+                    c: f.shape[2],
+                    px,
+                });
+            }
+            continue;
+        }
+        let d = f.elements().max(1);
+        let target = match f.kind {
+            FeatureKind::Action => &mut actions,
+            FeatureKind::State => &mut state,
+            _ => continue,
+        };
+        for j in 0..d {
+            target.push(Series {
+                name: if d == 1 {
+                    f.name.clone()
+                } else {
+                    format!("{}[{j}]", f.name)
+                },
+                values: (0..n).map(|t| v.get_f64(t * d + j)).collect(),
+            });
+        }
+    }
+    let title = format!(
+        "{} episode {episode} ({})  {n} frames",
+        store.manifest().dataset_name,
+        store.episodes()[episode].source_name
+    );
+    let panels = [("actions", actions), ("state", state)];
+    let panels: Vec<(&str, Vec<Series>)> =
+        panels.into_iter().filter(|(_, s)| !s.is_empty()).collect();
+    episode_plot(&title, n, &cameras, &panels, png)?;
+    Ok(serde_json::json!({
+        "png": png.display().to_string(),
+        "episode": episode,
+        "frames": n,
+        "cameras": cameras.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
+        "series": panels.iter().map(|(k, s)| (k.to_string(), s.len())).collect::<std::collections::BTreeMap<_, _>>(),
+    }))
 }

@@ -15,11 +15,11 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use anyhow::{bail, Context};
+use crate::{bail, Context};
 use serde::Serialize;
 
-use super::bench::{timed, Run};
-use crate::util::{human_bytes, print_json};
+use crate::output::{human_bytes, print_json};
+use crate::process::{timed, Run};
 
 const H: usize = 480;
 const W: usize = 640;
@@ -138,7 +138,7 @@ fn image_cdr(t_ns: u64, px: &[u8]) -> Vec<u8> {
 }
 
 /// Writes a recording of `frames` camera frames (and the low-dim topics beside them).
-fn write_recording(path: &Path, frames: u64, episode_seconds: u64) -> anyhow::Result<()> {
+fn write_recording(path: &Path, frames: u64, episode_seconds: u64) -> crate::Result<()> {
     let tmp = path.with_extension("tmp");
     let f = std::io::BufWriter::with_capacity(
         8 << 20,
@@ -212,7 +212,7 @@ fn write_recording(path: &Path, frames: u64, episode_seconds: u64) -> anyhow::Re
 }
 
 impl McapBench {
-    pub fn run(&self) -> anyhow::Result<i32> {
+    pub fn run(&self) -> crate::Result<i32> {
         if self.gib.is_nan() || self.gib <= 0.0 || self.episode_seconds == 0 {
             bail!("--gib must be positive and --episode-seconds at least 1");
         }

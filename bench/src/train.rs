@@ -5,12 +5,12 @@
 //! eager on the same decoder and batch (`bench/train_reference.py`, embedded, run with the project
 //! venv's Python and the ptpdata package's `TransformerForDiffusion`).
 
-use crate::choices::choices;
+use clap::builder::TypedValueParser as _;
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
 
-use anyhow::Context;
+use crate::Context;
 use ptpdata_cache_store::tch::{self, nn};
 use ptpdata_cache_store::{build, cached_sampler, Access, BuildOptions, CacheEntry};
 use ptpdata_sampler::{Batch, Order, Sampler, Selection, WindowSpec};
@@ -21,7 +21,7 @@ use ptpdata_trainer::train::{DecoderTrainer, TrainOptions};
 use ptpdata_trainer::transformer::DecoderConfig;
 use serde::{Deserialize, Serialize};
 
-use crate::util::{human_bytes, print_json};
+use crate::output::{human_bytes, print_json};
 
 /// Arguments of `ptpdata bench train`.
 #[derive(clap::Args, Debug)]
@@ -36,7 +36,7 @@ pub struct TrainBench {
     #[arg(long, default_value_t = 3)]
     pub steps: usize,
     /// Encoder trunk of the end-to-end run.
-    #[arg(long, default_value = "resnet18", value_parser = choices::<Backbone>(Backbone::NAMES))]
+    #[arg(long, default_value = "resnet18", value_parser = clap::builder::PossibleValuesParser::new(Backbone::NAMES).try_map(|s| s.parse::<Backbone>()))]
     pub backbone: Backbone,
     /// libtorch threads (default: all cores).
     #[arg(long)]
@@ -48,7 +48,7 @@ pub struct TrainBench {
     #[arg(long)]
     pub json: bool,
     /// Python with torch and the ptpdata package for the PyTorch eager reference (default:
-    /// .venv/bin/python, made by scripts/setup.sh); skipped, with a note, when it cannot run.
+    /// .venv/bin/python, made by scripts/setup.sh --dev); skipped, with a note, when it cannot run.
     #[arg(long, env = "PTPDATA_PYTHON", default_value = ".venv/bin/python")]
     pub python: PathBuf,
     /// Internal: run one configuration (`cached` or `end-to-end`) and print its step times.
@@ -95,7 +95,7 @@ struct Results {
 }
 
 /// The PyTorch eager reference (see the module docs).
-const TRAIN_REFERENCE: &str = include_str!("../../../bench/train_reference.py");
+const TRAIN_REFERENCE: &str = include_str!("../train_reference.py");
 
 fn median_side(w: &WorkerOut, peak_rss_bytes: u64) -> Side {
     let mut t = w.step_seconds.clone();
@@ -134,7 +134,7 @@ impl TrainBench {
         tr: &mut DecoderTrainer,
         s: &Sampler,
         store: &Store,
-    ) -> anyhow::Result<WorkerOut> {
+    ) -> crate::Result<WorkerOut> {
         let st = store.stats()?;
         let a = &st.features["actions"];
         let norm = Normalizer::from_min_max(&a.min, &a.max);
@@ -146,7 +146,7 @@ impl TrainBench {
             drop_last: true,
         };
         let ids = order.epoch(s.len(), 0);
-        anyhow::ensure!(
+        crate::ensure!(
             ids.len() >= self.batch,
             "the store has fewer windows than one batch"
         );
@@ -169,7 +169,7 @@ impl TrainBench {
         })
     }
 
-    fn worker(&self, which: &str) -> anyhow::Result<i32> {
+    fn worker(&self, which: &str) -> crate::Result<i32> {
         tch::set_num_threads(self.threads() as i32);
         let store = Store::open(&self.dir.join("store"))?;
         let opts = TrainOptions {
@@ -196,26 +196,34 @@ impl TrainBench {
             }
             "end-to-end" => {
                 // the same encoder as the cache's (2 cameras, 76x76, 64-d, + 9 low-dim)
-                let (model, s) = super::train::image_sampler(&store, SPEC, self.backbone)?;
+                let inputs = ptpdata_trainer::setup::ImageInputs {
+                    image_keys: None,
+                    lowdim_keys: None,
+                    skip: &[ptpdata_sim::OBJECT_KEY],
+                    backbone: self.backbone,
+                    crop: None,
+                    feature_dim: 64,
+                };
+                let (model, s) = ptpdata_trainer::setup::image_sampler(&store, SPEC, &inputs)?;
                 let ad = s.dims().1;
                 let cfg = decoder_config(model.encoder.output_dim(), ad);
                 let mut tr =
                     DecoderTrainer::with_encoder(cfg, Some(model), opts, tch::Device::Cpu)?;
                 self.time_steps(&mut tr, &s, &store)?
             }
-            other => anyhow::bail!("unknown worker {other:?}"),
+            other => crate::bail!("unknown worker {other:?}"),
         };
         print_json(&out)?;
         Ok(0)
     }
 
-    pub fn run(&self) -> anyhow::Result<i32> {
+    pub fn run(&self) -> crate::Result<i32> {
         if let Some(w) = &self.worker {
             return self.worker(w);
         }
         let threads = self.threads();
         tch::set_num_threads(threads as i32);
-        let store = super::bench_cache::bench_store(&self.dir, self.frames)?;
+        let store = crate::cache::bench_store(&self.dir, self.frames)?;
         // the cache of the same encoder that the end-to-end run trains (random weights: the
         // step cost does not depend on them)
         tch::manual_seed(0);
@@ -223,7 +231,7 @@ impl TrainBench {
         let enc = ObsEncoder::new(&vs.root(), encoder_config(self.backbone));
         let ckpt = self.dir.join("train-bench-encoder.pt");
         enc.trace(&vs)?.save(&ckpt)?;
-        let spec = super::bench_cache::paper_spec(Some(137), true);
+        let spec = crate::cache::paper_spec(Some(137), true);
         let mut e = ptpdata_cache_store::open_encoder(
             ckpt.to_str().context("non-UTF-8 path")?,
             Some(spec),
@@ -244,7 +252,7 @@ impl TrainBench {
             &mut |_| {},
         )?;
         let exe = std::env::current_exe()?;
-        let side = |which: &str| -> anyhow::Result<Side> {
+        let side = |which: &str| -> crate::Result<Side> {
             eprintln!(
                 "{which}: {} timed steps at batch {} …",
                 self.steps, self.batch
@@ -265,17 +273,17 @@ impl TrainBench {
                         .to_lowercase()
                         .replace("smallcnn", "small-cnn"),
                 );
-            let (run, out) = super::bench::timed(&mut cmd)?;
+            let (run, out) = crate::process::timed(&mut cmd)?;
             let w: WorkerOut =
                 serde_json::from_str(&out).with_context(|| format!("worker output: {out}"))?;
             Ok(median_side(&w, run.peak_rss_bytes))
         };
         let cached = side("cached")?;
         let end_to_end = side("end-to-end")?;
-        let pytorch = || -> anyhow::Result<Side> {
-            anyhow::ensure!(
+        let pytorch = || -> crate::Result<Side> {
+            crate::ensure!(
                 self.python.exists(),
-                "{} not found: run scripts/setup.sh or pass --python",
+                "{} not found: run scripts/setup.sh --dev (it installs PyTorch into .venv) or pass --python",
                 self.python.display()
             );
             eprintln!(
@@ -295,7 +303,7 @@ impl TrainBench {
                     &threads.to_string(),
                 ])
                 .env("OMP_NUM_THREADS", threads.to_string());
-            let (run, out) = super::bench::timed(&mut cmd)?;
+            let (run, out) = crate::process::timed(&mut cmd)?;
             let line = out.lines().last().unwrap_or("");
             let w: WorkerOut = serde_json::from_str(line)
                 .with_context(|| format!("pytorch reference output: {out}"))?;

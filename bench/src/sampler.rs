@@ -5,7 +5,7 @@ use std::process::Command;
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{bail, Context};
+use crate::{bail, Context};
 use ptpdata_sampler::{
     Batch, Order, Precision, Prefetch, Sampler, Selection, StreamingSampler, WindowSpec,
 };
@@ -15,7 +15,10 @@ use ptpdata_schemas::{
 };
 use serde::Serialize;
 
-use crate::util::print_json;
+use crate::output::print_json;
+
+/// The Python references of the sampler bench, embedded so that it works from any directory.
+const SAMPLER_REFERENCE_PY: &str = include_str!("../sampler_reference.py");
 
 #[derive(clap::Args, Debug)]
 pub struct SamplerBench {
@@ -50,7 +53,7 @@ fn noise(state: &mut u64) -> f32 {
     ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 - 0.5
 }
 
-pub(crate) fn make_store(path: &std::path::Path) -> anyhow::Result<()> {
+pub(crate) fn make_store(path: &std::path::Path) -> crate::Result<()> {
     let features = vec![
         Feature {
             name: "obs.embedding".into(),
@@ -191,10 +194,10 @@ pub(crate) fn one_thread(sampler: &Sampler, order: Order, seconds: f64) -> (usiz
 }
 
 impl SamplerBench {
-    pub fn run(&self, script_text: &str) -> anyhow::Result<i32> {
+    pub fn run(&self) -> crate::Result<i32> {
         if !self.python.exists() {
             bail!(
-                "{} not found: run scripts/setup.sh (it makes the project venv) or pass --python",
+                "{} not found: run scripts/setup.sh --dev (it makes the project venv with the references) or pass --python",
                 self.python.display()
             );
         }
@@ -288,7 +291,7 @@ impl SamplerBench {
 
         eprintln!("python references …");
         let script = self.dir.join("sampler_reference.py");
-        std::fs::write(&script, script_text)?;
+        std::fs::write(&script, SAMPLER_REFERENCE_PY)?;
         let mut cmd = Command::new(&self.python);
         cmd.arg(&script)
             .arg(&store_dir)
@@ -300,10 +303,10 @@ impl SamplerBench {
                 spec.pad_after.to_string(),
                 self.seconds.to_string(),
             ]);
-        let (_, out) = super::bench::timed(&mut cmd)?;
+        let (_, out) = crate::process::timed(&mut cmd)?;
         let v: serde_json::Value = serde_json::from_str(out.trim())
             .with_context(|| format!("reference printed {out:?}"))?;
-        anyhow::ensure!(
+        crate::ensure!(
             v["windows"].as_u64() == Some(sampler.len() as u64),
             "reference made {} windows, ptpdata {}",
             v["windows"],

@@ -16,7 +16,7 @@
 use std::process::{Child, Command, Stdio};
 use std::time::Instant;
 
-use anyhow::Context;
+use crate::Context;
 use ptpdata_sampler::Batch;
 use ptpdata_trainer::policy::Normalizer;
 use ptpdata_trainer::tch;
@@ -24,7 +24,7 @@ use ptpdata_trainer::train::{DecoderTrainer, TrainOptions};
 use ptpdata_trainer::transformer::DecoderConfig;
 use serde::Serialize;
 
-use crate::util::print_json;
+use crate::output::print_json;
 
 /// Arguments of `ptpdata bench threads`.
 #[derive(clap::Args, Debug)]
@@ -91,7 +91,7 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 impl ThreadsBench {
-    fn worker(&self, threads: usize) -> anyhow::Result<i32> {
+    fn worker(&self, threads: usize) -> crate::Result<i32> {
         tch::set_num_threads(threads as i32);
         ptpdata_trainer::transformer::use_torch_dropout(self.torch_dropout);
         let (b, n_obs, horizon, od, ad) = (64usize, 16usize, 32usize, 9usize, 10usize);
@@ -141,7 +141,7 @@ impl ThreadsBench {
         Ok(0)
     }
 
-    fn spawn_spin() -> anyhow::Result<Child> {
+    fn spawn_spin() -> crate::Result<Child> {
         let exe = std::env::current_exe()?;
         Ok(Command::new(exe)
             .args(["bench", "threads", "--spin"])
@@ -150,7 +150,7 @@ impl ThreadsBench {
             .spawn()?)
     }
 
-    fn run_worker(&self, threads: usize, policy: &str) -> anyhow::Result<f64> {
+    fn run_worker(&self, threads: usize, policy: &str) -> crate::Result<f64> {
         let exe = std::env::current_exe()?;
         let mut cmd = Command::new(exe);
         cmd.args([
@@ -188,7 +188,7 @@ impl ThreadsBench {
             }
         }
         let out = cmd.output().context("cannot start a bench worker")?;
-        anyhow::ensure!(
+        crate::ensure!(
             out.status.success(),
             "bench worker failed: {}",
             String::from_utf8_lossy(&out.stderr)
@@ -199,7 +199,7 @@ impl ThreadsBench {
             .context("bench worker printed no step time")
     }
 
-    pub fn run(&self) -> anyhow::Result<i32> {
+    pub fn run(&self) -> crate::Result<i32> {
         if self.spin {
             let mut x = 0u64;
             loop {

@@ -1,0 +1,2 @@
+//! See build-support/libtorch_mujoco_rpath.rs.
+include!("../build-support/libtorch_mujoco_rpath.rs");
