@@ -1,40 +1,61 @@
 #!/usr/bin/env bash
-# Installs everything ptpdata needs on a fresh Debian 12 machine. Safe to re-run: each step checks
-# first and does nothing when it is already done.
-#   - apt: libhdf5-dev (robomimic HDF5 through the system libhdf5), pkg-config, a C compiler,
-#     FFmpeg 5.1's libraries + clang (ffmpeg-next's bindgen) for LeRobot video, and the ffmpeg CLI
-#     (test fixtures, the decode floor of `ptpdata bench lerobot`), c-blosc for zarr replay buffers,
-#     EGL on Mesa for headless MuJoCo rendering
-#   - .cache/mujoco/: libmujoco 3.17.0, gym-aloha's ALOHA and robosuite's Panda/nut/pegs assets,
-#     from the PyPI wheels
-#   - .venv/: the project-local Python with h5py, numpy, pyarrow and the mcap writers (test oracles,
-#     fixtures, bench reference), PyTorch 2.11.0, pytest and maturin; and the `ptpdata` Python
-#     package itself (python/), built by maturin into .venv
-#   - .cache/venv-lerobot/: Python 3.12 with the real lerobot 0.6.1 (the LeRobot-names export test)
-#   - .cache/venv-zarr3/: zarr-python 3 (zarr v3 and v3 zip stores for the zarr tests)
-#   - .cache/libtorch/: the CPU part of libtorch 2.11.0 (what tch 0.24 links against), unzipped from
-#     the PyPI torch wheel (headers + CPU libraries only, ~0.5 GB; no 4.7 GB Python install)
+# Installs what ptpdata needs on a fresh Debian 12 machine. Safe to re-run: each step checks first
+# and does nothing when it is already done.
+#
+#   scripts/setup.sh               what running ptpdata needs (README command 1):
+#     - apt: libhdf5-dev (robomimic HDF5 through the system libhdf5), pkg-config, a C compiler,
+#       FFmpeg 5.1's libraries + clang (ffmpeg-next's bindgen) for LeRobot video, c-blosc for zarr
+#       replay buffers, EGL on Mesa for headless MuJoCo rendering
+#     - .cache/libtorch/: the CPU part of libtorch 2.11.0 (what tch 0.24 links against), unzipped
+#       from the PyPI torch wheel (headers + CPU libraries only, ~0.5 GB; no 5 GB Python install)
+#     - .cache/mujoco/: libmujoco 3.17.0, gym-aloha's ALOHA and robosuite's Panda/nut/pegs assets,
+#       from the PyPI wheels
+#     - .venv/: the project-local Python with numpy, pyarrow and rerun-sdk (`ptpdata view`), and
+#       the `ptpdata` Python package itself (python/), installed there as an editable package
+#     - the release build: target/release/ptpdata and the Python package's extension module
+#   scripts/setup.sh --with-torch  also PyTorch 2.11.0 in .venv (`ptpdata.torch`; ~5 GB with the
+#                                  CUDA runtime packages the registry's wheel imports with)
+#   scripts/setup.sh --dev         also every test oracle and benchmark reference (what
+#                                  scripts/test.sh runs it with; implies --with-torch):
+#     - apt: the ffmpeg CLI (test fixtures, the decode floor of `ptpdata bench lerobot`)
+#     - .venv/: h5py, the mcap writers, zarr 2, Pillow, pytest, maturin (wheels), diffusers (the training-step parity
+#       test's reference), polars and duckdb (the readers, tested), Ray, moto's S3 server
+#     - .cache/venv-lerobot/: Python 3.12 with the real lerobot 0.6.1 (the LeRobot-names export test)
+#     - .cache/venv-zarr3/: zarr-python 3 (zarr v3 and v3 zip stores for the zarr tests)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+WITH_TORCH=0; DEV=0
+for arg in "$@"; do
+  case $arg in
+    --with-torch) WITH_TORCH=1 ;;
+    --dev) DEV=1; WITH_TORCH=1 ;;
+    -h|--help) sed -n '2,/^set -euo/p' "$0" | sed '$d; s/^# \{0,1\}//'; exit 0 ;;
+    *) echo "setup: unknown option $arg (scripts/setup.sh [--with-torch] [--dev]; --help says what each installs)" >&2; exit 2 ;;
+  esac
+done
+
 APT_PACKAGES=(libhdf5-dev pkg-config build-essential python3-venv
-  ffmpeg libavcodec-dev libavformat-dev libavutil-dev libswscale-dev clang libclang-dev libblosc-dev
+  libavcodec-dev libavformat-dev libavutil-dev libswscale-dev clang libclang-dev libblosc-dev
   libegl1 libegl-mesa0 libgl1-mesa-dri)
-PY_PACKAGES=("numpy==2.3.5" "h5py==3.16.0" "pyarrow==26.0.1" "mcap==1.6.0" "mcap-ros2-support==0.6.0"
+[ "$DEV" = 1 ] && APT_PACKAGES+=(ffmpeg)
+# What running ptpdata needs in .venv: the Python package's imports (numpy, pyarrow) and `ptpdata
+# view`'s recording writer (the viewer comes with it: `rerun FILE.rrd`).
+RUN_PACKAGES=("numpy==2.3.5" "pyarrow==26.0.1" "rerun-sdk==0.46.1")
+# `ptpdata.torch` (the registry's torch 2.11.0 wheel needs its CUDA runtime packages to import:
+# ~5 GB installed, ~90 s here).
+TORCH_PACKAGES=("torch==2.11.0")
+# The test oracles, fixture writers and benchmark references (scripts/test.sh).
+DEV_PACKAGES=("h5py==3.16.0" "mcap==1.6.0" "mcap-ros2-support==0.6.0"
   "mcap-protobuf-support==0.6.0" "foxglove-schemas-protobuf==0.4.0" "protobuf==7.37.0" "pillow==12.0.0"
-  "zarr==2.18.7" "numcodecs==0.15.2"
-  # The Python package's build and tests: maturin builds python/ into .venv; real PyTorch for its
-  # pytest suite (the registry's torch 2.11.0 wheel needs its CUDA runtime packages to import:
-  # ~5 GB installed, ~90 s here).
-  "maturin==1.16.0" "pytest==9.2.0" "torch==2.11.0"
+  "zarr==2.18.7" "numcodecs==0.15.2" "pytest==9.2.0"
+  # `maturin build` makes the Python package's wheel (python/pyproject.toml).
+  "maturin==1.16.0"
   # The training-step parity test's reference loop (trainer/tests/parity.rs): diffusers'
   # DDPMScheduler and get_cosine_schedule_with_warmup, as Diffusion Policy trains with them.
   "diffusers==0.42.1"
   # The readers the README says open a store unchanged, tested (python/tests/test_readers.py).
   "polars==2.2.0" "duckdb==2.0.1"
-  # `ptpdata view` writes rerun recordings through it (python/ptpdata/view.py); the tests read
-  # them back with it. The viewer itself comes with it (`rerun FILE.rrd`).
-  "rerun-sdk==0.46.1"
   # ptpdata.ray (sharded cache builds as Ray tasks, windows as a Ray Dataset) and its tests on a
   # local Ray cluster (python/tests/test_ray.py).
   "ray[data,train]==2.61.0"
@@ -101,13 +122,27 @@ wheel() { # DIR NAME==VERSION
   ls "$1/${name//-/_}-$version"-*.whl
 }
 
-stamp=".venv/.ptpdata-$(printf '%s ' "${PY_PACKAGES[@]}" | sha256sum | cut -c1-16)"
-if [ ! -f "$stamp" ]; then
-  echo "setup: creating .venv with ${PY_PACKAGES[*]}" >&2
+# One stamp per group of packages (its name hashes the pins it was installed with), so that a
+# change reinstalls that group only. Each later group is installed with the earlier groups' pins,
+# so pip keeps them.
+#   venv_group NAME MIB_NEEDED WHAT PACKAGE...
+venv_group() {
+  local name=$1 mib=$2 what=$3; shift 3
+  local stamp; stamp=".venv/.ptpdata-$name-$(printf '%s ' "$@" | sha256sum | cut -c1-16)"
+  [ -f "$stamp" ] && return 0
+  echo "setup: installing into .venv ($name): $*" >&2
   [ -x .venv/bin/python ] || python3 -m venv .venv
-  need_space 6500 "the .venv packages (PyTorch with its CUDA runtime is ~5 GB)"
-  .venv/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "${PY_PACKAGES[@]}" >&2
-  rm -f .venv/.ptpdata-*; touch "$stamp"
+  need_space "$mib" "$what"
+  .venv/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "$@" >&2
+  rm -f .venv/.ptpdata-"$name"-*; touch "$stamp"
+}
+venv_group run 600 "the .venv packages (numpy, pyarrow, rerun-sdk)" "${RUN_PACKAGES[@]}"
+if [ "$WITH_TORCH" = 1 ]; then
+  venv_group torch 6500 "PyTorch with its CUDA runtime (~5 GB)" "${RUN_PACKAGES[@]}" "${TORCH_PACKAGES[@]}"
+fi
+if [ "$DEV" = 1 ]; then
+  venv_group dev 2500 "the test oracles (Ray, polars, duckdb, diffusers, moto, ...)" \
+    "${RUN_PACKAGES[@]}" "${TORCH_PACKAGES[@]}" "${DEV_PACKAGES[@]}"
 fi
 
 # libtorch: torch-sys checks the version in build-version and links against $LIBTORCH/lib; the
@@ -221,55 +256,77 @@ PY
   rm -rf "$RS_DIR"; mv "$tmp" "$RS_DIR"
   rm -rf "$dl"
 fi
-# .cache/venv-lerobot/: the real `lerobot` package (0.6.1 needs Python >= 3.12, so a venv of its
-# own) for the test that loads `export --names lerobot` with LeRobotDataset, and for
-# bench/python_loader.py's LeRobot column. ~5.4 GB with its PyTorch; ~2 min here.
-LEROBOT_PKG="lerobot[dataset]==0.6.1"
-lr_stamp=".cache/venv-lerobot/.ptpdata-$(printf '%s' "$LEROBOT_PKG" | sha256sum | cut -c1-16)"
-if [ ! -f "$lr_stamp" ]; then
-  # A pyenv shim for python3.12 exists even when 3.12 is not the active version (and then fails
-  # to run), so each candidate is tried, not just found.
-  py312=""
-  for c in "$HOME"/.pyenv/versions/3.12*/bin/python3.12 "$(command -v python3.12 || true)"; do
-    if [ -n "$c" ] && [ -x "$c" ] && "$c" -c 'import sys, venv; assert sys.version_info[:2] == (3, 12)' 2>/dev/null; then
-      py312=$c; break
+# The test venvs (--dev).
+if [ "$DEV" = 1 ]; then
+  # .cache/venv-lerobot/: the real `lerobot` package (0.6.1 needs Python >= 3.12, so a venv of its
+  # own) for the test that loads `export --names lerobot` with LeRobotDataset, and for
+  # bench/python_loader.py's LeRobot column. ~5.4 GB with its PyTorch; ~2 min here.
+  LEROBOT_PKG="lerobot[dataset]==0.6.1"
+  lr_stamp=".cache/venv-lerobot/.ptpdata-$(printf '%s' "$LEROBOT_PKG" | sha256sum | cut -c1-16)"
+  if [ ! -f "$lr_stamp" ]; then
+    # A pyenv shim for python3.12 exists even when 3.12 is not the active version (and then fails
+    # to run), so each candidate is tried, not just found.
+    py312=""
+    for c in "$HOME"/.pyenv/versions/3.12*/bin/python3.12 "$(command -v python3.12 || true)"; do
+      if [ -n "$c" ] && [ -x "$c" ] && "$c" -c 'import sys, venv; assert sys.version_info[:2] == (3, 12)' 2>/dev/null; then
+        py312=$c; break
+      fi
+    done
+    if [ -z "$py312" ]; then
+      echo "setup: Python 3.12 is needed for the LeRobot test venv (lerobot 0.6.1 requires >= 3.12); install python3.12 or a pyenv 3.12" >&2
+      exit 1
     fi
-  done
-  if [ -z "$py312" ]; then
-    echo "setup: Python 3.12 is needed for the LeRobot test venv (lerobot 0.6.1 requires >= 3.12); install python3.12 or a pyenv 3.12" >&2
-    exit 1
+    echo "setup: creating .cache/venv-lerobot with $LEROBOT_PKG ($py312)" >&2
+    need_space 6500 "the LeRobot venv (lerobot with its PyTorch is ~5.4 GB)"
+    rm -rf .cache/venv-lerobot
+    "$py312" -m venv .cache/venv-lerobot
+    .cache/venv-lerobot/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "$LEROBOT_PKG" >&2
+    touch "$lr_stamp"
   fi
-  echo "setup: creating .cache/venv-lerobot with $LEROBOT_PKG ($py312)" >&2
-  need_space 6500 "the LeRobot venv (lerobot with its PyTorch is ~5.4 GB)"
-  rm -rf .cache/venv-lerobot
-  "$py312" -m venv .cache/venv-lerobot
-  .cache/venv-lerobot/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "$LEROBOT_PKG" >&2
-  touch "$lr_stamp"
+  # On top of it, what LeRobot's Diffusion Policy needs (its `diffusion` extra: diffusers >= 0.38, < 0.40) for the
+  # test that trains that policy on ptpdata batches (python/examples/lerobot_diffusion.py); a stamp
+  # of its own, so that adding it does not rebuild the 5 GB venv.
+  LEROBOT_EXTRA=("diffusers==0.39.0")
+  lre_stamp=".cache/venv-lerobot/.ptpdata-extra-$(printf '%s ' "${LEROBOT_EXTRA[@]}" | sha256sum | cut -c1-16)"
+  if [ ! -f "$lre_stamp" ]; then
+    echo "setup: adding ${LEROBOT_EXTRA[*]} to .cache/venv-lerobot" >&2
+    .cache/venv-lerobot/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "${LEROBOT_EXTRA[@]}" >&2
+    touch "$lre_stamp"
+  fi
+  # .cache/venv-zarr3/: zarr-python 3 (zarr v3 stores, its default format) for the zarr tests; it
+  # cannot share .venv with the zarr 2 that Diffusion Policy writes with. ~140 MB, seconds.
+  ZARR3_PACKAGES=("zarr==3.1.6" "numcodecs==0.16.6" "numpy==2.3.5")
+  z3_stamp=".cache/venv-zarr3/.ptpdata-$(printf '%s ' "${ZARR3_PACKAGES[@]}" | sha256sum | cut -c1-16)"
+  if [ ! -f "$z3_stamp" ]; then
+    echo "setup: creating .cache/venv-zarr3 with ${ZARR3_PACKAGES[*]}" >&2
+    rm -rf .cache/venv-zarr3
+    python3 -m venv .cache/venv-zarr3
+    .cache/venv-zarr3/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "${ZARR3_PACKAGES[@]}" >&2
+    touch "$z3_stamp"
+  fi
 fi
-# On top of it, what LeRobot's Diffusion Policy needs (its `diffusion` extra: diffusers >= 0.38, < 0.40) for the
-# test that trains that policy on ptpdata batches (python/examples/lerobot_diffusion.py); a stamp
-# of its own, so that adding it does not rebuild the 5 GB venv.
-LEROBOT_EXTRA=("diffusers==0.39.0")
-lre_stamp=".cache/venv-lerobot/.ptpdata-extra-$(printf '%s ' "${LEROBOT_EXTRA[@]}" | sha256sum | cut -c1-16)"
-if [ ! -f "$lre_stamp" ]; then
-  echo "setup: adding ${LEROBOT_EXTRA[*]} to .cache/venv-lerobot" >&2
-  .cache/venv-lerobot/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "${LEROBOT_EXTRA[@]}" >&2
-  touch "$lre_stamp"
-fi
-# .cache/venv-zarr3/: zarr-python 3 (zarr v3 stores, its default format) for the zarr tests; it
-# cannot share .venv with the zarr 2 that Diffusion Policy writes with. ~140 MB, seconds.
-ZARR3_PACKAGES=("zarr==3.1.6" "numcodecs==0.16.6" "numpy==2.3.5")
-z3_stamp=".cache/venv-zarr3/.ptpdata-$(printf '%s ' "${ZARR3_PACKAGES[@]}" | sha256sum | cut -c1-16)"
-if [ ! -f "$z3_stamp" ]; then
-  echo "setup: creating .cache/venv-zarr3 with ${ZARR3_PACKAGES[*]}" >&2
-  rm -rf .cache/venv-zarr3
-  python3 -m venv .cache/venv-zarr3
-  .cache/venv-zarr3/bin/python -m pip install -q --disable-pip-version-check --no-cache-dir "${ZARR3_PACKAGES[@]}" >&2
-  touch "$z3_stamp"
-fi
-# The Python package (python/: PyO3, abi3), built in release mode and installed into .venv as an
-# editable package; cargo makes the rebuild a no-op when nothing changed. It links no libtorch.
-echo "setup: building the ptpdata Python package into .venv (maturin)" >&2
-(cd python && VIRTUAL_ENV="$PWD/../.venv" PATH="$PWD/../.venv/bin:$PATH" \
-  ../.venv/bin/maturin develop --release --quiet >&2)
-echo "setup: ok" >&2
+# The release build: the ptpdata binary and the Python package's extension module (python/: PyO3,
+# abi3; it links no libtorch) in one cargo invocation, so that the crates both use are compiled
+# once. Built apart (maturin's own build, then the binary's), each resolved its own features for
+# ~100 shared crates and compiled them twice: 5 min 23 s more on a fresh 2-core machine here.
+# PYO3_BUILD_EXTENSION_MODULE is what maturin sets: the module leaves Python's symbols to the
+# interpreter that loads it.
+echo "setup: building ptpdata and its Python package (cargo build --release; ~10 min cold on 2 cores)" >&2
+need_space 2500 "the release build (target/)"
+PYO3_PYTHON="$PWD/.venv/bin/python" PYO3_BUILD_EXTENSION_MODULE=1 \
+  cargo build --release --quiet -p ptpdata -p ptpdata-python >&2
+# The package, installed into .venv as `maturin develop` installs it: the module beside its Python
+# files (renamed into place, so that a running interpreter never sees half a file), python/ on
+# .venv's path, and its metadata, so that pip lists it.
+target="${CARGO_TARGET_DIR:-target}"
+cp "$target/release/lib_native.so" python/ptpdata/_native.abi3.so.tmp
+mv python/ptpdata/_native.abi3.so.tmp python/ptpdata/_native.abi3.so
+site=$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+version=$(sed -n 's/^version = "\(.*\)"/\1/p' Cargo.toml | head -1)
+rm -rf "$site"/ptpdata-*.dist-info
+info="$site/ptpdata-$version.dist-info"; mkdir -p "$info"
+printf 'Metadata-Version: 2.1\nName: ptpdata\nVersion: %s\nRequires-Dist: numpy>=1.24\nRequires-Dist: pyarrow>=15\n' "$version" > "$info/METADATA"
+echo "scripts/setup.sh" > "$info/INSTALLER"
+echo "$PWD/python" > "$site/ptpdata.pth"
+printf 'ptpdata.pth,,\nptpdata-%s.dist-info/METADATA,,\nptpdata-%s.dist-info/INSTALLER,,\nptpdata-%s.dist-info/RECORD,,\n' "$version" "$version" "$version" > "$info/RECORD"
+echo "setup: ok (target/release/ptpdata; \`import ptpdata\` in .venv/bin/python)" >&2

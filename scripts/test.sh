@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# README command 2: the whole test suite (unit + end-to-end), after making sure the set-up is done.
+# README command 2: the whole test suite (unit + end-to-end). On its first run it installs the test
+# oracles (`scripts/setup.sh --dev`: PyTorch, Ray, moto, polars, duckdb, the LeRobot and zarr 3
+# venvs, ...); stamps make later runs skip what is already there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-scripts/setup.sh
+scripts/setup.sh --dev
 export PTPDATA_PYTHON="$PWD/.venv/bin/python"
 # The Python extension (python/) has no Rust tests and its test harness cannot link without
 # libpython (an extension module leaves those symbols to the interpreter): pytest tests it below.

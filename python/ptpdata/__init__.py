@@ -40,6 +40,18 @@ def _pyarrow():
     return pyarrow
 
 
+def _torch(module: str):
+    """PyTorch for ``module``, or an ImportError that says how to get it (README command 1's
+    set-up leaves it out: ``scripts/setup.sh --with-torch`` adds it to the project's .venv)."""
+    try:
+        import torch
+    except ImportError as e:
+        raise ImportError(
+            f"{module} needs PyTorch: pip install torch (in this project: scripts/setup.sh --with-torch)"
+        ) from e
+    return torch
+
+
 def image_array(column, shape: Sequence[int]):
     """A ``fixed_size_binary`` image column (``Store.frames``' layout: one ``H*W*C`` value per
     frame) as ``uint8 [N, H, W, C]``; a view of its buffer when it is one chunk."""

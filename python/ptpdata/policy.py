@@ -19,8 +19,11 @@ import struct
 from typing import Dict, Optional, Sequence
 
 import numpy as np
-import torch
-from torch import nn
+
+import ptpdata
+
+torch = ptpdata._torch("ptpdata.policy")
+nn = torch.nn
 
 __all__ = ["TransformerForDiffusion", "Normalizer", "Schedule", "PTPPolicy", "load_policy",
            "read_safetensors", "FrameEncoder", "DeployedPolicy"]

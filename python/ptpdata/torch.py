@@ -27,10 +27,11 @@ import time
 from typing import Any, Callable, Dict, Optional, Sequence
 
 import numpy as np
-import torch
 
 import ptpdata
 from ptpdata import _native
+
+torch = ptpdata._torch("ptpdata.torch")
 
 __all__ = [
     "WindowDataset",

@@ -62,7 +62,7 @@ BUCKET = "ptpdata-test"
 
 @pytest.fixture(scope="session")
 def s3(tmp_path_factory):
-    """A moto server (scripts/setup.sh installs moto[server]) on a free loopback port with one
+    """A moto server (scripts/setup.sh --dev installs moto[server]) on a free loopback port with one
     bucket; the AWS_* environment points at it (the CLI child processes, the native module and
     Ray workers started after it all read it)."""
     import boto3

@@ -1,6 +1,6 @@
 """docs/python.md's two ported configs, run as they are shown: Diffusion Policy's low-dim
 transformer loop (here, in .venv) and LeRobot's own Diffusion Policy training example with the real
-`lerobot` 0.6.1 (in .cache/venv-lerobot, which scripts/setup.sh makes, importing this checkout's
+`lerobot` 0.6.1 (in .cache/venv-lerobot, which scripts/setup.sh --dev makes, importing this checkout's
 package). Each changes at most 10 lines of its original, marked `# ptpdata`."""
 
 import ast
@@ -42,7 +42,7 @@ def test_diffusion_policys_lowdim_loop_trains_on_windows(store_path):
 
 
 def test_lerobots_diffusion_policy_trains_on_windows(store_path):
-    assert LEROBOT_PY.exists(), "scripts/setup.sh makes .cache/venv-lerobot (the real lerobot)"
+    assert LEROBOT_PY.exists(), "scripts/setup.sh --dev makes .cache/venv-lerobot (the real lerobot)"
     r = run(LEROBOT_PY, "lerobot_diffusion.py", store_path, "obs.agentview_image", "--steps", "3", "--crop", "28", "28")
     assert r["steps"] == 3 and r["image_shape"] == [8, 2, 3, 32, 32]
     assert all(k in r["keys"] for k in ("observation.state", "observation.image", "action", "action_is_pad"))

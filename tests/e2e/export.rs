@@ -136,7 +136,7 @@ fn export_of_a_missing_store_fails_and_writes_nothing() {
 }
 
 /// `export --names lerobot` writes what LeRobot's policies look for, and the real `lerobot`
-/// package (0.6.1, its own Python 3.12 venv made by scripts/setup.sh) loads it: policy features
+/// package (0.6.1, its own Python 3.12 venv made by scripts/setup.sh --dev) loads it: policy features
 /// STATE / ACTION / VISUAL, `observation.state` the store's low-dim observations concatenated,
 /// `action` the actions, frames decoded, `delta_timestamps` windows padded at the episode end.
 #[test]
@@ -196,7 +196,7 @@ fn lerobot_names_export_loads_in_the_real_lerobot() {
     let lerobot = repo().join(".cache/venv-lerobot/bin/python");
     assert!(
         lerobot.exists(),
-        "{} not found: scripts/setup.sh makes the LeRobot venv",
+        "{} not found: scripts/setup.sh --dev (which scripts/test.sh runs) makes the LeRobot venv",
         lerobot.display()
     );
     let o = run(std::process::Command::new(&lerobot)

@@ -34,7 +34,7 @@ impl Moto {
         let bin = python().with_file_name("moto_server");
         assert!(
             bin.exists(),
-            "{} not found: run scripts/setup.sh (it installs moto[server] into .venv)",
+            "{} not found: run scripts/setup.sh --dev (it installs moto[server] into .venv)",
             bin.display()
         );
         let child = Command::new(&bin)

@@ -70,14 +70,14 @@ pub fn testdata(rel: &str) -> PathBuf {
     p
 }
 
-/// The project venv's Python (made by scripts/setup.sh).
+/// The project venv's Python (made by scripts/setup.sh; scripts/test.sh adds the test oracles).
 pub fn python() -> PathBuf {
     let p = std::env::var_os("PTPDATA_PYTHON")
         .map(PathBuf::from)
         .unwrap_or_else(|| repo().join(".venv/bin/python"));
     assert!(
         p.exists(),
-        "{} not found: run scripts/setup.sh first (it creates the test venv)",
+        "{} not found: run scripts/test.sh, or scripts/setup.sh --dev first (it creates the test venv)",
         p.display()
     );
     p

@@ -202,12 +202,12 @@ fn a_100k_wide_feature_ingests_in_bounded_memory() {
     ptpdata(&["validate".as_ref(), store.as_os_str()]).ok();
 }
 
-/// The zarr-python 3 venv (zarr v3 writers), made by scripts/setup.sh.
+/// The zarr-python 3 venv (zarr v3 writers), made by scripts/setup.sh --dev.
 fn zarr3(args: &[&std::ffi::OsStr]) -> Out {
     let p = repo().join(".cache/venv-zarr3/bin/python");
     assert!(
         p.exists(),
-        "{} not found: scripts/setup.sh makes the zarr 3 venv",
+        "{} not found: scripts/setup.sh --dev (which scripts/test.sh runs) makes the zarr 3 venv",
         p.display()
     );
     run(std::process::Command::new(p)

@@ -39,7 +39,7 @@ fn python() -> PathBuf {
         });
     assert!(
         p.exists(),
-        "{} not found: run scripts/setup.sh first (the test venv has torch and diffusers)",
+        "{} not found: run scripts/test.sh, or scripts/setup.sh --dev first (the test venv has torch and diffusers)",
         p.display()
     );
     p

@@ -1,5 +1,5 @@
 """Replay buffers written by zarr-python 3 (its default: zarr v3 format), for the zarr tests.
-Runs in .cache/venv-zarr3 (made by scripts/setup.sh; zarr 3 cannot share the main venv's zarr 2).
+Runs in .cache/venv-zarr3 (made by scripts/setup.sh --dev; zarr 3 cannot share the main venv's zarr 2).
 
   zarr3_buffer.py make OUT REF_DIR VARIANT   VARIANT: v3 | v3_zip | v3_sharded | v3_crc
 
