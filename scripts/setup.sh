@@ -18,8 +18,9 @@
 #   scripts/setup.sh --dev         also every test oracle and benchmark reference (what
 #                                  scripts/test.sh runs it with; implies --with-torch):
 #     - apt: the ffmpeg CLI (test fixtures, the decode floor of `ptpdata bench lerobot`)
-#     - .venv/: h5py, the mcap writers, zarr 2, Pillow, pytest, maturin (wheels), diffusers (the training-step parity
-#       test's reference), polars and duckdb (the readers, tested), Ray, moto's S3 server
+#     - .venv/: h5py, the mcap writers, zarr 2, Pillow, pytest, maturin (wheels), diffusers (the
+#       training-step parity test's reference), polars and duckdb (the readers, tested), Ray,
+#       moto's S3 server
 #     - .cache/venv-lerobot/: Python 3.12 with the real lerobot 0.6.1 (the LeRobot-names export test)
 #     - .cache/venv-zarr3/: zarr-python 3 (zarr v3 and v3 zip stores for the zarr tests)
 set -euo pipefail

@@ -201,6 +201,24 @@ pub fn spec_beside(checkpoint: &Path) -> Option<PathBuf> {
         .find(|p| p.is_file() && p != checkpoint)
 }
 
+impl ImageInput {
+    /// `feature` preprocessed as `like` is (its resize, crop and normalisation).
+    pub fn like(feature: &str, like: &ImageInput) -> ImageInput {
+        ImageInput {
+            feature: feature.into(),
+            ..like.clone()
+        }
+    }
+
+    /// torchvision's ImageNet normalisation (per-channel mean and standard deviation of pixels
+    /// in `[0, 1]`), as pretrained ResNets expect.
+    pub fn imagenet(mut self) -> ImageInput {
+        self.mean = Some(vec![0.485, 0.456, 0.406]);
+        self.std = Some(vec![0.229, 0.224, 0.225]);
+        self
+    }
+}
+
 impl EncoderSpec {
     /// Reads a spec file.
     pub fn read(path: &Path) -> Result<EncoderSpec> {

@@ -6,9 +6,11 @@
 use std::path::Path;
 
 use ptpdata_schemas::Store;
-use ptpdata_sim::eval::{Policy, Replay};
+use ptpdata_sim::collect::Task;
+use ptpdata_sim::eval::{Policy, Replay, Scripted};
 use ptpdata_sim::{NoiseMode, NutYaw, Obs, SceneOptions};
 use ptpdata_trainer::agent::{Agent, LiveFrame};
+use ptpdata_trainer::policy::SampleOptions;
 
 use crate::{Error, Result};
 
@@ -130,4 +132,43 @@ pub fn scene_of(store: &Path) -> Result<SceneOptions> {
         },
         None => SceneOptions::default(),
     })
+}
+
+/// The policy `ptpdata eval --policy` names: `scripted` (the collector's, with its `noise`),
+/// `replay:STORE` (a store's recorded actions), or a run directory of `ptpdata train decoder`,
+/// which acts through `store`'s cache entry (its encoder) with `opts` on `threads` libtorch
+/// threads.
+pub fn policy<E: Task + 'static>(
+    spec: &str,
+    store: Option<&Path>,
+    noise: f64,
+    opts: SampleOptions,
+    threads: usize,
+) -> Result<Box<dyn Policy<E>>> {
+    if spec == "scripted" {
+        return Ok(Box::new(Scripted::<E>::new(noise)));
+    }
+    if let Some(store) = spec.strip_prefix("replay:") {
+        return Ok(Box::new(replay(Path::new(store))?));
+    }
+    let run = Path::new(spec);
+    if !run.exists() {
+        return Err(Error::Invalid(format!(
+            "--policy {spec:?}: expected `scripted`, `replay:STORE` or a run directory of `ptpdata train decoder` (no such directory)"
+        )));
+    }
+    let store = store.ok_or_else(|| {
+        Error::Invalid(format!(
+            "--policy {spec}: a trained policy needs --store STORE, the store its cache entry (and so its encoder) belongs to"
+        ))
+    })?;
+    ptpdata_trainer::tch::set_num_threads(threads as i32);
+    let agent =
+        Agent::open(run, store, opts, ptpdata_trainer::tch::Device::Cpu).map_err(|source| {
+            Error::Policy {
+                path: run.to_path_buf(),
+                source,
+            }
+        })?;
+    Ok(Box::new(Trained::new(agent)))
 }

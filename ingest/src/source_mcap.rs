@@ -997,6 +997,44 @@ impl OpenedSource for Mcap {
     }
 }
 
+/// The alignment's sync report (`env.mcap.sync_report`, what `ingest` prints) as a table: the
+/// ticks kept and dropped, then per feature its topic, messages, lag percentiles and stale ticks.
+pub fn sync_report_table(r: &serde_json::Value) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let f = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.1}"));
+    let _ = writeln!(
+        s,
+        "sync: {} ticks at {} fps on {} time, {} kept, {} dropped as stale (max_age {:.3} s)",
+        r["ticks"],
+        r["fps"],
+        r["time"].as_str().unwrap_or("?"),
+        r["kept_ticks"],
+        r["dropped_ticks"],
+        r["max_age_s"].as_f64().unwrap_or(f64::NAN)
+    );
+    let _ = writeln!(
+        s,
+        "  {:32} {:24} {:>9} {:>9} {:>9} {:>9} {:>7}",
+        "feature", "topic", "messages", "p50 ms", "p95 ms", "max ms", "stale"
+    );
+    if let Some(feats) = r["features"].as_object() {
+        for (name, x) in feats {
+            let _ = writeln!(
+                s,
+                "  {name:32} {:24} {:>9} {:>9} {:>9} {:>9} {:>7}",
+                x["topic"].as_str().unwrap_or(""),
+                x["messages"].to_string(),
+                f(&x["lag_ms_p50"]),
+                f(&x["lag_ms_p95"]),
+                f(&x["lag_ms_max"]),
+                x["stale_ticks"].to_string()
+            );
+        }
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

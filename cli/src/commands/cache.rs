@@ -155,24 +155,21 @@ impl BuildArgs {
             );
             return Ok(None);
         }
-        let (mean, std) = match self.normalize.as_str() {
-            "imagenet" => (
-                Some(vec![0.485, 0.456, 0.406]),
-                Some(vec![0.229, 0.224, 0.225]),
-            ),
-            _ => (None, None),
+        let mut like = ImageInput {
+            feature: String::new(),
+            resize: self.resize,
+            crop: self.crop,
+            mean: None,
+            std: None,
         };
+        if self.normalize == "imagenet" {
+            like = like.imagenet();
+        }
         Ok(Some(EncoderSpec {
             images: self
                 .image_keys
                 .iter()
-                .map(|f| ImageInput {
-                    feature: f.clone(),
-                    resize: self.resize,
-                    crop: self.crop,
-                    mean: mean.clone(),
-                    std: std.clone(),
-                })
+                .map(|f| ImageInput::like(f, &like))
                 .collect(),
             lowdim: self.lowdim_keys.clone(),
             append: self.append_keys.clone(),

@@ -1,18 +1,17 @@
 //! `ptpdata eval --task aloha-return|square-long --policy scripted|replay:STORE|RUN --episodes 50`:
 //! closed-loop evaluation in MuJoCo; a trained stage-2 policy (`RUN`, with `--store`) acts through
-//! the trainer's [`Agent`] (its cache entry's encoder, self-verified sampling).
+//! the trainer's `Agent` (its cache entry's encoder, self-verified sampling).
 
 use crate::choices::choices;
 use ptpdata_sim::{NoiseMode, NutYaw};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use ptpdata_experiment::closed_loop;
 use ptpdata_sim::aloha::AlohaEnv;
 use ptpdata_sim::collect::Task;
-use ptpdata_sim::eval::{evaluate, EvalOptions, EvalReport, Policy, Scripted};
+use ptpdata_sim::eval::{evaluate, EvalOptions, EvalReport};
 use ptpdata_sim::square::SquareEnv;
-use ptpdata_trainer::agent::Agent;
 use ptpdata_trainer::diffusion::SamplerKind;
 use ptpdata_trainer::policy::SampleOptions;
 
@@ -78,42 +77,25 @@ pub struct Args {
 }
 
 impl Args {
-    fn evaluate<E: Task>(&self) -> anyhow::Result<EvalReport> {
+    fn evaluate<E: Task + 'static>(&self) -> anyhow::Result<EvalReport> {
         let trained = self.policy != "scripted" && !self.policy.starts_with("replay:");
-        let mut policy: Box<dyn Policy<E>> = if self.policy == "scripted" {
-            Box::new(Scripted::<E>::new(self.noise))
-        } else if let Some(store) = self.policy.strip_prefix("replay:") {
-            Box::new(closed_loop::replay(Path::new(store))?)
-        } else {
-            let run = std::path::Path::new(&self.policy);
-            if !run.exists() {
-                bail!(
-                    "--policy {:?}: expected `scripted`, `replay:STORE` or a run directory of `ptpdata train decoder` (no such directory)",
-                    self.policy
-                );
-            }
-            let store = self.store.as_deref().with_context(|| {
-                format!(
-                    "--policy {}: a trained policy needs --store STORE, the store its cache entry (and so its encoder) belongs to",
-                    self.policy
-                )
-            })?;
-            ptpdata_trainer::tch::set_num_threads(
-                self.threads
-                    .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-                    as i32,
-            );
-            let opts = SampleOptions {
-                samples: self.samples,
-                action_steps: self.action_steps,
-                steps: self.denoise_steps,
-                kind: self.sampler,
-                seed: self.seed,
-            };
-            let agent = Agent::open(run, store, opts, ptpdata_trainer::tch::Device::Cpu)
-                .with_context(|| format!("cannot load the policy {}", run.display()))?;
-            Box::new(closed_loop::Trained::new(agent))
+        let threads = self
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let opts = SampleOptions {
+            samples: self.samples,
+            action_steps: self.action_steps,
+            steps: self.denoise_steps,
+            kind: self.sampler,
+            seed: self.seed,
         };
+        let mut policy = closed_loop::policy::<E>(
+            &self.policy,
+            self.store.as_deref(),
+            self.noise,
+            opts,
+            threads,
+        )?;
         // Scripted and replayed policies need only the strip's camera; a trained one sees all.
         let cameras = if trained {
             E::CAMERAS

@@ -297,40 +297,9 @@ impl Args {
                 human_bytes(size)
             );
             if let Some(r) = m.env.pointer("/mcap/sync_report") {
-                print_sync_report(r);
+                eprint!("{}", ptpdata_ingest::source_mcap::sync_report_table(r));
             }
         }
         Ok(0)
-    }
-}
-
-/// The MCAP alignment's sync report as a table on stderr.
-fn print_sync_report(r: &serde_json::Value) {
-    let f = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.1}"));
-    eprintln!(
-        "sync: {} ticks at {} fps on {} time, {} kept, {} dropped as stale (max_age {:.3} s)",
-        r["ticks"],
-        r["fps"],
-        r["time"].as_str().unwrap_or("?"),
-        r["kept_ticks"],
-        r["dropped_ticks"],
-        r["max_age_s"].as_f64().unwrap_or(f64::NAN)
-    );
-    eprintln!(
-        "  {:32} {:24} {:>9} {:>9} {:>9} {:>9} {:>7}",
-        "feature", "topic", "messages", "p50 ms", "p95 ms", "max ms", "stale"
-    );
-    if let Some(feats) = r["features"].as_object() {
-        for (name, x) in feats {
-            eprintln!(
-                "  {name:32} {:24} {:>9} {:>9} {:>9} {:>9} {:>7}",
-                x["topic"].as_str().unwrap_or(""),
-                x["messages"].to_string(),
-                f(&x["lag_ms_p50"]),
-                f(&x["lag_ms_p95"]),
-                f(&x["lag_ms_max"]),
-                x["stale_ticks"].to_string()
-            );
-        }
     }
 }

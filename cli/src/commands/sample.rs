@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use ptpdata_sampler::{Batch, Sampler, Selection, WindowInfo, WindowSpec};
-use ptpdata_schemas::{FeatureKind, Store};
+use ptpdata_schemas::Store;
 use serde::Serialize;
 
 use crate::util::print_json;
@@ -145,14 +145,7 @@ impl Args {
             "the store has no low-dim observation features (simulator state such as `states` is \
              not observed unless named); name some with --obs"
         );
-        let action_key = match &self.action {
-            Some(a) => a.clone(),
-            None => feats
-                .iter()
-                .find(|f| f.kind == FeatureKind::Action)
-                .map(|f| f.name.clone())
-                .context("the store has no action feature; name one with --action")?,
-        };
+        let action_key = ptpdata_trainer::setup::action_key(&store, self.action.as_deref())?;
         let train = WindowSpec::training(self.n_obs, self.horizon, self.subsample);
         let spec = WindowSpec {
             pad_before: self.pad_before.unwrap_or(train.pad_before),
