@@ -59,6 +59,11 @@ pub fn die_of_sigpipe() -> ! {
 
 pub use ptpdata_bench::output::{human_bytes, print_json};
 
+/// `--threads` / `--workers`: the given number, else every core.
+pub fn threads(given: Option<usize>) -> usize {
+    given.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
 /// A progress bar on stderr counting bytes (validate, cache verify, mcap info), with the rate.
 /// Drawn only when stderr is a terminal, so scripts and logs see no `\r` lines.
 pub struct ByteBar {

@@ -20,6 +20,7 @@
 
 pub mod backend;
 pub mod prefetch;
+pub mod show;
 pub mod spec;
 pub mod stream;
 

@@ -182,9 +182,7 @@ impl BuildArgs {
             anyhow::bail!("give --encoder CKPT and the store");
         };
         let store = Store::open(store_dir)?;
-        let threads = self
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let threads = crate::util::threads(self.threads);
         ptpdata_cache_store::tch::set_num_threads(threads as i32);
         ptpdata_cache_store::tch::set_num_interop_threads(1);
         let device = parse_device(&self.device)?;

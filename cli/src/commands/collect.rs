@@ -135,9 +135,7 @@ impl CollectCommand {
                 nut_yaw: a.nut_yaw,
                 noise: a.noise_mode,
             },
-            workers: a
-                .workers
-                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            workers: crate::util::threads(a.workers),
             only_success: a.only_success,
             cameras,
             mode: if a.overwrite {

@@ -79,9 +79,7 @@ pub struct Args {
 impl Args {
     fn evaluate<E: Task + 'static>(&self) -> anyhow::Result<EvalReport> {
         let trained = self.policy != "scripted" && !self.policy.starts_with("replay:");
-        let threads = self
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let threads = crate::util::threads(self.threads);
         let opts = SampleOptions {
             samples: self.samples,
             action_steps: self.action_steps,

@@ -174,9 +174,7 @@ impl Args {
                 lock_wait: std::time::Duration::from_secs_f64(self.lock_wait.clamp(0.0, 1e9)),
                 ..WriterOptions::default()
             },
-            threads: self
-                .threads
-                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            threads: crate::util::threads(self.threads),
             dataset_name: self.name.clone(),
         };
         let bar = EpisodeBar::new(self.quiet || self.json, "ingest");

@@ -63,9 +63,7 @@ pub struct Args {
 
 impl Args {
     pub fn run(&self) -> anyhow::Result<i32> {
-        ptpdata_trainer::tch::set_num_threads(
-            std::thread::available_parallelism().map_or(1, |n| n.get()) as i32,
-        );
+        ptpdata_trainer::tch::set_num_threads(crate::util::threads(None) as i32);
         let policy = Policy::load(&self.run, ptpdata_trainer::tch::Device::Cpu)?;
         let store = Store::open(&self.store)?;
         let opts = SampleOptions {

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use ptpdata_sampler::{Batch, Sampler, Selection, WindowInfo, WindowSpec};
+use ptpdata_sampler::{show, Batch, Sampler, Selection, WindowInfo, WindowSpec};
 use ptpdata_schemas::Store;
 use serde::Serialize;
 
@@ -97,32 +97,6 @@ struct Report<'a> {
     /// columns and pages needed).
     #[serde(skip_serializing_if = "Option::is_none")]
     bytes_fetched: Option<u64>,
-}
-
-fn mask(m: &[bool]) -> String {
-    m.iter().map(|&p| if p { '1' } else { '0' }).collect()
-}
-
-fn ranges(rows: &[u64]) -> String {
-    let mut out: Vec<String> = Vec::new();
-    let mut i = 0;
-    while i < rows.len() {
-        let mut j = i;
-        while j + 1 < rows.len() && rows[j + 1] == rows[j] {
-            j += 1;
-        }
-        let mut k = j;
-        while k + 1 < rows.len() && rows[k + 1] == rows[k] + 1 {
-            k += 1;
-        }
-        out.push(match (j > i, k > j) {
-            (true, _) => format!("{}x{}", rows[i], j - i + 1),
-            (false, true) => format!("{}..={}", rows[i], rows[k]),
-            (false, false) => rows[i].to_string(),
-        });
-        i = if j > i { j + 1 } else { k + 1 };
-    }
-    out.join(" ")
 }
 
 impl Args {
@@ -254,25 +228,16 @@ impl Args {
             writeln!(
                 o,
                 "  obs rows     {}   obs_is_pad    {}",
-                ranges(&w.obs_rows),
-                mask(&w.obs_is_pad)
+                show::rows(&w.obs_rows),
+                show::pad_mask(&w.obs_is_pad)
             )?;
             writeln!(
                 o,
                 "  action rows  {}   action_is_pad {}",
-                ranges(&w.action_rows),
-                mask(&w.action_is_pad)
+                show::rows(&w.action_rows),
+                show::pad_mask(&w.action_is_pad)
             )?;
         }
         Ok(0)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn row_ranges_are_compact() {
-        assert_eq!(super::ranges(&[0, 0, 0, 1, 2, 3, 7, 7]), "0x3 1..=3 7x2");
-        assert_eq!(super::ranges(&[4, 6]), "4 6");
     }
 }

@@ -253,9 +253,7 @@ impl Common {
     }
 
     fn device(&self) -> anyhow::Result<ptpdata_trainer::tch::Device> {
-        let threads = self
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let threads = crate::util::threads(self.threads);
         ptpdata_trainer::tch::set_num_threads(threads as i32);
         Ok(ptpdata_cache_store::encoder::parse_device(&self.device)?)
     }
