@@ -98,23 +98,7 @@ impl IngestBench {
         let script = self.dir.join("ingest_reference.py");
         std::fs::write(&script, INGEST_REFERENCE_PY)?;
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let ours = |threads: usize| -> crate::Result<Run> {
-            let mut cmd = Command::new(&exe);
-            if threads == 1 {
-                pin_to_one_cpu(&mut cmd);
-            }
-            cmd.args([
-                "ingest",
-                "--overwrite",
-                "--quiet",
-                "--threads",
-                &threads.to_string(),
-                "--out",
-            ])
-            .arg(&store)
-            .arg(&src);
-            Ok(timed(&mut cmd)?.0)
-        };
+        let ours = |threads: usize| timed_ingest(&exe, &src, &store, threads);
         let python = || -> crate::Result<Run> {
             let mut cmd = Command::new(&self.python);
             cmd.arg(&script).arg(&src).arg(&ref_out);
@@ -184,4 +168,28 @@ impl IngestBench {
         let _ = Path::new(&ref_out);
         Ok(0)
     }
+}
+
+/// `ptpdata ingest SRC --out STORE --threads N` (pinned to one core when N is 1), timed.
+pub(crate) fn timed_ingest(
+    exe: &Path,
+    src: &Path,
+    store: &Path,
+    threads: usize,
+) -> crate::Result<Run> {
+    let mut cmd = Command::new(exe);
+    if threads == 1 {
+        pin_to_one_cpu(&mut cmd);
+    }
+    cmd.args([
+        "ingest",
+        "--overwrite",
+        "--quiet",
+        "--threads",
+        &threads.to_string(),
+        "--out",
+    ])
+    .arg(store)
+    .arg(src);
+    Ok(timed(&mut cmd)?.0)
 }

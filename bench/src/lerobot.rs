@@ -156,23 +156,7 @@ impl LerobotBench {
             .sum();
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let store = self.dir.join("lerobot-bench.store");
-        let ours = |threads: usize| -> crate::Result<Run> {
-            let mut cmd = Command::new(&exe);
-            if threads == 1 {
-                pin_to_one_cpu(&mut cmd);
-            }
-            cmd.args([
-                "ingest",
-                "--overwrite",
-                "--quiet",
-                "--threads",
-                &threads.to_string(),
-                "--out",
-            ])
-            .arg(&store)
-            .arg(&dataset);
-            Ok(timed(&mut cmd)?.0)
-        };
+        let ours = |threads: usize| crate::ingest::timed_ingest(&exe, &dataset, &store, threads);
         // The floor: every camera decoded to raw RGB and thrown away — all cameras at once with
         // FFmpeg's own threading, or one after another on one pinned core with one thread.
         let floor = |one_core: bool| -> crate::Result<Run> {
